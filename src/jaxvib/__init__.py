@@ -1,0 +1,48 @@
+"""jaxvib: identification of mass, damping and stiffness of vibrating structures, in JAX.
+
+Importing jaxvib turns on 64-bit floats in JAX (`jax_enable_x64`): identification to
+eight digits needs float64 throughout.
+"""
+
+import jax as _jax
+
+_jax.config.update("jax_enable_x64", True)
+
+from . import systems as systems  # noqa: E402
+from ._excitation import (  # noqa: E402
+    AbstractExcitation as AbstractExcitation,
+    BangBang as BangBang,
+    Harmonic as Harmonic,
+    Impulse as Impulse,
+    Multisine as Multisine,
+    Sampled as Sampled,
+    SweptSine as SweptSine,
+)
+from ._identify import (  # noqa: E402
+    AbstractIdentifier as AbstractIdentifier,
+    ConfigurationSpace as ConfigurationSpace,
+    StateSpace as StateSpace,
+    identify as identify,
+)
+from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402
+from ._model import (  # noqa: E402
+    AbstractModel as AbstractModel,
+    StateSpaceModel as StateSpaceModel,
+    StructuralModel as StructuralModel,
+)
+from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
+from ._simulate import (  # noqa: E402
+    AbstractSimulator as AbstractSimulator,
+    Diffrax as Diffrax,
+    ZeroOrderHold as ZeroOrderHold,
+    frequency_response as frequency_response,
+    simulate as simulate,
+    steady_state as steady_state,
+)
+from ._solution import (  # noqa: E402
+    RESULTS as RESULTS,
+    Identification as Identification,
+    IdentificationError as IdentificationError,
+)
+
+__version__ = "0.1.0"

@@ -1,0 +1,3 @@
+from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
+from .configuration_space import ConfigurationSpace as ConfigurationSpace
+from .state_space import StateSpace as StateSpace

@@ -1,0 +1,122 @@
+"""Concrete (outside-jit) diagnosis of rank-deficient regressions: which DOFs, which
+channels, and what to do."""
+
+import numpy as np
+
+from .._solution import RESULTS
+
+
+def unexcited_dofs(rows, quantities=("x", "v", "a"), tol=1e-12) -> list[int]:
+    """DOFs (0-based) whose measured response is identically zero."""
+    norms = []
+    for q in quantities:
+        val = getattr(rows, q)
+        if val is not None:
+            norms.append(
+                np.linalg.norm(np.asarray(val) * np.sqrt(np.asarray(rows.w))[:, None], axis=0)
+            )
+    if not norms:
+        return []
+    total = np.sum(norms, axis=0)
+    return [int(i) for i in np.flatnonzero(total <= tol * max(total.max(), 1e-300))]
+
+
+def dependent_channels(F, w=None, tol=1e-8) -> list[tuple[int, int]]:
+    """Pairs of force channels (0-based) with the same waveform up to scale."""
+    F = np.asarray(F)
+    if w is not None:
+        F = F * np.sqrt(np.asarray(w))[:, None]
+    nrm = np.linalg.norm(F, axis=0)
+    pairs = []
+    for i in range(F.shape[1]):
+        for j in range(i + 1, F.shape[1]):
+            if nrm[i] == 0 or nrm[j] == 0:
+                continue
+            c = abs(F[:, i] @ F[:, j]) / (nrm[i] * nrm[j])
+            if c > 1 - tol:
+                pairs.append((i, j))
+    return pairs
+
+
+def zero_channels(F) -> list[int]:
+    F = np.asarray(F)
+    return [int(i) for i in np.flatnonzero(np.linalg.norm(F, axis=0) == 0)]
+
+
+def null_space_labels(Z, labels, rank: int, top: int = 6) -> list[str]:
+    """Unknowns that the data leave undetermined (largest weights in the null space of the
+    column-scaled regressor Z)."""
+    Z = np.asarray(Z)
+    nrm = np.linalg.norm(Z, axis=0)
+    _, _, Vt = np.linalg.svd(Z / np.where(nrm > 0, nrm, 1.0), full_matrices=False)
+    null = Vt[rank:]
+    if null.size == 0:
+        return []
+    weight = np.sum(null**2, axis=0)
+    order = np.argsort(weight)[::-1]
+    return [labels[i] for i in order[:top] if weight[i] > 1e-6]
+
+
+def fmt_dofs(dofs) -> str:
+    dofs = [d + 1 for d in dofs]
+    word = "DOF" if len(dofs) == 1 else "DOFs"
+    return f"{word} {', '.join(str(d) for d in dofs)}"
+
+
+def explain_regression(
+    solution, rows, Z, labels, who: str, *, needs_forces: int | None = None
+) -> str:
+    """The message of `identify(..., throw=True)` for the least-squares identifiers.
+
+    `needs_forces`: the number of independent DOF force patterns the method needs (n for
+    configuration space without known mass), or None.
+    """
+    code = int(np.max(np.asarray(solution.result._value)))
+    st = {k: np.asarray(v) for k, v in solution.stats.items()}
+    p = int(st["unknowns"])
+    m = int(st["n_samples"])
+    msg = [f"{who}: {RESULTS._index_to_message[code]}"]
+    if code == RESULTS.not_enough_samples._value:
+        msg.append(f"There are {p} unknowns per equation but only {m} samples (rows); need >= {p}.")
+        return " ".join(msg)
+    if code == RESULTS.nonfinite_data._value:
+        return " ".join(msg)
+    F = None if rows.f is None else np.asarray(rows.f)
+    if F is not None:
+        pairs = dependent_channels(F, rows.w)
+        zeros = zero_channels(F)
+        if pairs:
+            desc = ", ".join(f"{i + 1} and {j + 1}" for i, j in pairs)
+            msg.append(
+                f"The excitations are not independent (same waveform on force channels {desc}); "
+                "give each channel its own waveform or phase."
+            )
+        if zeros:
+            msg.append(
+                f"Force channels {', '.join(str(z + 1) for z in zeros)} are identically zero."
+            )
+    if "rank" in st:
+        msg.append(
+            f"The regressor has rank {int(st['rank'])} < {p} "
+            f"(condition number {float(st['condition_number']):.3g}, {m} samples)."
+        )
+    if needs_forces is not None and F is not None:
+        U = F @ np.asarray(rows.B).T
+        s = np.linalg.svd(U / np.maximum(np.linalg.norm(U, axis=0), 1e-300), compute_uv=False)
+        given = int(np.sum(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
+        if given < needs_forces:
+            msg.append(
+                f"Configuration space needs n = {needs_forces} independent force channels or "
+                f"known_mass; {given} given."
+            )
+    dead = unexcited_dofs(rows)
+    if dead:
+        msg.append(
+            f"{fmt_dofs(dead)} {'is' if len(dead) == 1 else 'are'} not excited: add excitations "
+            "or sensors there."
+        )
+    if int(st["rank"]) < p:
+        nl = null_space_labels(Z, labels, int(st["rank"]))
+        if nl:
+            msg.append(f"Undetermined unknowns involve: {', '.join(nl)}.")
+    return " ".join(msg)

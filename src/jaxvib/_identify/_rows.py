@@ -1,0 +1,100 @@
+"""Data of any record type as rows of Eq. (2): (x, v, a, f) per row, plus row weights."""
+
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .._record import SteadyStateRecord, TimeRecord
+from .._solution import is_concrete
+
+
+class Rows(eqx.Module):
+    """Rows of the regression: each row j is one instant (or one sine/cosine component of a
+    steady-state test) where x, v, a, f are known. Missing quantities are None."""
+
+    x: Float[Array, "m n"] | None
+    v: Float[Array, "m n"] | None
+    a: Float[Array, "m n"] | None
+    f: Float[Array, "m r"] | None
+    B: Float[Array, "n r"] | None
+    w: Float[Array, " m"]
+
+    @property
+    def n(self) -> int:
+        for q in (self.x, self.v, self.a):
+            if q is not None:
+                return q.shape[1]
+        raise AssertionError
+
+    @property
+    def m(self) -> int:
+        return self.w.shape[0]
+
+    def forces(self):
+        return None if self.f is None else self.f @ self.B.T
+
+
+def _steady_rows(rec: SteadyStateRecord) -> Rows:
+    # Eqs. (25)-(28) (displacement) and (30)-(31) (acceleration): the sine rows, then the
+    # cosine rows, of the harmonic components of x, v, a and f.
+    w = rec.omega[:, None]
+    A, Bc = rec.response_sin, rec.response_cos
+    if rec.kind == "displacement":
+        x = jnp.concatenate([A, Bc])
+        v = jnp.concatenate([-w * Bc, w * A])
+        a = jnp.concatenate([-(w**2) * A, -(w**2) * Bc])
+    else:
+        a = jnp.concatenate([A, Bc])
+        v = jnp.concatenate([Bc / w, -A / w])
+        x = jnp.concatenate([-A / w**2, -Bc / w**2])
+    f = jnp.concatenate([rec.force_sin, rec.force_cos])
+    return Rows(x=x, v=v, a=a, f=f, B=rec.B, w=jnp.ones(f.shape[0]))
+
+
+def _time_rows(rec: TimeRecord) -> Rows:
+    w = jnp.ones(rec.m) if rec.weights is None else rec.weights
+    return Rows(x=rec.x, v=rec.v, a=rec.a, f=rec.f, B=rec.B, w=w)
+
+
+def as_rows(data) -> Rows:
+    """Stack one record, or a sequence of records (several tests in one regression)."""
+    if isinstance(data, TimeRecord):
+        return _time_rows(data)
+    if isinstance(data, SteadyStateRecord):
+        return _steady_rows(data)
+    if isinstance(data, Sequence) and not isinstance(data, str) and len(data) > 0:
+        parts = [as_rows(d) for d in data]
+        n = {p.n for p in parts}
+        if len(n) != 1:
+            raise ValueError(f"All records must have the same number of DOFs, got {sorted(n)}.")
+
+        def cat(name):
+            vals = [getattr(p, name) for p in parts]
+            if any(v is None for v in vals):
+                return None
+            return jnp.concatenate(vals)
+
+        Bs = [p.B for p in parts]
+        if any(b is None for b in Bs):
+            B = None
+        else:
+            shapes = {b.shape for b in Bs}
+            if len(shapes) != 1:
+                raise ValueError(
+                    "Records stacked in one regression must have the same force channels "
+                    f"(B shapes {sorted(shapes)}); pad B with zero columns to a common set."
+                )
+            B = Bs[0]
+            if is_concrete(*Bs) and not all(np.array_equal(b, B) for b in Bs):
+                raise ValueError(
+                    "Records stacked in one regression must share B; use one B that covers "
+                    "every force location (zero forces where a test does not drive)."
+                )
+        return Rows(x=cat("x"), v=cat("v"), a=cat("a"), f=cat("f"), B=B, w=cat("w"))
+    raise TypeError(
+        "`data` must be a TimeRecord, a SteadyStateRecord, or a non-empty sequence of them; "
+        f"got {type(data).__name__}."
+    )

@@ -1,0 +1,63 @@
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .._model import StateSpaceModel
+from .._solution import Identification
+from . import _lstsq
+from ._diagnose import explain_regression
+from ._regression import finite
+from ._rows import Rows, as_rows
+from .base import AbstractIdentifier
+
+
+class StateSpace(AbstractIdentifier):
+    r"""Least-squares identification in state space, Eqs. (13)-(14):
+    $\ddot x^T = [x^T\ \dot x^T\ f^T]\,[-(M^{-1}K)^T; -(M^{-1}C)^T; D_1^T]$.
+
+    Gives $M^{-1}K$, $M^{-1}C$ and the input matrix $D_1 = M^{-1}B$ (n x r) from x, v, a and
+    the r applied force channels; r may be 1, provided the single waveform is rich enough
+    to excite every mode. Works on `TimeRecord`s and `SteadyStateRecord`s (Eq. 32).
+
+    **Arguments:** `rcond` (rank threshold relative to the largest singular value after
+    column scaling).
+    """
+
+    rcond: float | None = eqx.field(static=True, default=None)
+
+    def _regression(self, rows: Rows):
+        for q in ("x", "v", "a"):
+            if getattr(rows, q) is None:
+                raise ValueError(
+                    f"StateSpace needs x, v and a at every DOF; `{q}` is missing. Use "
+                    "Chebyshev() for acceleration-only records."
+                )
+        n = rows.n
+        parts = [rows.x, rows.v]
+        labels = [f"x at DOF {i + 1}" for i in range(n)] + [f"v at DOF {i + 1}" for i in range(n)]
+        if rows.f is not None:
+            parts.append(rows.f)
+            labels += [f"force channel {c + 1}" for c in range(rows.f.shape[1])]
+        return jnp.concatenate(parts, axis=1), rows.a, rows.w, labels
+
+    def fit(self, data) -> Identification:
+        rows = as_rows(data)
+        n = rows.n
+        Z, U, w, _ = self._regression(rows)
+        sol = _lstsq.solve(Z, U, w, self.rcond)
+        P = sol.P
+        r = 0 if rows.f is None else rows.f.shape[1]
+        D1 = P[2 * n :].T if r else jnp.zeros((n, 0))
+        model = StateSpaceModel(MinvK=-P[:n].T, MinvC=-P[n : 2 * n].T, D1=D1)
+        n_samples = jnp.sum(rows.w > 0)
+        forces_ok = None if rows.f is None else _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
+        result = _lstsq.result_code(
+            sol, n_samples, finite(rows.x, rows.v, rows.a, rows.f), forces_ok
+        )
+        return Identification(model=model, result=result, stats=_lstsq.stats(sol, n_samples))
+
+    def explain(self, data, solution):
+        rows = as_rows(data)
+        Z, _, w, labels = self._regression(rows)
+        Zw = np.asarray(Z) * np.sqrt(np.asarray(w))[:, None]
+        return explain_regression(solution, rows, Zw, labels, "StateSpace")

@@ -1,0 +1,226 @@
+"""Forward simulation of Eq. (1): transient (diffrax or exact zero-order hold) and harmonic
+steady state."""
+
+import abc
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._checks import as_float, check_times, concrete
+from ._excitation import AbstractExcitation
+from ._model import StructuralModel
+from ._record import SteadyStateRecord, TimeRecord
+
+
+class AbstractSimulator(eqx.Module):
+    """How `simulate` integrates Eq. (1)."""
+
+    @abc.abstractmethod
+    def integrate(
+        self, model: StructuralModel, excitation: AbstractExcitation, ts, x0, v0
+    ) -> tuple[Float[Array, "m n"], Float[Array, "m n"], Float[Array, "m r"]]:
+        """Displacement, velocity and the force *as applied* at the sample times."""
+
+
+class Diffrax(AbstractSimulator):
+    """Adaptive integration with diffrax, stepping onto every sample time and every
+    discontinuity of the excitation (`jump_times`), so bang-bang forcing keeps full accuracy.
+
+    **Arguments:** `solver` (default `diffrax.Dopri8()`), `rtol` (1e-11), `atol` (1e-16:
+    effectively a pure relative tolerance, since responses may be tiny in SI units),
+    `max_steps` (default: 64 per sample plus 4096).
+    """
+
+    solver: diffrax.AbstractSolver = diffrax.Dopri8()
+    rtol: float = 1e-11
+    atol: float = 1e-16
+    max_steps: int | None = eqx.field(static=True, default=None)
+
+    def integrate(self, model, excitation, ts, x0, v0):
+        n = model.n
+        factor = jsl.cho_factor(model.M, lower=True)
+
+        def field(t, y, args):
+            M_factor, C, K, B, exc = args
+            x, v = y[:n], y[n:]
+            acc = jsl.cho_solve(M_factor, B @ exc(t) - C @ v - K @ x)
+            return jnp.concatenate([v, acc])
+
+        jumps = excitation.jump_times(ts[0], ts[-1])
+        controller = diffrax.ClipStepSizeController(
+            diffrax.PIDController(rtol=self.rtol, atol=self.atol),
+            step_ts=ts,
+            jump_ts=jumps,
+        )
+        m = ts.shape[0]
+        extra = 0 if jumps is None else jumps.shape[0]
+        max_steps = self.max_steps if self.max_steps is not None else 64 * (m + extra) + 4096
+        sol = diffrax.diffeqsolve(
+            diffrax.ODETerm(field),
+            self.solver,
+            t0=ts[0],
+            t1=ts[-1],
+            dt0=None,
+            y0=jnp.concatenate([x0, v0]),
+            args=(factor, model.C, model.K, model.B, excitation),
+            saveat=diffrax.SaveAt(ts=ts),
+            stepsize_controller=controller,
+            max_steps=max_steps,
+        )
+        ys = sol.ys
+        return ys[:, :n], ys[:, n:], excitation.sample(ts)
+
+
+class ZeroOrderHold(AbstractSimulator):
+    r"""Exact discrete-time solution for piecewise-constant input on a uniform grid.
+
+    The force held on $[t_j, t_{j+1})$ is the excitation's value at the interval midpoint
+    (so a rectangular wave switching on sample instants is reproduced exactly); then
+    $g_{j+1} = \Phi g_j + \Gamma u_j$ with $[\Phi, \Gamma] $ from the matrix exponential of
+    $[[A, B], [0, 0]]\,\Delta t$, stepped by `lax.scan`. The recorded `f` is the held value.
+    Exact up to round-off for such inputs, and a fast path for long records.
+    """
+
+    def integrate(self, model, excitation, ts, x0, v0):
+        n, r = model.n, model.r
+        if concrete(ts):
+            d = np.diff(np.asarray(ts))
+            if not np.allclose(d, d[0], rtol=1e-9, atol=0):
+                raise ValueError(
+                    "`ts` must be uniformly spaced for ZeroOrderHold(); resample or use Diffrax()."
+                )
+        dt = ts[1] - ts[0]
+        A, Bss = model.state_space()
+        aug = jnp.zeros((2 * n + r, 2 * n + r)).at[: 2 * n, : 2 * n].set(A)
+        aug = aug.at[: 2 * n, 2 * n :].set(Bss)
+        E = jsl.expm(aug * dt)
+        Phi, Gam = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
+        u = excitation.sample(ts + dt / 2)
+
+        def step(g, uj):
+            return Phi @ g + Gam @ uj, g
+
+        _, gs = jax.lax.scan(step, jnp.concatenate([x0, v0]), u)
+        return gs[:, :n], gs[:, n:], u
+
+
+def simulate(
+    model: StructuralModel,
+    excitation: AbstractExcitation,
+    ts,
+    *,
+    x0=None,
+    v0=None,
+    method: AbstractSimulator = Diffrax(),
+) -> TimeRecord:
+    r"""Transient response of Eq. (1), $M\ddot x + C\dot x + Kx = B f(t)$, sampled at `ts`.
+
+    The acceleration comes from the equation of motion at each sample (not from
+    differencing), so a noise-free record satisfies Eq. (2) to integration accuracy.
+
+    **Arguments:**
+
+    - `model`: a [`jaxvib.StructuralModel`][].
+    - `excitation`: any excitation with `model.r` channels (an `Impulse` adds
+      $M^{-1}BJ$ to the initial velocity).
+    - `ts`: (m,) increasing sample times; the simulation starts at `ts[0]`.
+    - `x0`, `v0`: initial displacement and velocity (default zero).
+    - `method`: `Diffrax()` (default, adaptive, any excitation) or `ZeroOrderHold()`.
+
+    **Returns:** a [`jaxvib.TimeRecord`][] with `t, x, v, a, f, B`.
+
+    **Example:**
+
+    ```python
+    model = jaxvib.systems.spring_mass_chain()
+    rec = jaxvib.simulate(model, jaxvib.Harmonic(jnp.ones(8), 0.5), jnp.linspace(0, 200, 2001))
+    ```
+    """
+    if not isinstance(model, StructuralModel):
+        raise TypeError(f"`model` must be a StructuralModel, got {type(model).__name__}.")
+    if not isinstance(excitation, AbstractExcitation):
+        raise TypeError(
+            f"`excitation` must be a jaxvib excitation (Harmonic, BangBang, ...), got "
+            f"{type(excitation).__name__}."
+        )
+    if excitation.r != model.r:
+        raise ValueError(
+            f"`excitation` has {excitation.r} channels but the model has r = {model.r} force "
+            "channels (columns of B); match them."
+        )
+    ts = as_float(ts, "ts", ndim=1)
+    check_times(ts, "ts")
+    n = model.n
+    x0 = jnp.zeros(n) if x0 is None else as_float(x0, "x0", ndim=1)
+    v0 = jnp.zeros(n) if v0 is None else as_float(v0, "v0", ndim=1)
+    for name, val in (("x0", x0), ("v0", v0)):
+        if val.shape != (n,):
+            raise ValueError(f"`{name}` must have shape ({n},), got {val.shape}.")
+    J = excitation.initial_velocity_impulse()
+    if J is not None:
+        v0 = v0 + model.mass_solve(model.B @ J)
+    x, v, f = method.integrate(model, excitation, ts, x0, v0)
+    a = model.mass_solve((f @ model.B.T - v @ model.C.T - x @ model.K.T).T).T
+    return TimeRecord(t=ts, x=x, v=v, a=a, f=f, B=model.B)
+
+
+def frequency_response(model: StructuralModel, omega) -> jax.Array:
+    r"""Receptance $H(\omega) = (K - \omega^2 M + j\omega C)^{-1} B$, shape (K, n, r)."""
+    omega = as_float(omega, "omega")
+    w = jnp.atleast_1d(omega)
+    Z = (
+        model.K[None]
+        - (w**2)[:, None, None] * model.M[None]
+        + 1j * w[:, None, None] * model.C[None]
+    )
+    return jnp.linalg.solve(
+        Z, jnp.broadcast_to(model.B.astype(Z.dtype), (w.shape[0],) + model.B.shape)
+    )
+
+
+def steady_state(
+    model: StructuralModel, omega, force_sin, force_cos=None, *, kind: str = "displacement"
+) -> SteadyStateRecord:
+    r"""Harmonic steady-state amplitudes of Eq. (23) from the complex frequency response.
+
+    For $f = S_k\sin\omega_k t + C_k\cos\omega_k t$, write $f = \mathrm{Re}(F e^{j\omega t})$
+    with $F = C_k - jS_k$; then $X = H(\omega_k) F$ and
+    $x = A_k\sin\omega_k t + B_k\cos\omega_k t$ with $A_k = -\mathrm{Im}X$,
+    $B_k = \mathrm{Re}X$. Acceleration amplitudes are $-\omega_k^2$ times these.
+
+    **Arguments:** `model`; `omega` (K,) rad/s; `force_sin`, `force_cos` (K, r) (cos default
+    zero); `kind` `"displacement"` or `"acceleration"`.
+
+    **Returns:** a [`jaxvib.SteadyStateRecord`][].
+    """
+    omega = as_float(omega, "omega", ndim=1)
+    S = as_float(force_sin, "force_sin")
+    S = S[:, None] if S.ndim == 1 else S
+    Cc = jnp.zeros_like(S) if force_cos is None else as_float(force_cos, "force_cos")
+    Cc = Cc[:, None] if Cc.ndim == 1 else Cc
+    if S.shape != (omega.shape[0], model.r) or Cc.shape != S.shape:
+        raise ValueError(
+            f"`force_sin`/`force_cos` must be (K, r) = ({omega.shape[0]}, {model.r}), got "
+            f"{S.shape} and {Cc.shape}."
+        )
+    H = frequency_response(model, omega)
+    X = jnp.einsum("knr,kr->kn", H, Cc - 1j * S)
+    A, Bc = -X.imag, X.real
+    if kind == "acceleration":
+        A, Bc = -(omega**2)[:, None] * A, -(omega**2)[:, None] * Bc
+    elif kind != "displacement":
+        raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
+    return SteadyStateRecord(
+        omega=omega,
+        force_sin=S,
+        force_cos=Cc,
+        response_sin=A,
+        response_cos=Bc,
+        kind=kind,
+        B=model.B,
+    )
