@@ -55,7 +55,7 @@ class GaussianNoise(eqx.Module):
                     raise ValueError(
                         f"GaussianNoise(on={self.on!r}) corrupts `{q}`, which the record lacks."
                     )
-                val = val + self.sigma(val) * jax.random.normal(k, val.shape, val.dtype)
+                val = val + self.sigma(val)[None, :] * jax.random.normal(k, val.shape, val.dtype)
             out[q] = val
         return TimeRecord(t=record.t, B=record.B, weights=record.weights, **out)
 
@@ -82,4 +82,4 @@ def realised(
     this and keep the commanded force in the record to study the paper's "discrepancies
     between commanded and realized excitations"."""
     f = excitation.sample(ts)
-    return Sampled(ts, f + noise.sigma(f) * jax.random.normal(key, f.shape, f.dtype))
+    return Sampled(ts, f + noise.sigma(f)[None, :] * jax.random.normal(key, f.shape, f.dtype))

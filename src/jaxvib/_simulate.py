@@ -57,9 +57,9 @@ class Diffrax(AbstractSimulator):
             step_ts=ts,
             jump_ts=jumps,
         )
-        m = ts.shape[0]
-        extra = 0 if jumps is None else jumps.shape[0]
-        max_steps = self.max_steps if self.max_steps is not None else 64 * (m + extra) + 4096
+        max_steps = self.max_steps
+        if max_steps is None:
+            max_steps = _default_max_steps(model, ts, jumps)
         sol = diffrax.diffeqsolve(
             diffrax.ODETerm(field),
             self.solver,
@@ -74,6 +74,19 @@ class Diffrax(AbstractSimulator):
         )
         ys = sol.ys
         return ys[:, :n], ys[:, n:], excitation.sample(ts)
+
+
+def _default_max_steps(model, ts, jumps) -> int:
+    # A generous bound: the samples and jumps (each forces a step) plus ~600 steps per cycle
+    # of the fastest mode over the span. Falls back to 2**20 when values are traced.
+    extra = 0 if jumps is None else int(jumps.shape[0])
+    base = 4 * (int(ts.shape[0]) + extra) + 4096
+    if concrete(model.M) and concrete(model.K) and concrete(ts):
+        A, _ = model.state_space()
+        wmax = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))))
+        cycles = wmax * float(ts[-1] - ts[0]) / (2 * np.pi)
+        return base + int(600 * cycles)
+    return base + 2**20
 
 
 class ZeroOrderHold(AbstractSimulator):

@@ -95,7 +95,7 @@ def explain_regression(
             msg.append(
                 f"Force channels {', '.join(str(z + 1) for z in zeros)} are identically zero."
             )
-    if "rank" in st:
+    if "rank" in st and int(st["rank"]) < p:
         msg.append(
             f"The regressor has rank {int(st['rank'])} < {p} "
             f"(condition number {float(st['condition_number']):.3g}, {m} samples)."

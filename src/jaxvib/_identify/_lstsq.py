@@ -43,7 +43,7 @@ def solve(
         Z, U = Z * sw, U * sw
     norms = jnp.linalg.norm(Z, axis=0)
     scale = jnp.where(norms > 0, norms, 1.0)
-    Zs = Z / scale
+    Zs = Z / scale[None, :]
     op = lx.MatrixLinearOperator(Zs)
     solver = lx.SVD(rcond=rcond)
     state = solver.init(op, {})
@@ -70,12 +70,15 @@ def solve(
 
 
 def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> RESULTS:
-    """Failure codes in priority order: non-finite data, too few samples, dependent forces,
-    rank deficiency."""
+    """Failure codes in priority order: non-finite data, too few samples, rank deficiency
+    (reported as dependent excitations when the force channels are dependent). Dependent
+    forces with a full-rank regressor (possible with symmetric or known-mass models) are
+    not a failure: the solution is unique."""
     p = sol.singular_values.shape[0]
-    res = RESULTS.where(sol.rank < p, RESULTS.rank_deficient, RESULTS.successful)
+    deficient = RESULTS.rank_deficient
     if forces_ok is not None:
-        res = RESULTS.where(forces_ok, res, RESULTS.dependent_excitations)
+        deficient = RESULTS.where(forces_ok, deficient, RESULTS.dependent_excitations)
+    res = RESULTS.where(sol.rank < p, deficient, RESULTS.successful)
     res = RESULTS.where(n_samples >= p, res, RESULTS.not_enough_samples)
     return RESULTS.where(data_finite, res, RESULTS.nonfinite_data)
 
@@ -97,5 +100,5 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
     norms = jnp.linalg.norm(F, axis=0)
-    s = jnp.linalg.svd(F / jnp.where(norms > 0, norms, 1.0), compute_uv=False)
+    s = jnp.linalg.svd(F / jnp.where(norms > 0, norms, 1.0)[None, :], compute_uv=False)
     return jnp.sum(s > rcond * s[0])

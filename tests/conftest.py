@@ -1,0 +1,5 @@
+import jax
+
+# Strict numerics for every test: float64, and no silent rank promotion.
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_numpy_rank_promotion", "raise")
