@@ -81,10 +81,17 @@ def _default_max_steps(model, ts, jumps) -> int:
     # of the fastest mode over the span. Falls back to 2**20 when values are traced.
     extra = 0 if jumps is None else int(jumps.shape[0])
     base = 4 * (int(ts.shape[0]) + extra) + 4096
-    if concrete(model.M) and concrete(model.K) and concrete(ts):
-        A, _ = model.state_space()
-        wmax = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))))
-        cycles = wmax * float(ts[-1] - ts[0]) / (2 * np.pi)
+    if all(concrete(q) for q in (model.M, model.C, model.K, ts)):
+        # In NumPy: under an outer jit, model.state_space() would be traced even though
+        # the model's arrays are concrete constants.
+        M, C, K = (np.asarray(q) for q in (model.M, model.C, model.K))
+        n = M.shape[0]
+        A = np.block(
+            [[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]]
+        )
+        wmax = float(np.max(np.abs(np.linalg.eigvals(A))))
+        tn = np.asarray(ts)
+        cycles = wmax * float(tn[-1] - tn[0]) / (2 * np.pi)
         return base + int(600 * cycles)
     return base + 2**20
 
