@@ -18,6 +18,12 @@ from ._excitation import (  # noqa: E402
     Sampled as Sampled,
     SweptSine as SweptSine,
 )
+from ._harmonic import (  # noqa: E402
+    HarmonicAmplitudes as HarmonicAmplitudes,
+    harmonic_amplitudes as harmonic_amplitudes,
+    harmonic_forces as harmonic_forces,
+    settling_time as settling_time,
+)
 from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     ConfigurationSpace as ConfigurationSpace,

@@ -230,7 +230,8 @@ def _check_sampling(t, omega, settle) -> None:
     settle = np.broadcast_to(settle, omega.shape)
     for tk, wk, sk in zip(t, omega, settle, strict=True):
         kept = tk[tk >= tk[0] + sk]
-        if kept.size >= 2 and wk * np.max(np.diff(kept)) >= np.pi:
+        # The typical spacing: a single gap (samples skipped while settling) is no alias.
+        if kept.size >= 2 and wk * np.median(np.diff(kept)) >= np.pi:
             raise ValueError(
                 f"The record at omega = {wk:.6g} rad/s is sampled too coarsely after settling "
                 "(omega * dt >= pi: the sine aliases); sample several times per period."

@@ -76,13 +76,28 @@ def explain_regression(
     p = int(st["unknowns"])
     m = int(st["n_samples"])
     msg = [f"{who}: {RESULTS._index_to_message[code]}"]
+    steady = getattr(rows, "steady", False)
     if code == RESULTS.not_enough_samples._value:
-        msg.append(f"There are {p} unknowns per equation but only {m} samples (rows); need >= {p}.")
+        if steady:
+            # Each frequency gives a sine and a cosine row (times n for symmetric unknowns).
+            per_row = max(1, Z.shape[0] // max(rows.m, 1))
+            need = -(-p // (2 * per_row))
+            msg.append(
+                f"K = {m // 2} excitation frequencies give {m * per_row} equations (one sine "
+                f"and one cosine row each) for {p} unknowns: use at least {need} frequencies."
+            )
+        else:
+            msg.append(
+                f"There are {p} unknowns per equation but only {m} samples (rows); need >= {p}."
+            )
         return " ".join(msg)
     if code == RESULTS.nonfinite_data._value:
         return " ".join(msg)
     F = None if rows.f is None else np.asarray(rows.f)
-    if F is not None:
+    steady_forces_ok = True
+    if F is not None and steady:
+        steady_forces_ok = _explain_steady_forces(F, rows.w, msg)
+    elif F is not None:
         pairs = dependent_channels(F, rows.w)
         zeros = zero_channels(F)
         if pairs:
@@ -115,8 +130,50 @@ def explain_regression(
             f"{fmt_dofs(dead)} {'is' if len(dead) == 1 else 'are'} not excited: add excitations "
             "or sensors there."
         )
+    if steady and steady_forces_ok and not dead and needs_forces is None and int(st["rank"]) < p:
+        msg.append(
+            f"The {0 if F is None else F.shape[1]} force channels do not reach every mode "
+            "(each rigid-body mode and each repeated frequency needs its own force pattern; "
+            "e.g. forces that exert no moment cannot identify a rigid rotation): add force "
+            "channels or move them to other DOFs."
+        )
     if int(st["rank"]) < p:
         nl = null_space_labels(Z, labels, int(st["rank"]))
         if nl:
             msg.append(f"Undetermined unknowns involve: {', '.join(nl)}.")
     return " ".join(msg)
+
+
+def _explain_steady_forces(F, w, msg: list[str]) -> bool:
+    """Messages on the force amplitude vectors S_k, C_k of harmonic steady-state rows (Eq. 22);
+    False when they are dependent."""
+    F = np.asarray(F) * np.sqrt(np.asarray(w))[:, None]
+    r = F.shape[1]
+    zeros = zero_channels(F)
+    if zeros:
+        msg.append(
+            f"Force channels {', '.join(str(z + 1) for z in zeros)} have zero amplitude at "
+            "every frequency."
+        )
+    nrm = np.linalg.norm(F, axis=0)
+    s = np.linalg.svd(F / np.where(nrm > 0, nrm, 1.0)[None, :], compute_uv=False)
+    rank = int(np.sum(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
+    if rank >= r:
+        return True
+    K = F.shape[0] // 2
+    text = (
+        f"The force amplitude vectors S_k, C_k of the K = {K} excitation frequencies span "
+        f"only {rank} of the r = {r} force channel directions"
+    )
+    if rank <= 2 < r:
+        text += (
+            ": every frequency applies the same force pattern up to a phase (equal phases "
+            "at every frequency, or a phase change shared by all channels)."
+        )
+    else:
+        text += "."
+    msg.append(
+        text + " Vary the phases phi_ik of Eq. (22) nonlinearly across frequencies and "
+        "channels, e.g. `S, C = jaxvib.harmonic_forces(K, r)`."
+    )
+    return False

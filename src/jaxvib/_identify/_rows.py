@@ -21,6 +21,9 @@ class Rows(eqx.Module):
     f: Float[Array, "m r"] | None
     B: Float[Array, "n r"] | None
     w: Float[Array, " m"]
+    # True when every row is a sine or cosine component of a harmonic steady-state test
+    # (Eqs. 25-28, 30-32): the diagnosis then speaks of frequencies and amplitude vectors.
+    steady: bool = eqx.field(static=True, default=False)
 
     @property
     def n(self) -> int:
@@ -51,7 +54,7 @@ def _steady_rows(rec: SteadyStateRecord) -> Rows:
         v = jnp.concatenate([Bc / w, -A / w])
         x = jnp.concatenate([-A / w**2, -Bc / w**2])
     f = jnp.concatenate([rec.force_sin, rec.force_cos])
-    return Rows(x=x, v=v, a=a, f=f, B=rec.B, w=jnp.ones(f.shape[0]))
+    return Rows(x=x, v=v, a=a, f=f, B=rec.B, w=jnp.ones(f.shape[0]), steady=True)
 
 
 def _time_rows(rec: TimeRecord) -> Rows:
@@ -93,7 +96,15 @@ def as_rows(data) -> Rows:
                     "Records stacked in one regression must share B; use one B that covers "
                     "every force location (zero forces where a test does not drive)."
                 )
-        return Rows(x=cat("x"), v=cat("v"), a=cat("a"), f=cat("f"), B=B, w=cat("w"))
+        return Rows(
+            x=cat("x"),
+            v=cat("v"),
+            a=cat("a"),
+            f=cat("f"),
+            B=B,
+            w=cat("w"),
+            steady=all(p.steady for p in parts),
+        )
     raise TypeError(
         "`data` must be a TimeRecord, a SteadyStateRecord, or a non-empty sequence of them; "
         f"got {type(data).__name__}."
