@@ -46,3 +46,12 @@ from ._solution import (  # noqa: E402
 )
 
 __version__ = "0.1.0"
+from ._modal import (  # noqa: E402
+    DampedModes as DampedModes,
+    FreeForced as FreeForced,
+    ModalFit as ModalFit,
+    berman_update as berman_update,
+    era as era,
+    fit_damped_modes as fit_damped_modes,
+    spectral_peaks as spectral_peaks,
+)

@@ -1,0 +1,74 @@
+"""Berman's mass update (Eq. 38) and the matching stiffness update."""
+
+import jax.numpy as jnp
+
+from .._checks import as_float, check_square
+from .._model import StructuralModel
+
+
+def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
+    r"""Berman's "nearest neighbour" mass update, Eq. (38), and the matching stiffness.
+
+    The measured modes E are normalised to the a priori mass, $e_i^T M_A e_i = 1$ (Eq. 36);
+    with $m_a = E^T M_A E$,
+
+    $$\Delta M = M_A E\, m_a^{-1}(I - m_a)\, m_a^{-1} E^T M_A,\qquad M = M_A + \Delta M,$$
+
+    the smallest change (in $\|M_A^{-1/2}\Delta M M_A^{-1/2}\|$) with $E^T M E = I$. The
+    stiffness is then updated to satisfy $E^T K E = [\omega^2]$ (Eq. 34b) by Wei's formula
+    (needs `K_A`) for k < n modes; for square E every stiffness satisfying the
+    orthogonality conditions is $K = M E [\omega^2] E^T M$, and that is returned.
+
+    **Caveat (the paper's):** these updates are not unique. They satisfy the necessary, not
+    sufficient, orthogonality conditions; a different $M_A$ (or a different norm) gives a
+    different M and K, all reproducing the measured modes. The free plus forced method
+    ([`jaxvib.FreeForced`][]) removes that freedom with a measured forced response.
+
+    **Arguments:**
+
+    - `M_A`: (n, n) a priori mass matrix.
+    - `modes`: (n, k) measured real mode shapes (columns, any scaling).
+    - `omega`: (k,) measured natural frequencies (rad/s).
+    - `K_A`: (n, n) a priori stiffness, needed when k < n.
+
+    **Returns:** an (unchecked) [`jaxvib.StructuralModel`][] with the updated M and K.
+
+    **Example:**
+
+    ```python
+    truth, prior = jaxvib.systems.example1(), jaxvib.systems.example1_prior()
+    w, E = truth.modes()
+    jaxvib.berman_update(prior.M, E, w).M    # [[96.67, 6.67], [6.67, 206.67]]
+    ```
+    """
+    M_A = as_float(M_A, "M_A")
+    check_square(M_A, "M_A")
+    n = M_A.shape[0]
+    E = as_float(modes, "modes")
+    if E.ndim != 2 or E.shape[0] != n:
+        raise ValueError(f"`modes` must be (n, k) = ({n}, k), one column per mode; got {E.shape}.")
+    k = E.shape[1]
+    omega = as_float(omega, "omega", ndim=1)
+    if omega.shape[0] != k:
+        raise ValueError(f"`omega` must have one frequency per mode ({k}), got {omega.shape[0]}.")
+    if k < n and K_A is None:
+        raise ValueError(
+            f"With {k} < {n} measured modes the stiffness update needs `K_A`, the a priori "
+            "stiffness (Wei's update)."
+        )
+    # Eq. (36): normalise to the a priori mass.
+    E = E / jnp.sqrt(jnp.einsum("ik,ij,jk->k", E, M_A, E))[None, :]
+    ma = E.T @ M_A @ E
+    G = M_A @ E
+    # m_a^-1 (I - m_a) m_a^-1 by two solves (m_a is symmetric).
+    core = jnp.linalg.solve(ma, jnp.linalg.solve(ma, jnp.eye(k) - ma).T)
+    M = M_A + G @ core @ G.T
+    M = (M + M.T) / 2
+    ME = M @ E
+    K = ME @ (omega[None, :] ** 2 * ME).T
+    if k < n:
+        K_A = as_float(K_A, "K_A")
+        check_square(K_A, "K_A", n)
+        P = ME @ E.T  # M E E^T
+        K = K_A - P @ K_A - K_A @ P.T + P @ K_A @ P.T + K
+    return StructuralModel(M=M, K=(K + K.T) / 2, check=False)

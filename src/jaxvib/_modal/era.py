@@ -1,0 +1,156 @@
+"""The Eigensystem Realization Algorithm (Juang and Pappa, the paper's Ref. 5)."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._record import TimeRecord
+from .._solution import RESULTS
+from ._data import free_response
+from ._solution import DampedModes, ModalFit
+from .fit import amplitudes
+
+# Two poles at consecutive model orders are "the same mode" within these tolerances.
+_STABLE_FREQ = 1e-2
+_STABLE_ZETA = 5e-2
+
+
+def _hankel(Y, rows: int, cols: int, shift: int):
+    # Y: (m, p, r) Markov parameters; block (i, j) is Y[i + j + shift].
+    idx = jnp.arange(rows)[:, None] + jnp.arange(cols)[None, :] + shift
+    blocks = Y[idx]  # (rows, cols, p, r)
+    p, r = Y.shape[1], Y.shape[2]
+    return blocks.transpose(0, 2, 1, 3).reshape(rows * p, cols * r)
+
+
+def _poles(U, s, Vt, H1, order: int, dt):
+    # Realization of order N: A = S^-1/2 U^T H1 V S^-1/2 (Juang and Pappa, Eq. 10).
+    Un, Vn = U[:, :order], Vt[:order].T
+    isq = 1 / jnp.sqrt(s[:order])
+    A = isq[:, None] * (Un.T @ H1 @ Vn) * isq[None, :]
+    z = jnp.linalg.eigvals(A)
+    lam = jnp.log(z) / dt
+    # Keep one of each conjugate pair: the half with the largest imaginary parts.
+    lam = lam[jnp.argsort(-lam.imag)][: order // 2]
+    lam = lam[jnp.argsort(lam.imag)]
+    return -lam.real, jnp.abs(lam.imag)
+
+
+def _order_from_singular_values(s) -> int:
+    # The largest drop between consecutive singular values ends the signal subspace; a
+    # damped oscillatory mode takes two, so the order is rounded up to even.
+    s = np.asarray(s)
+    s = s[s > 0]
+    gaps = np.log(s[:-1] / s[1:])
+    order = int(np.argmax(gaps)) + 1
+    return order + order % 2
+
+
+def era(
+    data,
+    *,
+    order: int | None = None,
+    dt=None,
+    rows: int | None = None,
+    quantity: str | None = None,
+    stabilisation: int = 2,
+) -> ModalFit:
+    r"""Modal parameters by the Eigensystem Realization Algorithm (Juang and Pappa, Ref. 5).
+
+    The block Hankel matrix $H(0)$ of the free response (or of impulse-response Markov
+    parameters) is factored by SVD, $H(0) = U\Sigma V^T$; keeping the N largest singular
+    values gives the realization $A = \Sigma_N^{-1/2}U_N^T H(1) V_N \Sigma_N^{-1/2}$, whose
+    eigenvalues $z_i$ give $\lambda_i = \ln z_i / \Delta t$. Closely spaced and repeated
+    modes separate (the FFT cannot). Mode amplitudes C, S of Eq. (58) are then fitted by
+    linear least squares on the record (exact for noise-free data).
+
+    **Arguments:**
+
+    - `data`: a free-response [`jaxvib.TimeRecord`][] on a uniform grid, or an array of
+      Markov parameters, (m, p) or (m, p, r), sampled every `dt`.
+    - `order`: model order N (even: two per mode). `None` chooses it at the largest drop of
+      the singular values (not under `jit`; pass `order` there).
+    - `dt`: the sampling interval, required for array data.
+    - `rows`: block rows of the Hankel matrix (default: about 100 / p, at most m / 3).
+    - `quantity`: which measured quantity of a record (`"x"` default, `"v"`, `"a"`).
+    - `stabilisation`: also realize orders N + 2, ..., N + 2 `stabilisation` and mark the
+      modes whose frequency (1%) and damping ratio (5% relative) persist at every one.
+
+    **Returns:** a [`jaxvib.ModalFit`][] with the `DampedModes` (amplitudes only for records)
+    and `stats`: `singular_values` (normalised by the largest), `order`, `stable` (k,) bool,
+    `residual_norm` (records only), `iterations` (0).
+
+    **Example:**
+
+    ```python
+    sol = jaxvib.era(record)            # order from the singular values
+    sol.value.omega, sol.value.zeta, sol.stats["stable"]
+    ```
+    """
+    record = None
+    if isinstance(data, TimeRecord):
+        record = data
+        tau, X, w = free_response(data, quantity, "era")
+        Y = X[:, :, None]
+        step = data.t[1] - data.t[0]
+        if not isinstance(step, jax.core.Tracer):
+            d = np.diff(np.asarray(data.t))
+            if not np.allclose(d, d[0], rtol=1e-9, atol=0):
+                raise ValueError("era needs uniformly sampled data: resample the record.")
+    else:
+        if dt is None:
+            raise ValueError("`dt` (the sampling interval, s) is required for Markov-parameter arrays.")
+        Y = jnp.asarray(data, dtype=jnp.float64)
+        if Y.ndim == 2:
+            Y = Y[:, :, None]
+        if Y.ndim != 3:
+            raise ValueError(f"Markov parameters must be (m, p) or (m, p, r), got shape {Y.shape}.")
+        step = jnp.asarray(dt, dtype=jnp.float64)
+    m, p, r = Y.shape
+    if rows is None:
+        rows = max(2, min(m // 3, math.ceil(100 / p)))
+    cols = m - rows - 1
+    if cols < 1 or rows < 1:
+        raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
+    H0 = _hankel(Y, rows, cols, 0)
+    H1 = _hankel(Y, rows, cols, 1)
+    U, s, Vt = jnp.linalg.svd(H0, full_matrices=False)
+    if order is None:
+        order = _order_from_singular_values(s)
+    if order < 2 or order % 2 or order > s.shape[0]:
+        raise ValueError(
+            f"`order` must be even, >= 2 and at most rows*p = {s.shape[0]}; got {order}. "
+            "Increase `rows` for higher orders."
+        )
+    alpha, omega = _poles(U, s, Vt, H1, order, step)
+    stable = jnp.ones(order // 2, dtype=bool)
+    for extra in range(1, stabilisation + 1):
+        o2 = order + 2 * extra
+        if o2 > s.shape[0]:
+            break
+        a2, w2 = _poles(U, s, Vt, H1, o2, step)
+        z1 = alpha / jnp.hypot(alpha, omega)
+        z2 = a2 / jnp.hypot(a2, w2)
+        dw = jnp.abs(omega[:, None] - w2[None, :]) / jnp.maximum(omega[:, None], 1e-300)
+        nearest = jnp.argmin(dw, axis=1)
+        dz = jnp.abs(z1 - z2[nearest]) / jnp.maximum(jnp.abs(z1), 1e-3)
+        stable = stable & (jnp.min(dw, axis=1) < _STABLE_FREQ) & (dz < _STABLE_ZETA)
+    stats = {
+        "singular_values": s / s[0],
+        "order": jnp.asarray(order),
+        "stable": stable,
+        "iterations": jnp.asarray(0),
+    }
+    C = S = None
+    if record is not None:
+        C, S, _ = amplitudes(tau, X, w, alpha, omega)
+        from .fit import basis
+
+        fitted = basis(tau, alpha, omega) @ jnp.concatenate([C.T, S.T])
+        sw = jnp.sqrt(w)[:, None]
+        stats["residual_norm"] = jnp.linalg.norm((X - fitted) * sw) / jnp.linalg.norm(X * sw)
+    ok = jnp.all(jnp.isfinite(alpha)) & jnp.all(jnp.isfinite(omega))
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
+    return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)

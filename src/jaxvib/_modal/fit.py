@@ -1,0 +1,204 @@
+"""Gauss-Newton fit of damped modes to a free response, Eqs. (46), (57)-(58), by variable
+projection on optimistix."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from .._solution import RESULTS, error_if_failed, is_concrete
+from ._data import free_response
+from ._solution import DampedModes, ModalFit
+
+# Columns of the (column-normalised) modal basis whose QR pivot falls below this fraction
+# of the largest are numerically dependent: two fitted modes have merged.
+_BASIS_RCOND = 1e-11
+
+
+def basis(tau: Float[Array, " m"], alpha, omega) -> Float[Array, "m 2k"]:
+    """The columns of Eq. (58): 2 e^{-alpha tau} cos(omega tau), -2 e^{-alpha tau} sin(omega tau)."""
+    env = 2 * jnp.exp(-tau[:, None] * alpha[None, :])
+    ph = tau[:, None] * omega[None, :]
+    return jnp.concatenate([env * jnp.cos(ph), -env * jnp.sin(ph)], axis=1)
+
+
+def _project(tau, X, sw, alpha, omega):
+    # Variable projection: for fixed (alpha, omega) the amplitudes C, S are a linear
+    # least-squares problem, solved by Householder QR of the column-normalised basis.
+    Phi = basis(tau, alpha, omega) * sw[:, None]
+    norms = jnp.linalg.norm(Phi, axis=0)
+    norms = jnp.where(norms > 0, norms, 1.0)
+    Q, R = jnp.linalg.qr(Phi / norms[None, :])
+    Xw = X * sw[:, None]
+    QtX = Q.T @ Xw
+    return Q, R, norms, QtX, Xw
+
+
+def amplitudes(tau, X, w, alpha, omega):
+    """Least-squares C, S (each p x k) of Eq. (58) for given alpha, omega, and the basis
+    pivot ratio (smallest / largest |diag R| of the column-normalised QR)."""
+    sw = jnp.sqrt(w)
+    Q, R, norms, QtX, Xw = _project(tau, X, sw, alpha, omega)
+    coef = jsl.solve_triangular(R, QtX, lower=False) / norms[:, None]
+    k = omega.shape[0]
+    d = jnp.abs(jnp.diag(R))
+    return coef[:k].T, coef[k:].T, jnp.min(d) / jnp.max(d)
+
+
+def _residual(y, args):
+    tau, X, sw, scale, damped, xnorm = args
+    alpha, omega = _unpack(y, scale, damped)
+    Q, _, _, QtX, Xw = _project(tau, X, sw, alpha, omega)
+    return ((Xw - Q @ QtX) / xnorm).reshape(-1)
+
+
+def _unpack(y, scale, damped):
+    if damped:
+        k = y.shape[0] // 2
+        return y[:k] * scale, y[k:] * scale
+    return jnp.zeros_like(y), y * scale
+
+
+def _initial(record, initial, n_modes, damped, quantity):
+    from .era import era
+    from .spectral import spectral_peaks
+
+    if initial is None or (isinstance(initial, str) and initial == "era"):
+        sol = era(record, order=None if n_modes is None else 2 * n_modes, quantity=quantity)
+        return sol.value.alpha, sol.value.omega
+    if isinstance(initial, str) and initial == "fft":
+        modes = spectral_peaks(record, n_modes, quantity=quantity)
+        return modes.alpha, modes.omega
+    if isinstance(initial, str):
+        raise ValueError(f"`initial` must be None, 'era', 'fft', DampedModes or (alpha, omega); got {initial!r}.")
+    if isinstance(initial, DampedModes):
+        return initial.alpha, initial.omega
+    if isinstance(initial, tuple) and len(initial) == 2:
+        alpha, omega = (jnp.asarray(v, dtype=jnp.float64) for v in initial)
+        if alpha.shape != omega.shape or omega.ndim != 1:
+            raise ValueError(
+                "`initial=(alpha, omega)` needs two 1-D arrays of the same length (one per mode); "
+                f"got shapes {alpha.shape} and {omega.shape}."
+            )
+        return alpha, omega
+    raise TypeError(
+        "`initial` must be None, 'era', 'fft', a DampedModes or a pair (alpha, omega), got "
+        f"{type(initial).__name__}."
+    )
+
+
+def fit_damped_modes(
+    record,
+    initial=None,
+    *,
+    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(rtol=1e-10, atol=1e-12),
+    max_steps: int = 100,
+    damped: bool = True,
+    n_modes: int | None = None,
+    quantity: str | None = None,
+    throw: bool = True,
+) -> ModalFit:
+    r"""Fit Eq. (58), $x(t) = 2\sum_i e^{-\alpha_i t}(C_i\cos\omega_i t - S_i\sin\omega_i t)$,
+    to a multi-channel free response (Eq. 46, $\alpha_i = 0$, when `damped=False`).
+
+    $\alpha_i$ and $\omega_i$ are shared by all channels; $C_i, S_i$ are per channel. The
+    amplitudes enter linearly, so they are eliminated by a least-squares solve inside the
+    residual (variable projection, Golub-Pereyra): the Gauss-Newton iteration (the paper's
+    "differential correction") runs on the 2k nonlinear unknowns $(\alpha, \omega)$ only,
+    through `optimistix.least_squares` with the solver passed in.
+
+    **Arguments:**
+
+    - `record`: a [`jaxvib.TimeRecord`][] of a free response; times are measured from its
+      first sample. Row `weights` are honoured.
+    - `initial`: the starting eigenvalues: `None` or `"era"` (the Eigensystem Realization
+      Algorithm, [`jaxvib.era`][], which separates closely spaced modes), `"fft"` (peaks of
+      the power spectral density, [`jaxvib.spectral_peaks`][]), a `DampedModes`, or a pair
+      `(alpha, omega)`. Under `jit`/`vmap` give the arrays, or `n_modes` with `"era"`.
+    - `solver`: an optimistix least-squares solver, e.g. `optx.GaussNewton(rtol, atol)`
+      (default) or `optx.LevenbergMarquardt(rtol, atol)`; tolerances act on
+      (alpha, omega) divided by the largest starting frequency.
+    - `max_steps`: iteration budget.
+    - `damped`: fit the damped model (default) or the undamped Eq. (46).
+    - `n_modes`: number of modes for the automatic start (default: ERA's order choice).
+    - `quantity`: `"x"` (default when measured), `"v"` or `"a"`; the model form is the same.
+    - `throw`: raise when the fit does not converge; with `throw=False` the code is in
+      `result` (use this under `jax.vmap`).
+
+    **Returns:** a [`jaxvib.ModalFit`][]: `value` (a [`jaxvib.DampedModes`][], modes sorted by
+    omega), `result` (`RESULTS.fit_not_converged` if the iteration did not converge, or two
+    modes merged into a dependent basis), `stats` (`iterations`, `residual_norm`,
+    `basis_pivot_ratio`).
+
+    **Example:**
+
+    ```python
+    rec = jaxvib.simulate(jaxvib.systems.example2(), jaxvib.Impulse([0.0, 1.0]), ts)
+    sol = jaxvib.fit_damped_modes(rec)
+    sol.value.eigenvalues(), sol.value.zeta, sol.stats["iterations"]
+    ```
+    """
+    if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+        raise TypeError(
+            "`solver` must be an optimistix least-squares solver such as "
+            f"optx.GaussNewton(rtol=1e-10, atol=1e-12), got {type(solver).__name__}."
+        )
+    tau, X, w = free_response(record, quantity, "fit_damped_modes")
+    alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
+    sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped)
+    if throw:
+        if is_concrete(sol.result._value):
+            if sol.result != RESULTS.successful:
+                raise optx_error(sol)
+        else:
+            sol = error_if_failed(sol, sol.result)
+    return sol
+
+
+def optx_error(sol):
+    from .._solution import IdentificationError
+
+    st = sol.stats
+    return IdentificationError(
+        f"fit_damped_modes: {RESULTS._index_to_message[int(sol.result._value)]} "
+        f"(after {int(st['iterations'])} iterations, relative residual "
+        f"{float(st['residual_norm']):.3g}, basis pivot ratio "
+        f"{float(st['basis_pivot_ratio']):.3g}; a ratio near 0 means two modes merged: "
+        "fit fewer modes)."
+    )
+
+
+@eqx.filter_jit
+def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
+    scale = jnp.max(jnp.abs(omega0))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    y0 = jnp.concatenate([alpha0, omega0]) / scale if damped else omega0 / scale
+    xnorm = jnp.linalg.norm(X * jnp.sqrt(w)[:, None])
+    xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
+    args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
+    res = optx.least_squares(
+        _residual, solver, y0, args, max_steps=max_steps, throw=False
+    )
+    alpha, omega = _unpack(res.value, scale, damped)
+    # A negative fitted frequency is the same mode with S of opposite sign.
+    omega = jnp.abs(omega)
+    order = jnp.argsort(omega)
+    alpha, omega = alpha[order], omega[order]
+    C, S, pivot = amplitudes(tau, X, w, alpha, omega)
+    resid = jnp.linalg.norm(_residual(res.value, args))
+    ok = (
+        (res.result == optx.RESULTS.successful)
+        & jnp.isfinite(resid)
+        & jnp.all(jnp.isfinite(C))
+        & jnp.all(jnp.isfinite(S))
+        & (pivot > _BASIS_RCOND)
+    )
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
+    stats = {
+        "iterations": res.stats["num_steps"],
+        "residual_norm": resid,
+        "basis_pivot_ratio": pivot,
+    }
+    return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)

@@ -1,0 +1,100 @@
+"""Initial modal estimates from the power spectral density of a free response."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._data import free_response
+from ._solution import DampedModes
+
+_HANN_HALF_POWER_BINS = 0.72  # half the -3 dB width of the Hann main lobe, in FFT bins
+
+
+def _windowed_min(y, width: int, side: str):
+    # min over [k - width, k] (left) or [k, k + width] (right) for every k.
+    pad = jnp.full((width,), jnp.inf)
+    if side == "left":
+        z = jnp.concatenate([pad, y])
+        return jax.lax.reduce_window(z, jnp.inf, jax.lax.min, (width + 1,), (1,), "VALID")
+    z = jnp.concatenate([y, pad])
+    return jax.lax.reduce_window(z, jnp.inf, jax.lax.min, (width + 1,), (1,), "VALID")
+
+
+def spectral_peaks(
+    record,
+    n_modes: int | None = None,
+    *,
+    quantity: str | None = None,
+    pad: int = 8,
+    prominence: float = 1.0,
+    window_bins: int = 12,
+) -> DampedModes:
+    r"""Modal estimates from peaks of the power spectral density, summed over channels, of
+    a free response: the paper's advice to start Gauss-Newton from the psd plot.
+
+    The record is Hann-windowed and zero-padded `pad` times; local maxima of
+    $\log_{10}$ PSD are ranked by their prominence (height above the higher of the lowest
+    points within `window_bins` resolution bins on either side), and each frequency is
+    refined by a parabola through the three log-PSD values around the peak. The damping
+    factor is the half-power half-width less the window's own. Closely spaced modes whose
+    half-power bands overlap merge into one peak: use [`jaxvib.era`][] for those.
+
+    **Arguments:**
+
+    - `record`: a free-response [`jaxvib.TimeRecord`][] on a uniform grid.
+    - `n_modes`: how many peaks to keep (static; works under `jit`). `None` keeps every
+      peak with prominence above `prominence` decades (not under `jit`).
+    - `quantity`: `"x"` (default), `"v"` or `"a"`.
+    - `pad`, `prominence`, `window_bins`: zero-padding factor, prominence threshold
+      (decades of PSD) and the prominence window (resolution bins).
+
+    **Returns:** a [`jaxvib.DampedModes`][] with `alpha`, `omega` and amplitudes `C`, `S`
+    (real and imaginary parts of the spectrum at the peak bin: correct in shape across
+    channels, not in scale).
+    """
+    tau, X, w = free_response(record, quantity, "spectral_peaks")
+    m = X.shape[0]
+    dt = tau[1] - tau[0]
+    N = pad * m
+    win = 0.5 - 0.5 * jnp.cos(2 * jnp.pi * jnp.arange(m) / m)
+    F = jnp.fft.rfft(X * (win * w)[:, None], n=N, axis=0)
+    P = jnp.sum(jnp.abs(F) ** 2, axis=1)
+    logP = jnp.log10(jnp.maximum(P, jnp.finfo(P.dtype).tiny * 1e10))
+    dw = 2 * jnp.pi / (N * dt)
+    interior = jnp.zeros_like(logP, dtype=bool).at[1:-1].set(
+        (logP[1:-1] > logP[:-2]) & (logP[1:-1] >= logP[2:])
+    )
+    W = window_bins * pad
+    base = jnp.maximum(_windowed_min(logP, W, "left"), _windowed_min(logP, W, "right"))
+    prom = jnp.where(interior, logP - base, -jnp.inf)
+    if n_modes is None:
+        count = int(np.sum(np.asarray(prom) > prominence))
+        if count == 0:
+            raise ValueError(
+                "spectral_peaks found no peak with prominence above "
+                f"{prominence} decades; lower `prominence` or give `n_modes`."
+            )
+        n_modes = count
+    _, idx = jax.lax.top_k(prom, n_modes)
+    idx = jnp.sort(idx)
+    idx = jnp.clip(idx, 1, logP.shape[0] - 2)
+    l, c, r = logP[idx - 1], logP[idx], logP[idx + 1]
+    den = l - 2 * c + r
+    delta = jnp.where(den < 0, 0.5 * (l - r) / jnp.where(den < 0, den, -1.0), 0.0)
+    omega = (idx + delta) * dw
+    # Half-power half-width: 10 log10(2) dB below the (interpolated) peak on each side.
+    peak = c - 0.25 * (l - r) * delta
+    half = peak - jnp.log10(2.0)
+    k = jnp.arange(logP.shape[0])
+
+    def halfwidth(i, h):
+        below = logP < h
+        left = jnp.max(jnp.where(below & (k < i), k, 0))
+        right = jnp.min(jnp.where(below & (k > i), k, logP.shape[0] - 1))
+        return 0.5 * (right - left)
+
+    hw = jax.vmap(halfwidth)(idx, half)
+    alpha = jnp.maximum(hw - _HANN_HALF_POWER_BINS * pad, 0.1 * pad) * dw
+    alpha = jnp.minimum(alpha, 0.5 * omega)
+    amp = F[idx].T  # (p, k)
+    return DampedModes(alpha=alpha, omega=omega, C=amp.real, S=amp.imag)
