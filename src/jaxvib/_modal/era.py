@@ -2,6 +2,7 @@
 
 import math
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,7 +11,7 @@ from .._record import TimeRecord
 from .._solution import RESULTS
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
-from .fit import amplitudes
+from .fit import amplitudes, basis
 
 # Two poles at consecutive model orders are "the same mode" within these tolerances.
 _STABLE_FREQ = 1e-2
@@ -36,6 +37,38 @@ def _poles(U, s, Vt, H1, order: int, dt):
     lam = lam[jnp.argsort(-lam.imag)][: order // 2]
     lam = lam[jnp.argsort(lam.imag)]
     return -lam.real, jnp.abs(lam.imag)
+
+
+@eqx.filter_jit
+def _factor(Y, rows: int, cols: int):
+    U, s, Vt = jnp.linalg.svd(_hankel(Y, rows, cols, 0), full_matrices=False)
+    return U, s, Vt, _hankel(Y, rows, cols, 1)
+
+
+@eqx.filter_jit
+def _realize(U, s, Vt, H1, order: int, step, stabilisation: int):
+    alpha, omega = _poles(U, s, Vt, H1, order, step)
+    stable = jnp.ones(order // 2, dtype=bool)
+    for extra in range(1, stabilisation + 1):
+        o2 = order + 2 * extra
+        if o2 > s.shape[0]:
+            break
+        a2, w2 = _poles(U, s, Vt, H1, o2, step)
+        z1 = alpha / jnp.hypot(alpha, omega)
+        z2 = a2 / jnp.hypot(a2, w2)
+        dw = jnp.abs(omega[:, None] - w2[None, :]) / jnp.maximum(omega[:, None], 1e-300)
+        nearest = jnp.argmin(dw, axis=1)
+        dz = jnp.abs(z1 - z2[nearest]) / jnp.maximum(jnp.abs(z1), 1e-3)
+        stable = stable & (jnp.min(dw, axis=1) < _STABLE_FREQ) & (dz < _STABLE_ZETA)
+    return alpha, omega, stable
+
+
+@eqx.filter_jit
+def _amplitudes(tau, X, w, alpha, omega):
+    C, S, _ = amplitudes(tau, X, w, alpha, omega)
+    fitted = basis(tau, alpha, omega) @ jnp.concatenate([C.T, S.T])
+    sw = jnp.sqrt(w)[:, None]
+    return C, S, jnp.linalg.norm((X - fitted) * sw) / jnp.linalg.norm(X * sw)
 
 
 def _order_from_singular_values(s) -> int:
@@ -114,9 +147,7 @@ def era(
     cols = m - rows - 1
     if cols < 1 or rows < 1:
         raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
-    H0 = _hankel(Y, rows, cols, 0)
-    H1 = _hankel(Y, rows, cols, 1)
-    U, s, Vt = jnp.linalg.svd(H0, full_matrices=False)
+    U, s, Vt, H1 = _factor(Y, rows, cols)
     if order is None:
         order = _order_from_singular_values(s)
     if order < 2 or order % 2 or order > s.shape[0]:
@@ -124,19 +155,7 @@ def era(
             f"`order` must be even, >= 2 and at most rows*p = {s.shape[0]}; got {order}. "
             "Increase `rows` for higher orders."
         )
-    alpha, omega = _poles(U, s, Vt, H1, order, step)
-    stable = jnp.ones(order // 2, dtype=bool)
-    for extra in range(1, stabilisation + 1):
-        o2 = order + 2 * extra
-        if o2 > s.shape[0]:
-            break
-        a2, w2 = _poles(U, s, Vt, H1, o2, step)
-        z1 = alpha / jnp.hypot(alpha, omega)
-        z2 = a2 / jnp.hypot(a2, w2)
-        dw = jnp.abs(omega[:, None] - w2[None, :]) / jnp.maximum(omega[:, None], 1e-300)
-        nearest = jnp.argmin(dw, axis=1)
-        dz = jnp.abs(z1 - z2[nearest]) / jnp.maximum(jnp.abs(z1), 1e-3)
-        stable = stable & (jnp.min(dw, axis=1) < _STABLE_FREQ) & (dz < _STABLE_ZETA)
+    alpha, omega, stable = _realize(U, s, Vt, H1, order, step, stabilisation)
     stats = {
         "singular_values": s / s[0],
         "order": jnp.asarray(order),
@@ -145,12 +164,7 @@ def era(
     }
     C = S = None
     if record is not None:
-        C, S, _ = amplitudes(tau, X, w, alpha, omega)
-        from .fit import basis
-
-        fitted = basis(tau, alpha, omega) @ jnp.concatenate([C.T, S.T])
-        sw = jnp.sqrt(w)[:, None]
-        stats["residual_norm"] = jnp.linalg.norm((X - fitted) * sw) / jnp.linalg.norm(X * sw)
+        C, S, stats["residual_norm"] = _amplitudes(tau, X, w, alpha, omega)
     ok = jnp.all(jnp.isfinite(alpha)) & jnp.all(jnp.isfinite(omega))
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
     return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)

@@ -10,14 +10,17 @@ from ._solution import DampedModes
 _HANN_HALF_POWER_BINS = 0.72  # half the -3 dB width of the Hann main lobe, in FFT bins
 
 
-def _windowed_min(y, width: int, side: str):
-    # min over [k - width, k] (left) or [k, k + width] (right) for every k.
-    pad = jnp.full((width,), jnp.inf)
-    if side == "left":
-        z = jnp.concatenate([pad, y])
-        return jax.lax.reduce_window(z, jnp.inf, jax.lax.min, (width + 1,), (1,), "VALID")
-    z = jnp.concatenate([y, pad])
-    return jax.lax.reduce_window(z, jnp.inf, jax.lax.min, (width + 1,), (1,), "VALID")
+def _side_base(height, env, width: int):
+    # For every k: the lowest envelope value between k and the first envelope value above
+    # height[k] within `width` samples to the right (the whole window if none is higher).
+    # Empty (an envelope above height[k] at k itself: a sidelobe or shoulder) gives +inf.
+    n = height.shape[0]
+    z = jnp.concatenate([env, jnp.full((width,), jnp.min(env))])
+    win = z[jnp.arange(n)[:, None] + jnp.arange(width + 1)[None, :]]
+    higher = win > height[:, None]
+    first = jnp.where(jnp.any(higher, axis=1), jnp.argmax(higher, axis=1), width + 1)
+    before = jnp.arange(width + 1)[None, :] < first[:, None]
+    return jnp.min(jnp.where(before, win, jnp.inf), axis=1)
 
 
 def spectral_peaks(
@@ -33,8 +36,10 @@ def spectral_peaks(
     a free response: the paper's advice to start Gauss-Newton from the psd plot.
 
     The record is Hann-windowed and zero-padded `pad` times; local maxima of
-    $\log_{10}$ PSD are ranked by their prominence (height above the higher of the lowest
-    points within `window_bins` resolution bins on either side), and each frequency is
+    $\log_{10}$ PSD are ranked by their prominence (height above the higher of the two
+    lowest points of the spectrum's upper envelope between the peak and the nearest higher
+    point, within `window_bins` resolution bins, on either side; the envelope keeps the
+    window's sidelobes from counting as peaks), and each frequency is
     refined by a parabola through the three log-PSD values around the peak. The damping
     factor is the half-power half-width less the window's own. Closely spaced modes whose
     half-power bands overlap merge into one peak: use [`jaxvib.era`][] for those.
@@ -65,7 +70,12 @@ def spectral_peaks(
         (logP[1:-1] > logP[:-2]) & (logP[1:-1] >= logP[2:])
     )
     W = window_bins * pad
-    base = jnp.maximum(_windowed_min(logP, W, "left"), _windowed_min(logP, W, "right"))
+    # The upper envelope (running max over two resolution bins each side) fills the nulls
+    # between the window's sidelobes, so a sidelobe has no prominence of its own.
+    env = jax.lax.reduce_window(logP, -jnp.inf, jax.lax.max, (4 * pad + 1,), (1,), "SAME")
+    right = _side_base(logP, env, W)
+    left = _side_base(logP[::-1], env[::-1], W)[::-1]
+    base = jnp.maximum(left, right)
     prom = jnp.where(interior, logP - base, -jnp.inf)
     if n_modes is None:
         count = int(np.sum(np.asarray(prom) > prominence))

@@ -1,0 +1,231 @@
+"""Damped-modal fit, ERA, spectral start, Berman's update and FreeForced (Eqs. 33-61)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+import scipy.linalg
+from helpers import EIGHT_DIGITS, matrix_errors, rel_err
+
+import jaxvib as jv
+
+ZOH = jv.ZeroOrderHold()
+
+
+def _true_eigs(model):
+    # Independent oracle: scipy's eigensolver on the state matrix, one of each pair.
+    A, _ = model.state_space()
+    lam = scipy.linalg.eigvals(np.asarray(A))
+    lam = lam[lam.imag > 0]
+    return lam[np.argsort(lam.imag)]
+
+
+def _freq_err(modes, model):
+    lam = _true_eigs(model)
+    got = np.asarray(modes.eigenvalues())
+    assert got.shape == lam.shape
+    return float(np.max(np.abs(got.imag - lam.imag) / lam.imag)), float(
+        np.max(np.abs(got.real - lam.real) / np.abs(lam.real))
+    )
+
+
+@pytest.fixture(scope="module")
+def example2_records():
+    model = jv.systems.example2()
+    ts = jnp.linspace(0.0, 60.0, 1201)
+    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), ts, method=ZOH)
+    # f1 = 0.1 sign(sin 0.2 t) on mass 1 only (B = I, amplitude [0.1, 0]); adaptive
+    # integration steps onto every switch.
+    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), ts)
+    return model, free, forced
+
+
+# --- Berman (Eq. 38) -----------------------------------------------------------------
+
+
+def test_berman_example1_printed_mass_and_stiffness():
+    truth, prior = jv.systems.example1(), jv.systems.example1_prior()
+    w, E = truth.modes()
+    upd = jv.berman_update(prior.M, E, w)
+    np.testing.assert_array_equal(np.round(np.asarray(upd.M), 2), [[96.67, 6.67], [6.67, 206.67]])
+    np.testing.assert_array_equal(
+        np.round(np.asarray(upd.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
+    )
+    # The update reproduces the measured modes exactly (the orthogonality conditions).
+    w_upd, _ = jv.StructuralModel(M=upd.M, K=upd.K).modes()
+    np.testing.assert_allclose(w_upd, w, rtol=1e-12)
+    # The paper's printed K (68.36, -32.52, 71.68) does not: its omega_1^2 is 0.85% low,
+    # an arithmetic slip (RECONSTRUCTION.md).
+    K_printed = np.array([[68.36, -32.52], [-32.52, 71.68]])
+    w2 = scipy.linalg.eigh(K_printed, np.asarray(upd.M), eigvals_only=True)
+    assert abs(w2[0] - 0.226303) < 5e-6 and abs(float(w[0]) ** 2 - 0.228231) < 5e-6
+
+
+def test_berman_is_not_unique():
+    truth = jv.systems.example1()
+    w, E = truth.modes()
+    a = jv.berman_update(np.diag([90.0, 220.0]), E, w)
+    b = jv.berman_update(np.diag([110.0, 180.0]), E, w)
+    for upd in (a, b):
+        En = np.asarray(E) / np.sqrt(np.diag(np.asarray(E).T @ np.asarray(upd.M) @ np.asarray(E)))
+        np.testing.assert_allclose(En.T @ np.asarray(upd.M) @ En, np.eye(2), atol=1e-12)
+    assert rel_err(a.M, b.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
+
+
+def test_berman_fewer_modes_needs_prior_stiffness():
+    truth = jv.systems.example1()
+    w, E = truth.modes()
+    with pytest.raises(ValueError, match="K_A"):
+        jv.berman_update(np.diag([90.0, 220.0]), E[:, :1], w[:1])
+    upd = jv.berman_update(np.diag([90.0, 220.0]), E[:, :1], w[:1], K_A=jv.systems.example1_prior().K)
+    e = np.asarray(E[:, :1])
+    ratio = (e.T @ np.asarray(upd.K) @ e) / (e.T @ np.asarray(upd.M) @ e)
+    np.testing.assert_allclose(ratio[0, 0], float(w[0]) ** 2, rtol=1e-12)
+
+
+# --- free + forced -------------------------------------------------------------------
+
+
+def test_free_forced_example1_undamped_eight_digits():
+    truth, prior = jv.systems.example1(), jv.systems.example1_prior()
+    ts = jnp.linspace(0.0, 60.0, 1201)
+    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), ts, method=ZOH)
+    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), ts, method=ZOH)
+    sol = jv.identify((free, forced), jv.FreeForced(damped=False, prior_mass=prior.M))
+    assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
+    assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
+    assert np.all(np.asarray(sol.model.C) == 0)
+    # Scaled by the known impulse instead of the forced record.
+    sol = jv.identify(free, jv.FreeForced(damped=False, impulse=jnp.array([0.0, 1.0])))
+    assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
+    assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
+
+
+def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
+    model, free, forced = example2_records
+    fit = jv.fit_damped_modes(free)
+    printed = np.array([-0.027406 + 0.545796j, -0.222593 + 2.578255j])
+    assert np.max(np.abs(np.asarray(fit.value.eigenvalues()) - printed)) < 1e-5
+    assert max(_freq_err(fit.value, model)) < EIGHT_DIGITS
+    sol = jv.identify((free, forced), jv.FreeForced())
+    assert sol.result == jv.RESULTS.successful
+    assert max(matrix_errors(sol.model, model).values()) < EIGHT_DIGITS
+    assert float(sol.stats["imaginary_residue"]) < 1e-10
+    # The known impulse on mass 2 scales the free response by itself.
+    sol = jv.identify(example2_records[1:], jv.FreeForced(impulse=jnp.array([0.0, 1.0])))
+    assert max(matrix_errors(sol.model, model).values()) < EIGHT_DIGITS
+    assert float(sol.stats["forced_residual"]) < 1e-8  # the forced record agrees
+
+
+def test_free_forced_structural_errors(example2_records):
+    _, free, forced = example2_records
+    with pytest.raises(ValueError, match="forced"):
+        jv.identify(free, jv.FreeForced())
+    with pytest.raises(TypeError, match="pair"):
+        jv.identify((free, forced, forced), jv.FreeForced())
+    with pytest.raises(ValueError, match="estimate"):
+        jv.FreeForced(estimate="prony")
+
+
+# --- the fitter ----------------------------------------------------------------------
+
+CHAIN_TS = jnp.arange(0.0, 400.0, 0.2)  # 2000 samples: the 57 s mode and the zeta=0.74 one
+CHAIN_J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
+
+
+@pytest.mark.parametrize(
+    "c", [45.0, [45.0, 10.0, 80.0, 30.0, 60.0, 20.0, 45.0, 5.0]], ids=["proportional", "nonprop"]
+)
+def test_fit_chain_all_eight_modes_from_era(c):
+    model = jv.systems.spring_mass_chain(c=c)
+    rec = jv.simulate(model, jv.Impulse(CHAIN_J), CHAIN_TS, method=ZOH)
+    start = jv.era(rec)
+    assert int(start.stats["order"]) == 16 and bool(jnp.all(start.stats["stable"]))
+    sol = jv.fit_damped_modes(rec, start.value)
+    assert sol.result == jv.RESULTS.successful
+    w_err, a_err = _freq_err(sol.value, model)
+    assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
+    if c == 45.0:
+        assert float(jnp.max(sol.value.zeta)) > 0.7  # the heavily damped top mode
+
+
+def test_fit_membrane_close_modes_from_era():
+    model = jv.systems.membrane()
+    J = np.array([1.0, -0.7, 0.4, 1.3, -1.1, 0.8])
+    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(0.0, 30.0, 0.02), method=ZOH)
+    sol = jv.fit_damped_modes(rec)  # its own ERA start, order from the singular values
+    w_err, a_err = _freq_err(sol.value, model)
+    assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
+    # The spectrum cannot separate the three modes near 21 rad/s (their half-power bands
+    # overlap): fewer peaks than modes.
+    assert jv.spectral_peaks(rec).k < 6
+
+
+@pytest.mark.parametrize("solver", ["gn", "lm"])
+def test_fit_from_fft_start(example2_records, solver):
+    model, free, _ = example2_records
+    start = jv.spectral_peaks(free)
+    assert start.k == 2 and _freq_err(start, model)[0] < 1e-2
+    kw = {} if solver == "gn" else {"solver": optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)}
+    sol = jv.fit_damped_modes(free, "fft", **kw)
+    assert int(sol.stats["iterations"]) > 1
+    assert max(_freq_err(sol.value, model)) < EIGHT_DIGITS
+    np.testing.assert_allclose(sol.value.response(free.t - free.t[0]), free.x, atol=1e-12)
+
+
+def test_undamped_special_case():
+    truth = jv.systems.example1()
+    rec = jv.simulate(truth, jv.Impulse([0.0, 1.0]), jnp.linspace(0.0, 60.0, 1201), method=ZOH)
+    sol = jv.fit_damped_modes(rec, damped=False, n_modes=2)
+    assert np.all(np.asarray(sol.value.alpha) == 0)
+    np.testing.assert_allclose(sol.value.omega, truth.natural_frequencies(), rtol=EIGHT_DIGITS)
+
+
+def test_non_convergence_is_a_result_code(example2_records):
+    _, free, _ = example2_records
+    bad = (jnp.array([0.3, 0.3]), jnp.array([1.0, 1.1]))
+    sol = jv.fit_damped_modes(free, bad, max_steps=5, throw=False)
+    assert sol.result == jv.RESULTS.fit_not_converged
+    with pytest.raises(jv.IdentificationError, match="did not converge"):
+        jv.fit_damped_modes(free, bad, max_steps=5)
+
+
+def test_vmap_over_records_with_throw_false(example2_records):
+    model, free, _ = example2_records
+    X = jnp.stack([free.x, 2.0 * free.x, free.x])
+    starts = (
+        jnp.array([[0.02, 0.2], [0.02, 0.2], [0.3, 0.3]]),
+        jnp.array([[0.5, 2.5], [0.5, 2.5], [1.0, 1.1]]),
+    )
+
+    def one(x, a0, w0):
+        return jv.fit_damped_modes(jv.TimeRecord(free.t, x=x), (a0, w0), max_steps=20, throw=False)
+
+    sols = jax.vmap(one)(X, *starts)
+    codes = [jv.RESULTS.successful, jv.RESULTS.successful, jv.RESULTS.fit_not_converged]
+    for i, code in enumerate(codes):
+        assert bool(sols.result._value[i] == code._value)
+    lam = _true_eigs(model)
+    np.testing.assert_allclose(sols.value.omega[:2], np.tile(lam.imag, (2, 1)), rtol=EIGHT_DIGITS)
+
+
+def test_era_on_markov_parameters(example2_records):
+    model, free, _ = example2_records
+    sol = jv.era(np.asarray(free.x), dt=0.05)
+    assert int(sol.stats["order"]) == 4 and sol.value.C is None
+    assert max(_freq_err(sol.value, model)) < EIGHT_DIGITS
+    with pytest.raises(ValueError, match="dt"):
+        jv.era(np.asarray(free.x))
+    with pytest.raises(ValueError, match="even"):
+        jv.era(free, order=3)
+
+
+def test_fit_argument_errors(example2_records):
+    _, free, _ = example2_records
+    with pytest.raises(TypeError, match="initial"):
+        jv.fit_damped_modes(free, 3.0)
+    with pytest.raises(ValueError, match="same length"):
+        jv.fit_damped_modes(free, (jnp.zeros(2), jnp.ones(3)))
+    with pytest.raises(TypeError, match="solver"):
+        jv.fit_damped_modes(free, solver="gauss-newton")
