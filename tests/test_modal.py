@@ -6,9 +6,9 @@ import numpy as np
 import optimistix as optx
 import pytest
 import scipy.linalg
-from helpers import EIGHT_DIGITS, matrix_errors, rel_err
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, matrix_errors, rel_err
 
 ZOH = jv.ZeroOrderHold()
 
@@ -30,14 +30,17 @@ def _freq_err(modes, model):
     )
 
 
+# dt = pi / 20 puts every switch of sign(sin 0.2 t) (at t = 5 pi k) on a sample instant,
+# so the exact zero-order-hold simulation reproduces the bang-bang force exactly.
+TS_2DOF = jnp.arange(401) * (np.pi / 20)
+
+
 @pytest.fixture(scope="module")
 def example2_records():
     model = jv.systems.example2()
-    ts = jnp.linspace(0.0, 60.0, 1201)
-    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), ts, method=ZOH)
-    # f1 = 0.1 sign(sin 0.2 t) on mass 1 only (B = I, amplitude [0.1, 0]); adaptive
-    # integration steps onto every switch.
-    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), ts)
+    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
+    # f1 = 0.1 sign(sin 0.2 t) on mass 1 only (B = I, amplitude [0.1, 0]).
+    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
     return model, free, forced
 
 
@@ -78,7 +81,9 @@ def test_berman_fewer_modes_needs_prior_stiffness():
     w, E = truth.modes()
     with pytest.raises(ValueError, match="K_A"):
         jv.berman_update(np.diag([90.0, 220.0]), E[:, :1], w[:1])
-    upd = jv.berman_update(np.diag([90.0, 220.0]), E[:, :1], w[:1], K_A=jv.systems.example1_prior().K)
+    upd = jv.berman_update(
+        np.diag([90.0, 220.0]), E[:, :1], w[:1], K_A=jv.systems.example1_prior().K
+    )
     e = np.asarray(E[:, :1])
     ratio = (e.T @ np.asarray(upd.K) @ e) / (e.T @ np.asarray(upd.M) @ e)
     np.testing.assert_allclose(ratio[0, 0], float(w[0]) ** 2, rtol=1e-12)
@@ -89,27 +94,26 @@ def test_berman_fewer_modes_needs_prior_stiffness():
 
 def test_free_forced_example1_undamped_eight_digits():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
-    ts = jnp.linspace(0.0, 60.0, 1201)
-    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), ts, method=ZOH)
-    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), ts, method=ZOH)
+    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
+    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
     sol = jv.identify((free, forced), jv.FreeForced(damped=False, prior_mass=prior.M))
     assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
     assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
     assert np.all(np.asarray(sol.model.C) == 0)
-    # Scaled by the known impulse instead of the forced record.
-    sol = jv.identify(free, jv.FreeForced(damped=False, impulse=jnp.array([0.0, 1.0])))
-    assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
-    assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
+    # The undamped special case, Eq. (46): alpha = 0, omega the natural frequencies.
+    lam = np.asarray(sol.stats["eigenvalues"])
+    assert np.all(lam.real == 0)
+    np.testing.assert_allclose(lam.imag, truth.natural_frequencies(), rtol=EIGHT_DIGITS)
 
 
 def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
     model, free, forced = example2_records
-    fit = jv.fit_damped_modes(free)
-    printed = np.array([-0.027406 + 0.545796j, -0.222593 + 2.578255j])
-    assert np.max(np.abs(np.asarray(fit.value.eigenvalues()) - printed)) < 1e-5
-    assert max(_freq_err(fit.value, model)) < EIGHT_DIGITS
     sol = jv.identify((free, forced), jv.FreeForced())
     assert sol.result == jv.RESULTS.successful
+    lam = np.asarray(sol.stats["eigenvalues"])
+    printed = np.array([-0.027406 + 0.545796j, -0.222593 + 2.578255j])
+    assert np.max(np.abs(lam - printed)) < 1e-5
+    np.testing.assert_allclose(lam, _true_eigs(model), rtol=EIGHT_DIGITS)
     assert max(matrix_errors(sol.model, model).values()) < EIGHT_DIGITS
     assert float(sol.stats["imaginary_residue"]) < 1e-10
     # The known impulse on mass 2 scales the free response by itself.
@@ -130,7 +134,9 @@ def test_free_forced_structural_errors(example2_records):
 
 # --- the fitter ----------------------------------------------------------------------
 
-CHAIN_TS = jnp.arange(0.0, 400.0, 0.2)  # 2000 samples: the 57 s mode and the zeta=0.74 one
+# 1000 samples, dt = 0.25 s over 250 s: about four periods of the 57 s first mode, and
+# about four samples per e-folding time (1.15 s) of the top mode (zeta = 0.74).
+CHAIN_TS = jnp.arange(1000) * 0.25
 CHAIN_J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
 
 
@@ -153,7 +159,7 @@ def test_fit_chain_all_eight_modes_from_era(c):
 def test_fit_membrane_close_modes_from_era():
     model = jv.systems.membrane()
     J = np.array([1.0, -0.7, 0.4, 1.3, -1.1, 0.8])
-    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(0.0, 30.0, 0.02), method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(600) * 0.02, method=ZOH)
     sol = jv.fit_damped_modes(rec)  # its own ERA start, order from the singular values
     w_err, a_err = _freq_err(sol.value, model)
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
@@ -172,14 +178,6 @@ def test_fit_from_fft_start(example2_records, solver):
     assert int(sol.stats["iterations"]) > 1
     assert max(_freq_err(sol.value, model)) < EIGHT_DIGITS
     np.testing.assert_allclose(sol.value.response(free.t - free.t[0]), free.x, atol=1e-12)
-
-
-def test_undamped_special_case():
-    truth = jv.systems.example1()
-    rec = jv.simulate(truth, jv.Impulse([0.0, 1.0]), jnp.linspace(0.0, 60.0, 1201), method=ZOH)
-    sol = jv.fit_damped_modes(rec, damped=False, n_modes=2)
-    assert np.all(np.asarray(sol.value.alpha) == 0)
-    np.testing.assert_allclose(sol.value.omega, truth.natural_frequencies(), rtol=EIGHT_DIGITS)
 
 
 def test_non_convergence_is_a_result_code(example2_records):
@@ -212,7 +210,7 @@ def test_vmap_over_records_with_throw_false(example2_records):
 
 def test_era_on_markov_parameters(example2_records):
     model, free, _ = example2_records
-    sol = jv.era(np.asarray(free.x), dt=0.05)
+    sol = jv.era(np.asarray(free.x), dt=np.pi / 20)
     assert int(sol.stats["order"]) == 4 and sol.value.C is None
     assert max(_freq_err(sol.value, model)) < EIGHT_DIGITS
     with pytest.raises(ValueError, match="dt"):

@@ -134,7 +134,9 @@ def era(
                 raise ValueError("era needs uniformly sampled data: resample the record.")
     else:
         if dt is None:
-            raise ValueError("`dt` (the sampling interval, s) is required for Markov-parameter arrays.")
+            raise ValueError(
+                "`dt` (the sampling interval, s) is required for Markov-parameter arrays."
+            )
         Y = jnp.asarray(data, dtype=jnp.float64)
         if Y.ndim == 2:
             Y = Y[:, :, None]

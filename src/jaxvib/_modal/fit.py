@@ -2,7 +2,6 @@
 projection on optimistix."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 import optimistix as optx
@@ -72,7 +71,9 @@ def _initial(record, initial, n_modes, damped, quantity):
         modes = spectral_peaks(record, n_modes, quantity=quantity)
         return modes.alpha, modes.omega
     if isinstance(initial, str):
-        raise ValueError(f"`initial` must be None, 'era', 'fft', DampedModes or (alpha, omega); got {initial!r}.")
+        raise ValueError(
+            f"`initial` must be None, 'era', 'fft', DampedModes or (alpha, omega); got {initial!r}."
+        )
     if isinstance(initial, DampedModes):
         return initial.alpha, initial.omega
     if isinstance(initial, tuple) and len(initial) == 2:
@@ -178,9 +179,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     xnorm = jnp.linalg.norm(X * jnp.sqrt(w)[:, None])
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
     args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
-    res = optx.least_squares(
-        _residual, solver, y0, args, max_steps=max_steps, throw=False
-    )
+    res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
     alpha, omega = _unpack(res.value, scale, damped)
     # A negative fitted frequency is the same mode with S of opposite sign.
     omega = jnp.abs(omega)

@@ -252,9 +252,9 @@ class FreeForced(AbstractIdentifier):
         Mm = jnp.concatenate([m, jnp.conj(m)])
         Ms = _sandwich(E, jnp.diag(Mm))  # M* = [[-K, 0], [0, M]]
         Ks = _sandwich(E, jnp.diag(-Lam * Mm))  # K* = [[0, K], [K, C]]
-        st["imaginary_residue"] = (
-            jnp.linalg.norm(Ms.imag) + jnp.linalg.norm(Ks.imag)
-        ) / (jnp.linalg.norm(Ms.real) + jnp.linalg.norm(Ks.real))
+        st["imaginary_residue"] = (jnp.linalg.norm(Ms.imag) + jnp.linalg.norm(Ks.imag)) / (
+            jnp.linalg.norm(Ms.real) + jnp.linalg.norm(Ks.real)
+        )
         M = Ms[n:, n:].real
         K = -Ms[:n, :n].real
         C = Ks[n:, n:].real

@@ -1,5 +1,6 @@
 """Initial modal estimates from the power spectral density of a free response."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -58,6 +59,20 @@ def spectral_peaks(
     channels, not in scale).
     """
     tau, X, w = free_response(record, quantity, "spectral_peaks")
+    logP, prom, F, dw = _spectrum(tau, X, w, pad, window_bins)
+    if n_modes is None:
+        count = int(np.sum(np.asarray(prom) > prominence))
+        if count == 0:
+            raise ValueError(
+                "spectral_peaks found no peak with prominence above "
+                f"{prominence} decades; lower `prominence` or give `n_modes`."
+            )
+        n_modes = count
+    return _peaks(logP, prom, F, dw, n_modes, pad)
+
+
+@eqx.filter_jit
+def _spectrum(tau, X, w, pad: int, window_bins: int):
     m = X.shape[0]
     dt = tau[1] - tau[0]
     N = pad * m
@@ -66,8 +81,10 @@ def spectral_peaks(
     P = jnp.sum(jnp.abs(F) ** 2, axis=1)
     logP = jnp.log10(jnp.maximum(P, jnp.finfo(P.dtype).tiny * 1e10))
     dw = 2 * jnp.pi / (N * dt)
-    interior = jnp.zeros_like(logP, dtype=bool).at[1:-1].set(
-        (logP[1:-1] > logP[:-2]) & (logP[1:-1] >= logP[2:])
+    interior = (
+        jnp.zeros_like(logP, dtype=bool)
+        .at[1:-1]
+        .set((logP[1:-1] > logP[:-2]) & (logP[1:-1] >= logP[2:]))
     )
     W = window_bins * pad
     # The upper envelope (running max over two resolution bins each side) fills the nulls
@@ -77,14 +94,11 @@ def spectral_peaks(
     left = _side_base(logP[::-1], env[::-1], W)[::-1]
     base = jnp.maximum(left, right)
     prom = jnp.where(interior, logP - base, -jnp.inf)
-    if n_modes is None:
-        count = int(np.sum(np.asarray(prom) > prominence))
-        if count == 0:
-            raise ValueError(
-                "spectral_peaks found no peak with prominence above "
-                f"{prominence} decades; lower `prominence` or give `n_modes`."
-            )
-        n_modes = count
+    return logP, prom, F, dw
+
+
+@eqx.filter_jit
+def _peaks(logP, prom, F, dw, n_modes: int, pad: int):
     _, idx = jax.lax.top_k(prom, n_modes)
     idx = jnp.sort(idx)
     idx = jnp.clip(idx, 1, logP.shape[0] - 2)
@@ -92,7 +106,7 @@ def spectral_peaks(
     den = l - 2 * c + r
     delta = jnp.where(den < 0, 0.5 * (l - r) / jnp.where(den < 0, den, -1.0), 0.0)
     omega = (idx + delta) * dw
-    # Half-power half-width: 10 log10(2) dB below the (interpolated) peak on each side.
+    # Half-power half-width: log10(2) decades (3 dB) below the interpolated peak, each side.
     peak = c - 0.25 * (l - r) * delta
     half = peak - jnp.log10(2.0)
     k = jnp.arange(logP.shape[0])
