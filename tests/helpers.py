@@ -63,3 +63,47 @@ def rich_excitations(model, kind: str, seed: int = 0):
 
 
 EXCITATION_KINDS = ("harmonic", "bang_bang", "swept_sine", "multisine")
+
+
+# --- transient identification (issue 3) -------------------------------------------------
+import equinox as _eqx  # noqa: E402
+
+
+@_eqx.filter_jit
+def simulate_zoh(model, excitation, ts):
+    """Noise-free record by the exact zero-order-hold simulator, compiled once per shape
+    and excitation type (so a test matrix over models of one size compiles once)."""
+    return jv.simulate(model, excitation, ts, method=jv.ZeroOrderHold())
+
+
+def with_forces(model, dofs):
+    """The same structure driven only at `dofs` (0-based): B = I[:, dofs]."""
+    return jv.StructuralModel(
+        M=model.M, C=model.C, K=model.K, B=np.eye(model.n)[:, list(dofs)], check=False
+    )
+
+
+# Sample grids per structure: (duration s, samples), a few periods of the slowest mode and
+# several samples per period of the fastest.
+GRIDS = {
+    "spring_mass_chain": jnp.linspace(0.0, 100.0, 1001),
+    "plane_truss": jnp.linspace(0.0, 100.0, 1001),
+    "cantilever_beam": jnp.linspace(0.0, 1.0, 1001),
+    "membrane": jnp.linspace(0.0, 10.0, 1001),
+}
+
+
+def drive_only(model, excitation, ts, dofs):
+    """Record of `model` forced only at `dofs`, simulated with all n channels (the others
+    silenced) so that every force placement reuses one compiled simulation; the returned
+    record has just the active channels, f (m, len(dofs)) and B = I[:, dofs]."""
+    mask = np.zeros(model.n)
+    mask[list(dofs)] = 1.0
+    if isinstance(excitation, jv.Multisine):
+        silenced = jv.Multisine(excitation.amplitudes * mask[:, None], excitation.omegas,
+                                excitation.phases)
+    else:
+        silenced = _eqx.tree_at(lambda e: e.amplitudes, excitation, excitation.amplitudes * mask)
+    rec = simulate_zoh(model, silenced, ts)
+    idx = np.asarray(list(dofs))
+    return jv.TimeRecord(rec.t, rec.x, rec.v, rec.a, rec.f[:, idx], np.asarray(rec.B)[:, idx])

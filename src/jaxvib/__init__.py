@@ -21,7 +21,9 @@ from ._excitation import (  # noqa: E402
 from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     ConfigurationSpace as ConfigurationSpace,
+    Identifiability as Identifiability,
     StateSpace as StateSpace,
+    identifiability as identifiability,
     identify as identify,
 )
 from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402

@@ -57,6 +57,11 @@ def null_space_labels(Z, labels, rank: int, top: int = 6) -> list[str]:
     return [labels[i] for i in order[:top] if weight[i] > 1e-6]
 
 
+def _fmt_cond(c) -> str:
+    c = float(c)
+    return "infinite" if not c < 1e300 else f"{c:.3g}"
+
+
 def fmt_dofs(dofs) -> str:
     dofs = [d + 1 for d in dofs]
     word = "DOF" if len(dofs) == 1 else "DOFs"
@@ -77,7 +82,12 @@ def explain_regression(
     m = int(st["n_samples"])
     msg = [f"{who}: {RESULTS._index_to_message[code]}"]
     if code == RESULTS.not_enough_samples._value:
-        msg.append(f"There are {p} unknowns per equation but only {m} samples (rows); need >= {p}.")
+        per_sample = max(1, np.asarray(Z).shape[0] // max(rows.m, 1))
+        need = -(-p // per_sample)
+        msg.append(
+            f"The regressor has {p} unknowns but only {m} samples give {m * per_sample} "
+            f"equations: record at least {need} samples (a longer record or faster sampling)."
+        )
         return " ".join(msg)
     if code == RESULTS.nonfinite_data._value:
         return " ".join(msg)
@@ -98,7 +108,7 @@ def explain_regression(
     if "rank" in st and int(st["rank"]) < p:
         msg.append(
             f"The regressor has rank {int(st['rank'])} < {p} "
-            f"(condition number {float(st['condition_number']):.3g}, {m} samples)."
+            f"(condition number {_fmt_cond(st['condition_number'])}, {m} samples)."
         )
     if needs_forces is not None and F is not None:
         U = F @ np.asarray(rows.B).T

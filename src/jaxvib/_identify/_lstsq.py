@@ -74,7 +74,8 @@ def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> R
     (reported as dependent excitations when the force channels are dependent). Dependent
     forces with a full-rank regressor (possible with symmetric or known-mass models) are
     not a failure: the solution is unique."""
-    p = sol.singular_values.shape[0]
+    # Unknowns are the columns of Z (with m < p the SVD has only m singular values).
+    p = sol.column_norms.shape[0]
     deficient = RESULTS.rank_deficient
     if forces_ok is not None:
         deficient = RESULTS.where(forces_ok, deficient, RESULTS.dependent_excitations)
@@ -87,7 +88,7 @@ def stats(sol: LstsqSolution, n_samples) -> dict:
     return {
         "residual_norm": sol.residual_norm,
         "rank": sol.rank,
-        "unknowns": jnp.asarray(sol.singular_values.shape[0]),
+        "unknowns": jnp.asarray(sol.column_norms.shape[0]),
         "condition_number": sol.condition_number,
         "n_samples": jnp.asarray(n_samples),
         "singular_values": sol.singular_values,

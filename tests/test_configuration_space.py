@@ -1,0 +1,220 @@
+"""ConfigurationSpace (Eqs. 2-8): recovery, symmetric and known-mass variants, rank checks,
+reduced-order models."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import (
+    EIGHT_DIGITS,
+    GRIDS,
+    STRUCTURES,
+    drive_only,
+    matrix_errors,
+    rel_err,
+    rich_excitations,
+    simulate_zoh,
+    with_forces,
+)
+
+import jaxvib as jv
+
+FOUR = ("spring_mass_chain", "plane_truss", "cantilever_beam", "membrane")
+
+
+def _record(name, kind="multisine", seed=0):
+    model = STRUCTURES[name]()
+    return model, simulate_zoh(model, rich_excitations(model, kind, seed), GRIDS[name])
+
+
+@pytest.mark.parametrize("name", FOUR)
+def test_noise_free_recovery_n_forces(name):
+    # n independent multisine forces; the truss (rigid-body modes, a triple frequency) too.
+    model, rec = _record(name)
+    sol = jv.identify(rec, jv.ConfigurationSpace())
+    errs = matrix_errors(sol.model, model)
+    assert max(errs.values()) <= EIGHT_DIGITS, errs
+    assert int(sol.stats["rank"]) == int(sol.stats["unknowns"]) == 3 * model.n
+    lam, ref = np.asarray(sol.model.eigenvalues()), np.asarray(model.eigenvalues())
+    assert np.max(np.abs(lam - ref)) <= 1e-8 * np.max(np.abs(ref))
+
+
+def test_truss_bang_bang_recovery():
+    model = STRUCTURES["plane_truss"]()
+    rec = simulate_zoh(model, rich_excitations(model, "bang_bang"), GRIDS["plane_truss"])
+    sol = jv.identify(rec, jv.ConfigurationSpace())
+    assert max(matrix_errors(sol.model, model).values()) <= EIGHT_DIGITS
+    # The three rigid-body zeros and the triple 0.8485 come back.
+    w = np.asarray(jv.StructuralModel(sol.model.M, sol.model.C, sol.model.K).natural_frequencies())
+    np.testing.assert_allclose(w, np.asarray(model.natural_frequencies()), atol=1e-7)
+
+
+def test_symmetric_is_exactly_symmetric_and_recovers():
+    model, rec = _record("spring_mass_chain")
+    sol = jv.identify(rec, jv.ConfigurationSpace(symmetric=True))
+    for nm in "MCK":
+        X = np.asarray(getattr(sol.model, nm))
+        assert np.array_equal(X, X.T)
+    assert max(matrix_errors(sol.model, model).values()) <= EIGHT_DIGITS
+    assert int(sol.stats["unknowns"]) == 3 * 8 * 9 // 2
+
+
+def test_symmetric_beats_unconstrained_under_noise():
+    model, rec = _record("spring_mass_chain")
+    noise = jv.GaussianNoise(relative=0.01)
+    fit = jax.jit(
+        lambda r: (
+            jv.identify(r, jv.ConfigurationSpace(), throw=False).model,
+            jv.identify(r, jv.ConfigurationSpace(symmetric=True), throw=False).model,
+        )
+    )
+    e_free, e_sym = [], []
+    for seed in range(4):
+        free, sym = fit(noise(rec, key=jax.random.key(seed)))
+        e_free.append(np.mean(list(matrix_errors(free, model).values())))
+        e_sym.append(np.mean(list(matrix_errors(sym, model).values())))
+    assert np.mean(e_sym) < np.mean(e_free), (e_sym, e_free)
+
+
+def test_known_mass_with_fewer_forces():
+    base = STRUCTURES["spring_mass_chain"]()
+    rec = drive_only(base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"],
+                     [0, 3, 7])
+    with pytest.raises(jv.IdentificationError, match="needs n = 8 independent force channels"):
+        jv.identify(rec, jv.ConfigurationSpace())
+    sol = jv.identify(rec, jv.ConfigurationSpace(known_mass=base.M))
+    assert rel_err(sol.model.C, base.C) <= EIGHT_DIGITS
+    assert rel_err(sol.model.K, base.K) <= EIGHT_DIGITS
+    np.testing.assert_array_equal(sol.model.M, base.M)
+
+
+def test_rank_check_fewer_forces_message():
+    base = STRUCTURES["spring_mass_chain"]()
+    rec = drive_only(base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"],
+                     range(7))
+    sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
+    assert sol.result == jv.RESULTS.rank_deficient
+    with pytest.raises(jv.IdentificationError) as info:
+        jv.identify(rec, jv.ConfigurationSpace())
+    msg = str(info.value)
+    assert "configuration space needs n = 8 independent force channels or known_mass; 7 given" in (
+        msg.lower()
+    )
+    assert "rank 23 < 24" in msg
+
+
+def test_rank_check_unexcited_dof():
+    # DOF 8 of a chain cut loose from the rest and not forced: it never moves.
+    base = STRUCTURES["spring_mass_chain"]()
+    K, C = np.asarray(base.K).copy(), np.asarray(base.C).copy()
+    for X, d in ((K, 36.0), (C, 45.0)):
+        X[7, :7] = X[:7, 7] = 0.0
+        X[7, 7] = d
+    model = jv.StructuralModel(base.M, C, K, B=np.eye(8))
+    exc = rich_excitations(model, "multisine")
+    exc = jv.Multisine(exc.amplitudes.at[7].set(0.0), exc.omegas, exc.phases)
+    rec = simulate_zoh(model, exc, GRIDS["spring_mass_chain"])
+    for ident in (jv.ConfigurationSpace(), jv.StateSpace()):
+        with pytest.raises(jv.IdentificationError, match="DOF 8 is not excited"):
+            jv.identify(rec, ident)
+
+
+def test_rank_check_identical_waveforms():
+    model = STRUCTURES["spring_mass_chain"]()
+    exc = rich_excitations(model, "multisine")
+    exc = jv.Multisine(
+        exc.amplitudes.at[1].set(exc.amplitudes[0]), exc.omegas, exc.phases.at[1].set(exc.phases[0])
+    )
+    rec = simulate_zoh(model, exc, GRIDS["spring_mass_chain"])
+    sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
+    assert sol.result == jv.RESULTS.dependent_excitations
+    with pytest.raises(jv.IdentificationError, match="same waveform on force channels 1 and 2"):
+        jv.identify(rec, jv.ConfigurationSpace())
+
+
+def test_rank_check_too_few_samples():
+    _, rec = _record("spring_mass_chain")
+    short = jv.TimeRecord(rec.t[:20], rec.x[:20], rec.v[:20], rec.a[:20], rec.f[:20], rec.B)
+    sol = jv.identify(short, jv.ConfigurationSpace(), throw=False)
+    assert sol.result == jv.RESULTS.not_enough_samples
+    assert int(sol.stats["unknowns"]) == 24
+    with pytest.raises(jv.IdentificationError, match="record at least 24 samples"):
+        jv.identify(short, jv.ConfigurationSpace())
+
+
+def test_stacked_records_one_regression():
+    # Two tests with four forces each (different DOFs) stacked: together they excite all 8.
+    base = STRUCTURES["spring_mass_chain"]()
+    recs = []
+    for seed, dofs in ((1, [0, 2, 4, 6]), (2, [1, 3, 5, 7])):
+        exc = rich_excitations(base, "multisine", seed)
+        mask = np.zeros((8, 1))
+        mask[dofs] = 1.0
+        recs.append(
+            simulate_zoh(base, jv.Multisine(exc.amplitudes * mask, exc.omegas, exc.phases),
+                         GRIDS["spring_mass_chain"])
+        )
+    for r in recs:
+        assert jv.identify(r, jv.ConfigurationSpace(), throw=False).result != jv.RESULTS.successful
+    sol = jv.identify(recs, jv.ConfigurationSpace())
+    assert max(matrix_errors(sol.model, base).values()) <= EIGHT_DIGITS
+    assert int(sol.stats["n_samples"]) == 2 * GRIDS["spring_mass_chain"].shape[0]
+
+
+def test_weights_drop_samples():
+    # 0/1 weights: the zero-weighted tail may be garbage without changing the estimate.
+    model, rec = _record("spring_mass_chain")
+    w = jnp.where(jnp.arange(rec.m) < 600, 1.0, 0.0)
+    junk = rec.x.at[600:].set(1e3)
+    sol = jv.identify(jv.TimeRecord(rec.t, junk, rec.v, rec.a, rec.f, rec.B, weights=w),
+                      jv.ConfigurationSpace())
+    assert max(matrix_errors(sol.model, model).values()) <= EIGHT_DIGITS
+    assert int(sol.stats["n_samples"]) == 600
+
+
+def test_missing_quantities_are_structural_errors():
+    _, rec = _record("spring_mass_chain")
+    with pytest.raises(ValueError, match="`a` is missing"):
+        jv.identify(jv.TimeRecord(rec.t, x=rec.x, v=rec.v, f=rec.f), jv.ConfigurationSpace())
+    with pytest.raises(ValueError, match="forces `f`"):
+        jv.identify(jv.TimeRecord(rec.t, x=rec.x, v=rec.v, a=rec.a), jv.ConfigurationSpace())
+    with pytest.raises(ValueError, match="known_mass"):
+        jv.identify(rec, jv.ConfigurationSpace(known_mass=np.eye(3)))
+
+
+# Reduced-order (truncated) models, Tables 2-3: 4 DOFs measured and forced out of a
+# 6-mode response. Sensors: beam at L/6, L/2, 5L/6, L; membrane at DOFs 2, 4, 5, 6.
+REDUCED = {
+    "cantilever_beam": ((0, 2, 4, 5), jnp.linspace(0.0, 4.0, 4001)),
+    "membrane": ((1, 3, 4, 5), jnp.linspace(0.0, 20.0, 4001)),
+}
+
+
+def _reduced_frequencies(name, kind):
+    model = STRUCTURES[name]()
+    dofs, ts = REDUCED[name]
+    w = np.sort(np.asarray(model.natural_frequencies()))
+    drive = 0.25 * (w[:4] + w[1:5]) if name == "cantilever_beam" else np.array(
+        [10.25, 10.65, 20.75, 21.25]
+    )
+    phases = np.random.default_rng(0).uniform(0, 2 * np.pi, 4)
+    exc = (jv.Harmonic if kind == "harmonic" else jv.BangBang)(jnp.ones(4), drive, phases)
+    rec = simulate_zoh(with_forces(model, dofs), exc, ts).select(dofs)
+    sol = jv.identify(rec, jv.ConfigurationSpace())
+    assert sol.model.M.shape == (4, 4)
+    M, C, K = (np.asarray(getattr(sol.model, k)) for k in "MCK")
+    A = np.block([[np.zeros((4, 4)), np.eye(4)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
+    lam = np.linalg.eigvals(A)
+    return np.sort(np.abs(lam[lam.imag > 0])), w[:4]
+
+
+@pytest.mark.parametrize("name", list(REDUCED))
+def test_reduced_order_harmonic_close_bang_bang_distorted(name):
+    # The paper: the harmonic-excited 4th-order model has frequencies near the exact lower
+    # modes; bang-bang, rich in high harmonics, excites modes 5-6 and distorts it.
+    harm, exact = _reduced_frequencies(name, "harmonic")
+    bang, _ = _reduced_frequencies(name, "bang_bang")
+    err_h = np.max(np.abs(harm[:4] - exact) / exact) if harm.size >= 4 else np.inf
+    err_b = np.max(np.abs(bang[:4] - exact) / exact) if bang.size >= 4 else np.inf
+    assert err_h <= 0.05, harm
+    assert err_b > 5 * err_h, (harm, bang)
