@@ -40,6 +40,12 @@ class Identifiability(eqx.Module):
     explanation: str
 
 
+@eqx.filter_jit
+def _simulate_zoh(model, excitation, ts, method):
+    # Compiled once per shape and excitation type, so planning many placements is cheap.
+    return simulate(model, excitation, ts, method=method)
+
+
 def _uncontrollable(model: StructuralModel, tol: float = 1e-7) -> np.ndarray:
     # Popov-Belevitch-Hautus: (A, B) is controllable iff [A - lambda I, B] has full row rank
     # at every eigenvalue lambda of A. Evaluated at the computed eigenvalues (a Jordan block
@@ -129,7 +135,8 @@ def identifiability(
     if method is None:
         d = np.diff(np.asarray(ts, dtype=float))
         method = ZeroOrderHold() if d.size and np.allclose(d, d[0], rtol=1e-9) else Diffrax()
-    records = [simulate(model, e, ts, method=method) for e in excitations]
+    sim = _simulate_zoh if isinstance(method, ZeroOrderHold) else simulate
+    records = [sim(model, e, ts, method=method) for e in excitations]
     data = records[0] if len(records) == 1 else records
     sol = identify(data, identifier, throw=False)
     st = {k: np.asarray(v) for k, v in sol.stats.items()}
