@@ -100,8 +100,9 @@ def drive_only(model, excitation, ts, dofs):
     mask = np.zeros(model.n)
     mask[list(dofs)] = 1.0
     if isinstance(excitation, jv.Multisine):
-        silenced = jv.Multisine(excitation.amplitudes * mask[:, None], excitation.omegas,
-                                excitation.phases)
+        silenced = jv.Multisine(
+            excitation.amplitudes * mask[:, None], excitation.omegas, excitation.phases
+        )
     else:
         silenced = _eqx.tree_at(lambda e: e.amplitudes, excitation, excitation.amplitudes * mask)
     rec = simulate_zoh(model, silenced, ts)

@@ -5,6 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+
+import jaxvib as jv
 from helpers import (
     EIGHT_DIGITS,
     GRIDS,
@@ -16,8 +18,6 @@ from helpers import (
     simulate_zoh,
     with_forces,
 )
-
-import jaxvib as jv
 
 FOUR = ("spring_mass_chain", "plane_truss", "cantilever_beam", "membrane")
 
@@ -78,8 +78,9 @@ def test_symmetric_beats_unconstrained_under_noise():
 
 def test_known_mass_with_fewer_forces():
     base = STRUCTURES["spring_mass_chain"]()
-    rec = drive_only(base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"],
-                     [0, 3, 7])
+    rec = drive_only(
+        base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"], [0, 3, 7]
+    )
     with pytest.raises(jv.IdentificationError, match="needs n = 8 independent force channels"):
         jv.identify(rec, jv.ConfigurationSpace())
     sol = jv.identify(rec, jv.ConfigurationSpace(known_mass=base.M))
@@ -90,8 +91,9 @@ def test_known_mass_with_fewer_forces():
 
 def test_rank_check_fewer_forces_message():
     base = STRUCTURES["spring_mass_chain"]()
-    rec = drive_only(base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"],
-                     range(7))
+    rec = drive_only(
+        base, rich_excitations(base, "multisine"), GRIDS["spring_mass_chain"], range(7)
+    )
     sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
     assert sol.result == jv.RESULTS.rank_deficient
     with pytest.raises(jv.IdentificationError) as info:
@@ -151,8 +153,11 @@ def test_stacked_records_one_regression():
         mask = np.zeros((8, 1))
         mask[dofs] = 1.0
         recs.append(
-            simulate_zoh(base, jv.Multisine(exc.amplitudes * mask, exc.omegas, exc.phases),
-                         GRIDS["spring_mass_chain"])
+            simulate_zoh(
+                base,
+                jv.Multisine(exc.amplitudes * mask, exc.omegas, exc.phases),
+                GRIDS["spring_mass_chain"],
+            )
         )
     for r in recs:
         assert jv.identify(r, jv.ConfigurationSpace(), throw=False).result != jv.RESULTS.successful
@@ -166,8 +171,9 @@ def test_weights_drop_samples():
     model, rec = _record("spring_mass_chain")
     w = jnp.where(jnp.arange(rec.m) < 600, 1.0, 0.0)
     junk = rec.x.at[600:].set(1e3)
-    sol = jv.identify(jv.TimeRecord(rec.t, junk, rec.v, rec.a, rec.f, rec.B, weights=w),
-                      jv.ConfigurationSpace())
+    sol = jv.identify(
+        jv.TimeRecord(rec.t, junk, rec.v, rec.a, rec.f, rec.B, weights=w), jv.ConfigurationSpace()
+    )
     assert max(matrix_errors(sol.model, model).values()) <= EIGHT_DIGITS
     assert int(sol.stats["n_samples"]) == 600
 
@@ -194,8 +200,10 @@ def _reduced_frequencies(name, kind):
     model = STRUCTURES[name]()
     dofs, ts = REDUCED[name]
     w = np.sort(np.asarray(model.natural_frequencies()))
-    drive = 0.25 * (w[:4] + w[1:5]) if name == "cantilever_beam" else np.array(
-        [10.25, 10.65, 20.75, 21.25]
+    drive = (
+        0.25 * (w[:4] + w[1:5])
+        if name == "cantilever_beam"
+        else np.array([10.25, 10.65, 20.75, 21.25])
     )
     phases = np.random.default_rng(0).uniform(0, 2 * np.pi, 4)
     exc = (jv.Harmonic if kind == "harmonic" else jv.BangBang)(jnp.ones(4), drive, phases)

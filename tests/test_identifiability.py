@@ -2,9 +2,9 @@
 
 import jax.numpy as jnp
 import numpy as np
-from helpers import rich_excitations
 
 import jaxvib as jv
+from helpers import rich_excitations
 
 TS = jnp.linspace(0.0, 100.0, 1001)
 

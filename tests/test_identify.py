@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import EIGHT_DIGITS, matrix_errors, simulate_zoh
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, matrix_errors, simulate_zoh
 
 TS = jnp.linspace(0.0, 40.0, 401)
 
@@ -18,8 +18,9 @@ AMPS = jnp.array([[1.0, 0.5, 0.2], [0.3, -1.0, 0.7]])
 
 def _pair(amplitudes=AMPS):
     model = jv.systems.example2()
-    exc = jv.Multisine(amplitudes, jnp.array([0.3, 1.1, 2.9]),
-                       jnp.array([[0.0, 1.0, 2.0], [0.5, 2.5, 4.0]]))
+    exc = jv.Multisine(
+        amplitudes, jnp.array([0.3, 1.1, 2.9]), jnp.array([[0.0, 1.0, 2.0], [0.5, 2.5, 4.0]])
+    )
     return model, simulate_zoh(model, exc, TS)
 
 

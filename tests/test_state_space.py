@@ -5,6 +5,8 @@ import itertools
 
 import numpy as np
 import pytest
+
+import jaxvib as jv
 from helpers import (
     EIGHT_DIGITS,
     GRIDS,
@@ -14,8 +16,6 @@ from helpers import (
     state_space_errors,
     with_forces,
 )
-
-import jaxvib as jv
 from jaxvib._identify._identifiability import _uncontrollable
 
 
@@ -44,7 +44,8 @@ def test_n_forces_recovers_state_space(name):
 def _controllable_placements(r):
     truss = STRUCTURES["plane_truss"]()
     good = [
-        d for d in itertools.combinations(range(8), r)
+        d
+        for d in itertools.combinations(range(8), r)
         if _uncontrollable(with_forces(truss, d)).size == 0
     ]
     return good, len(list(itertools.combinations(range(8), r)))
@@ -107,8 +108,9 @@ def test_record_without_forces_has_empty_input_matrix():
     # No force channels: the regressor is [x, v] and D1 is empty (shapes only: this record
     # was forced, so the estimate itself is meaningless).
     model = STRUCTURES["spring_mass_chain"]()
-    rec = drive_only(model, rich_excitations(model, "multisine"), GRIDS["spring_mass_chain"],
-                     range(8))
+    rec = drive_only(
+        model, rich_excitations(model, "multisine"), GRIDS["spring_mass_chain"], range(8)
+    )
     free = jv.TimeRecord(rec.t, rec.x, rec.v, rec.a)
     sol = jv.identify(free, jv.StateSpace(), throw=False)
     assert sol.model.D1.shape == (8, 0)

@@ -3,9 +3,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
-from helpers import EIGHT_DIGITS, matrix_errors, state_space_errors
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, matrix_errors, state_space_errors
 
 TS = jnp.linspace(0.0, 40.0, 401)
 MODEL = jv.systems.example2()
@@ -32,7 +32,7 @@ def test_vmap_over_batch_of_records():
     sols = jax.jit(jax.vmap(lambda r: jv.identify(r, jv.StateSpace(), throw=False)))(batch)
     assert sols.model.MinvK.shape == (3, 2, 2)
     for i in range(3):
-        model = jax.tree.map(lambda x: x[i], sols.model)
+        model = jax.tree.map(lambda x, i=i: x[i], sols.model)
         assert max(state_space_errors(model, MODEL).values()) <= EIGHT_DIGITS
     assert np.all(np.asarray(sols.result._value) == jv.RESULTS.successful._value)
 

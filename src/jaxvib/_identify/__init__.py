@@ -1,7 +1,7 @@
-from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
-from .configuration_space import ConfigurationSpace as ConfigurationSpace
-from .state_space import StateSpace as StateSpace
 from ._identifiability import (
     Identifiability as Identifiability,
     identifiability as identifiability,
 )
+from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
+from .configuration_space import ConfigurationSpace as ConfigurationSpace
+from .state_space import StateSpace as StateSpace
