@@ -26,6 +26,11 @@ from ._identify import (  # noqa: E402
     identifiability as identifiability,
     identify as identify,
 )
+from ._io import (  # noqa: E402
+    RecordFileError as RecordFileError,
+    load_record as load_record,
+    save_record as save_record,
+)
 from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402
 from ._model import (  # noqa: E402
     AbstractModel as AbstractModel,

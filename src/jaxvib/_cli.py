@@ -28,6 +28,88 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
+# `jaxvib identify --method NAME`: one row per method, (identifier factory, matrices to
+# print). Add a method by adding a row.
+def _configuration_space(args):
+    from . import ConfigurationSpace
+
+    return ConfigurationSpace(symmetric=args.symmetric)
+
+
+def _state_space(args):
+    from . import StateSpace
+
+    if args.symmetric:
+        raise ValueError("--symmetric applies only to --method configuration-space.")
+    return StateSpace()
+
+
+IDENTIFY_METHODS = {
+    "configuration-space": (_configuration_space, ("M", "C", "K")),
+    "state-space": (_state_space, ("MinvK", "MinvC", "D1")),
+}
+
+
+def _cmd_identify(args) -> int:
+    import json
+
+    import numpy as np
+
+    from . import IdentificationError, identify, load_record
+
+    try:
+        make, names = IDENTIFY_METHODS[args.method]
+        identifier = make(args)
+        record = load_record(args.file)
+    except ValueError as e:
+        print(f"jaxvib identify: error: {e}", file=sys.stderr)
+        return 2
+    try:
+        sol = identify(record, identifier)
+    except ValueError as e:  # IdentificationError (numerical) or a structural problem
+        kind = "not identifiable" if isinstance(e, IdentificationError) else "error"
+        print(f"jaxvib identify: {kind}: {e}", file=sys.stderr)
+        return 1 if isinstance(e, IdentificationError) else 2
+    model = sol.model
+    lam = np.asarray(model.eigenvalues())
+    stats = {
+        k: (np.asarray(v).tolist() if np.ndim(v) else float(v) if k != "rank" else int(v))
+        for k, v in sol.stats.items()
+    }
+    print(
+        f"jaxvib identify {args.file} --method {args.method}"
+        + (" --symmetric" if args.symmetric else "")
+    )
+    print(
+        f"result: successful; rank {stats['rank']} of "
+        f"{int(stats['unknowns'])} unknowns; condition number {stats['condition_number']:.4g}; "
+        f"relative residual {stats['residual_norm']:.3g}; {int(stats['n_samples'])} samples"
+    )
+    for nm in names:
+        mat = np.array2string(np.asarray(getattr(model, nm)), precision=6, max_line_width=120)
+        print(f"{nm} =\n{mat}")
+    print("eigenvalues (rad/s):")
+    for z in lam:
+        print(f"  {z.real:+.8e} {z.imag:+.8e}j")
+    w = np.asarray(model.natural_frequencies())
+    print("natural frequencies (rad/s): " + " ".join(f"{x:.6f}" for x in w))
+    if args.json:
+        out = {
+            "file": str(args.file),
+            "method": args.method,
+            "symmetric": bool(args.symmetric),
+            "result": "successful",
+            "stats": stats,
+            "matrices": {nm: np.asarray(getattr(model, nm)).tolist() for nm in names},
+            "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
+            "natural_frequencies": w.tolist(),
+        }
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxvib",
@@ -44,6 +126,21 @@ def build_parser() -> argparse.ArgumentParser:
         "--section", action="append", help="run only this section (repeatable); default all"
     )
     p.set_defaults(func=_cmd_reproduce)
+    p = sub.add_parser(
+        "identify",
+        help="identify M, C, K (or M^-1 K, M^-1 C, D1) from a measured record",
+        description="Read a record (.npz with arrays t, x, v, a, f and optional B; or .csv "
+        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF), "
+        "identify it and print the matrices, eigenvalues and diagnostics. Exit 2 on a bad "
+        "file, 1 when the data do not identify the model.",
+    )
+    p.add_argument("file", help="record file (.npz or .csv)")
+    p.add_argument("--method", required=True, choices=list(IDENTIFY_METHODS))
+    p.add_argument(
+        "--symmetric", action="store_true", help="constrain M, C, K symmetric (configuration space)"
+    )
+    p.add_argument("--json", metavar="OUT", help="also write the results as JSON to OUT")
+    p.set_defaults(func=_cmd_identify)
     return parser
 
 
