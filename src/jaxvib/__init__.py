@@ -27,8 +27,15 @@ from ._harmonic import (  # noqa: E402
 from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     ConfigurationSpace as ConfigurationSpace,
+    Identifiability as Identifiability,
     StateSpace as StateSpace,
+    identifiability as identifiability,
     identify as identify,
+)
+from ._io import (  # noqa: E402
+    RecordFileError as RecordFileError,
+    load_record as load_record,
+    save_record as save_record,
 )
 from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402
 from ._model import (  # noqa: E402
