@@ -20,6 +20,7 @@ from ._excitation import (  # noqa: E402
 )
 from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
+    Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
     StateSpace as StateSpace,
     identify as identify,

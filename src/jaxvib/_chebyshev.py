@@ -1,0 +1,190 @@
+"""Chebyshev series on a record's time span (Eqs. 15-18): least-squares fit to samples with
+an automatic degree, exact integration and differentiation by the recurrences.
+
+The time map is $\tau = (2t - t_0 - t_1)/(t_1 - t_0) \in [-1, 1]$, so
+$dt = (h/2)\,d\tau$ with $h = t_1 - t_0$. Series are coefficient arrays `(N, channels)`
+of $T_0 .. T_{N-1}$; nothing is ever converted to monomials.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jaxtyping import Array, Float, Int
+
+# Dropped terms are noise when their energy is within NOISE_Z standard deviations of
+# white noise at the floor's level (a chi-square bound).
+NOISE_Z = 3.0
+# Round-off floor of a relative RMS residual in float64.
+ROUNDOFF = 1e-14
+# The largest default number of terms is sqrt(MAX_TERMS_SQ_PER_SAMPLE * m): least squares
+# on equispaced samples stays well conditioned (cond(basis) < ~15) while N^2 / m <~ 10.
+MAX_TERMS_SQ_PER_SAMPLE = 9
+
+
+def default_terms(m: int) -> int:
+    """The default largest number of terms for m equispaced samples (static)."""
+    return int(max(2, min(m - 2, np.floor(np.sqrt(MAX_TERMS_SQ_PER_SAMPLE * m)))))
+
+
+def time_map(t: Float[Array, " m"]) -> tuple[Float[Array, " m"], Float[Array, ""]]:
+    """`(tau, h)`: the samples mapped to [-1, 1] and the span h = t[-1] - t[0]."""
+    h = t[-1] - t[0]
+    tau = (2.0 * t - (t[0] + t[-1])) / h
+    return jnp.clip(tau, -1.0, 1.0), h
+
+
+def basis(tau: Float[Array, " m"], N: int) -> Float[Array, "m N"]:
+    r"""The basis matrix $[T_0(\tau)\ \dots\ T_{N-1}(\tau)]$ by the three-term recurrence
+    $T_{k+1} = 2\tau T_k - T_{k-1}$ (well conditioned on [-1, 1]: |T_k| <= 1)."""
+    if N == 1:
+        return jnp.ones_like(tau)[:, None]
+
+    def step(carry, _):
+        tkm1, tk = carry
+        tkp1 = 2.0 * tau * tk - tkm1
+        return (tk, tkp1), tkp1
+
+    _, rest = jax.lax.scan(step, (jnp.ones_like(tau), tau), None, length=N - 2)
+    cols = jnp.concatenate([jnp.ones_like(tau)[None], tau[None], rest], axis=0)
+    return cols.T
+
+
+def evaluate(coef: Float[Array, "N c"], tau: Float[Array, " m"]) -> Float[Array, "m c"]:
+    """Values of the series `coef` at `tau`."""
+    return basis(tau, coef.shape[0]) @ coef
+
+
+def integration_matrix(N: int) -> np.ndarray:
+    r"""(N+1, N) matrix taking the coefficients of f to those of $\int_{-1}^{\tau} f$.
+
+    $\int T_0 = T_1$, $\int T_1 = T_2/4$, $\int T_k = T_{k+1}/(2(k+1)) - T_{k-1}/(2(k-1))$
+    for k >= 2; the constant term makes the integral vanish at $\tau = -1$."""
+    S = np.zeros((N + 1, N))
+    for k in range(N):
+        if k == 0:
+            S[1, 0] += 1.0
+        elif k == 1:
+            S[2, 1] += 0.25
+        else:
+            S[k + 1, k] += 1.0 / (2 * (k + 1))
+            S[k - 1, k] -= 1.0 / (2 * (k - 1))
+    # T_j(-1) = (-1)^j: subtract the value at the left end.
+    signs = (-1.0) ** np.arange(N + 1)
+    S[0] -= signs @ S
+    return S
+
+
+def differentiation_matrix(N: int) -> np.ndarray:
+    r"""(N, N) matrix taking the coefficients of f to those of $df/d\tau$:
+    $f' = \sum_k d_k T_k$ with $d_k = (2/c_k)\sum_{j>k,\ j+k\ \mathrm{odd}} j\,a_j$,
+    $c_0 = 2$, $c_k = 1$ otherwise (the inverse recurrence of the integral)."""
+    D = np.zeros((N, N))
+    for k in range(N):
+        for j in range(k + 1, N, 2):
+            D[k, j] = 2.0 * j
+        if k == 0:
+            D[k] /= 2.0
+    return D
+
+
+def integrate(coef: Float[Array, "N c"], h) -> Float[Array, "N+1 c"]:
+    """Coefficients of the integral over physical time from the record start (vanishing
+    at t0): the recurrence in tau times the chain-rule factor h/2."""
+    S = jnp.asarray(integration_matrix(coef.shape[0]))
+    return (0.5 * h) * (S @ coef)
+
+
+def differentiate(coef: Float[Array, "N c"], h) -> Float[Array, "N c"]:
+    """Coefficients of the derivative with respect to physical time (factor 2/h)."""
+    D = jnp.asarray(differentiation_matrix(coef.shape[0]))
+    return (2.0 / h) * (D @ coef)
+
+
+class SeriesFit(eqx.Module):
+    """A least-squares Chebyshev fit of sampled channels, with the residual at every number
+    of terms up to `N_max`.
+
+    **Fields:**
+
+    - `coef`: (N_max, c) coefficients; those from index `terms` on are zero.
+    - `terms`: the number of terms used (degree + 1), traced.
+    - `residual`: (c,) relative RMS residual of each channel at `terms`.
+    - `residual_by_terms`: (N_max,) the largest channel residual with 1..N_max terms.
+    - `converged`: whether the residual reached the floor (noise or round-off) with a
+      plateau of spare terms above `terms`.
+    """
+
+    coef: Float[Array, "N c"]
+    terms: Int[Array, ""]
+    residual: Float[Array, " c"]
+    residual_by_terms: Float[Array, " N"]
+    converged: jax.Array
+
+
+def fit(
+    tau: Float[Array, " m"],
+    y: Float[Array, "m c"],
+    w: Float[Array, " m"],
+    N_max: int,
+    terms: int | None = None,
+    tol: float | None = None,
+) -> SeriesFit:
+    r"""Least-squares Chebyshev fit of every column of `y` (Eq. 15), through one QR of the
+    weighted basis matrix, which gives the fit and its residual for every number of terms.
+
+    The relative residual with N terms is
+    $\rho_c(N) = \sqrt{\|r_c\|^2 / (m - N)} / \mathrm{rms}(y_c)$ (an estimate of the
+    noise-to-signal ratio once the series has converged). With `terms=None` the number of
+    terms is the smallest N at which every channel is within `PLATEAU_SLACK` of the
+    floor $\rho_c(N_{max})$ (or at round-off). The fit is flagged not converged when that
+    N leaves no plateau (fewer than max(4, N_max / 5) spare terms): the residual was
+    still falling at the largest degree, as for discontinuous signals; or when `tol`
+    is given and some $\rho_c$ exceeds it.
+    """
+    sw = jnp.sqrt(w)
+    Phi = basis(tau, N_max) * sw[:, None]
+    yw = y * sw[:, None]
+    Q, R = jnp.linalg.qr(Phi, mode="reduced")
+    g = Q.T @ yw  # (N_max, c)
+    # ||residual||^2 with N terms = floor + the energy of the dropped terms N..N_max-1:
+    # tail sums of g^2, free of the cancellation in ||y||^2 - sum(g^2).
+    floor2 = jnp.sum((yw - Q @ g) ** 2, axis=0)
+    tail = jnp.cumsum((g**2)[::-1], axis=0)[::-1]  # tail[N] = sum_{k >= N} g_k^2
+    dropped = jnp.concatenate([tail[1:], jnp.zeros((1, g.shape[1]))])  # with N = 1..N_max
+    m_eff = jnp.sum(w > 0)
+    ms = jnp.sum(yw**2, axis=0) / jnp.maximum(m_eff, 1)
+    Ns = jnp.arange(1, N_max + 1)
+    dof = jnp.maximum(m_eff - Ns, 1)
+    scale = jnp.where(ms > 0, jnp.sqrt(ms), 1.0)
+    rho = jnp.sqrt((floor2[None, :] + dropped) / dof[:, None]) / scale[None, :]  # (N, c)
+    # Dropped terms count as noise when their energy is within NOISE_Z standard
+    # deviations of what white noise of the floor's variance puts there, or at round-off.
+    sigma2 = floor2 / jnp.maximum(m_eff - N_max, 1)
+    k = (N_max - Ns).astype(yw.dtype)[:, None]
+    allowed = k * sigma2[None, :] * (1 + NOISE_Z * jnp.sqrt(2 / jnp.maximum(k, 1)))
+    allowed = allowed + (ROUNDOFF * scale[None, :]) ** 2 * m_eff
+    ok = dropped <= allowed
+    first = jnp.argmax(ok, axis=0) + 1  # per channel, 1-based number of terms
+    auto = jnp.max(first)
+    N = auto if terms is None else jnp.asarray(terms)
+    plateau = max(4, N_max // 5)
+    at = jnp.clip(N - 1, 0, N_max - 1)
+    converged = (auto <= N_max - plateau) & jnp.all(ok[at])
+    if tol is not None:
+        converged = converged & jnp.all(rho[at] <= tol)
+    # Coefficients of the leading N terms: the triangular solve of the leading block,
+    # written with masks so that N may be traced (a static shape, N_max).
+    idx = jnp.arange(N_max)
+    keep = idx < N
+    Rm = jnp.where(keep[:, None] & keep[None, :], R, jnp.eye(N_max))
+    gm = jnp.where(keep[:, None], g, 0.0)
+    coef = jsl.solve_triangular(Rm, gm, lower=False)
+    return SeriesFit(
+        coef=coef,
+        terms=N,
+        residual=rho[at],
+        residual_by_terms=jnp.max(rho, axis=1),
+        converged=converged,
+    )
