@@ -1,4 +1,4 @@
-"""Chebyshev series on a record's time span (Eqs. 15-18): least-squares fit to samples with
+r"""Chebyshev series on a record's time span (Eqs. 15-18): least-squares fit to samples with
 an automatic degree, exact integration and differentiation by the recurrences.
 
 The time map is $\tau = (2t - t_0 - t_1)/(t_1 - t_0) \in [-1, 1]$, so
@@ -137,8 +137,9 @@ def fit(
     The relative residual with N terms is
     $\rho_c(N) = \sqrt{\|r_c\|^2 / (m - N)} / \mathrm{rms}(y_c)$ (an estimate of the
     noise-to-signal ratio once the series has converged). With `terms=None` the number of
-    terms is the smallest N at which every channel is within `PLATEAU_SLACK` of the
-    floor $\rho_c(N_{max})$ (or at round-off). The fit is flagged not converged when that
+    terms is the smallest N at which, in every channel, the energy of the dropped terms
+    N..N_max-1 is what white noise at the floor's level puts there (within `NOISE_Z`
+    standard deviations of the chi-square count) or below round-off (`ROUNDOFF`). The fit is flagged not converged when that
     N leaves no plateau (fewer than max(4, N_max / 5) spare terms): the residual was
     still falling at the largest degree, as for discontinuous signals; or when `tol`
     is given and some $\rho_c$ exceeds it.
