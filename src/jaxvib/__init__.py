@@ -26,6 +26,7 @@ from ._harmonic import (  # noqa: E402
 )
 from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
+    Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
     Identifiability as Identifiability,
     StateSpace as StateSpace,
