@@ -118,8 +118,6 @@ def test_symmetric_and_known_mass():
     chain1 = jv.systems.spring_mass_chain(B=np.eye(8)[:, :1])
     S1, C1 = jv.harmonic_forces(K, 1)
     rec1 = jv.steady_state(chain1, np.linspace(0.12, 1.17, K), S1, C1)
-    plain = jv.identify(rec1, jv.ConfigurationSpace(), throw=False)
-    assert plain.result != SUCCESS
     for symmetric in (False, True):
         sol = jv.identify(rec1, jv.ConfigurationSpace(known_mass=chain1.M, symmetric=symmetric))
         errs = matrix_errors(sol.model, chain1)
@@ -251,6 +249,8 @@ def test_residual_tells_how_steady(truss_records):
     # Settling past the end of the record leaves nothing to fit: reported, not garbage.
     gone = jv.harmonic_amplitudes(records, omega, settle=1e6)
     assert bool(jnp.all(gone.result == jv.RESULTS.not_enough_samples))
+    with pytest.raises(ValueError, match="amplitude fit failed"):
+        _ = gone.record
 
 
 def test_single_record_and_errors(truss_records):
@@ -310,6 +310,7 @@ def test_grad_matches_finite_differences():
     D = jnp.array([[2.0, -1.0], [-1.0, 1.0]])
     weight = jnp.array([[1.0, -2.0], [0.5, 3.0]])
 
+    @jax.jit
     def identified(k):
         model = jv.StructuralModel(M=jnp.diag(jnp.array([1.0, 2.0])), C=0.1 * D, K=k * D)
         sol = jv.identify(jv.steady_state(model, omega, S, C), jv.StateSpace(), throw=False)

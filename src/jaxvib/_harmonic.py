@@ -139,7 +139,19 @@ class HarmonicAmplitudes(eqx.Module):
 
     @property
     def record(self) -> SteadyStateRecord:
-        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows."""
+        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows.
+
+        Outside transforms, raises `ValueError` when a fit failed (see `result`), so failed
+        amplitudes never reach an identification silently."""
+        code = self.result._value
+        if concrete(code):
+            bad = np.flatnonzero(np.atleast_1d(np.asarray(code)) != RESULTS.successful._value)
+            if bad.size:
+                first = int(np.atleast_1d(np.asarray(code))[bad[0]])
+                raise ValueError(
+                    f"The amplitude fit failed for record(s) {', '.join(str(b) for b in bad)}: "
+                    f"{RESULTS._index_to_message[first]} Check `settle` and the record length."
+                )
         lead = lambda x, d: x[None] if x.ndim == d else x
         B = self.B if self.B.ndim == 2 else self.B[0]
         return SteadyStateRecord(
@@ -281,8 +293,10 @@ def harmonic_amplitudes(
     ```python
     omega = jnp.arange(30) * 0.01 + 0.6
     S, C = jaxvib.harmonic_forces(30, model.r)
-    exc = jaxvib.Harmonic(jnp.hypot(S, C), omega[:, None], jnp.arctan2(C, S))  # K tests
-    records = eqx.filter_vmap(lambda e: jaxvib.simulate(model, e, ts))(exc)
+    tests = eqx.filter_vmap(jaxvib.Harmonic)(jnp.hypot(S, C), omega, jnp.arctan2(C, S))
+    t_s = jaxvib.settling_time(model)  # start sampling once the transient has decayed
+    ts = jnp.concatenate([jnp.zeros(1), t_s + jnp.linspace(0.0, 20.0, 41)])
+    records = eqx.filter_vmap(lambda e: jaxvib.simulate(model, e, ts))(tests)
     amps = jaxvib.harmonic_amplitudes(records, omega, model=model)
     jaxvib.identify(amps.record, jaxvib.ConfigurationSpace())
     ```
