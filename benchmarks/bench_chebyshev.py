@@ -41,7 +41,10 @@ def _cases(quick: bool):
     ]
     if not quick:
         sweep = jv.SweptSine(
-            jnp.ones(8), rng.uniform(0.05, 0.4, 8), rng.uniform(1.0, 1.6, 8), 40.0,
+            jnp.ones(8),
+            rng.uniform(0.05, 0.4, 8),
+            rng.uniform(1.0, 1.6, 8),
+            40.0,
             rng.uniform(0, 2 * np.pi, 8),
         )
         cases.append(("truss, 8 swept sines", jv.systems.plane_truss(), sweep, 40.0, 1201))
@@ -69,8 +72,12 @@ def _time(fn, reps: int) -> float:
 def main(quick: bool = False) -> str:
     levels = (0.0, 0.01) if quick else (0.0, 0.001, 0.01)
     keys = 2 if quick else 5
-    methods = ("Chebyshev (a, f)", "StateSpace (trapz)", "ConfigurationSpace (trapz)",
-               "StateSpace (exact x, v)")
+    methods = (
+        "Chebyshev (a, f)",
+        "StateSpace (trapz)",
+        "ConfigurationSpace (trapz)",
+        "StateSpace (exact x, v)",
+    )
     rows, timing = [], []
     rng = np.random.default_rng(1)
     for label, model, exc, T, m in _cases(quick):
@@ -102,7 +109,10 @@ def main(quick: bool = False) -> str:
                         degrees.append(int(sol.stats["degree"]))
                 if sigma == 0 and not timing_done(timing, label):
                     ts = {
-                        name: _time(lambda d=d, i=i: jv.identify(d, i, throw=False).model, 3 if quick else 10)
+                        name: _time(
+                            lambda d=d, i=i: jv.identify(d, i, throw=False).model,
+                            3 if quick else 10,
+                        )
                         for name, (d, i) in runs.items()
                     }
                     timing.append((label, ts))

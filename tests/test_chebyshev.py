@@ -7,9 +7,8 @@ import pytest
 from numpy.polynomial import chebyshev as npcheb
 
 import jaxvib as jv
-from jaxvib import _chebyshev as cheb
-
 from helpers import rel_err
+from jaxvib import _chebyshev as cheb
 
 # Noise-free identification through the series: the "<= 1e-7 relative" (the
 # series and its integrals carry round-off of ~1e-14 relative into a regression with
@@ -26,7 +25,9 @@ def chain():
     model = jv.systems.spring_mass_chain(B=np.eye(8)[:, 7:8])
     rng = np.random.default_rng(1)
     x0, v0 = 0.1 * rng.normal(size=8), 0.1 * rng.normal(size=8)
-    rec = jv.simulate(model, jv.Harmonic(jnp.ones(1), 0.5), jnp.linspace(0.0, 60.0, 801), x0=x0, v0=v0)
+    rec = jv.simulate(
+        model, jv.Harmonic(jnp.ones(1), 0.5), jnp.linspace(0.0, 60.0, 801), x0=x0, v0=v0
+    )
     return model, rec, x0, v0
 
 
@@ -37,7 +38,10 @@ def truss():
     rng = np.random.default_rng(0)
     T = 40.0
     exc = jv.SweptSine(
-        jnp.ones(8), rng.uniform(0.05, 0.4, 8), rng.uniform(1.0, 1.6, 8), T,
+        jnp.ones(8),
+        rng.uniform(0.05, 0.4, 8),
+        rng.uniform(1.0, 1.6, 8),
+        T,
         rng.uniform(0, 2 * np.pi, 8),
     )
     x0, v0 = 0.1 * rng.normal(size=8), 0.1 * rng.normal(size=8)
@@ -106,7 +110,9 @@ def test_series_recurrences_match_numpy():
         cheb.differentiation_matrix(9) @ c, np.r_[npcheb.chebder(c), np.zeros((1, 2))], atol=1e-13
     )
     tau = np.linspace(-1, 1, 50)
-    np.testing.assert_allclose(cheb.basis(jnp.asarray(tau), 9), npcheb.chebvander(tau, 8), atol=1e-14)
+    np.testing.assert_allclose(
+        cheb.basis(jnp.asarray(tau), 9), npcheb.chebvander(tau, 8), atol=1e-14
+    )
     # Physical-time chain rule: d/dt of the integral over t returns the series.
     h = 7.0
     back = cheb.differentiate(cheb.integrate(jnp.asarray(c), h), h)

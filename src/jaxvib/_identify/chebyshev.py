@@ -119,7 +119,9 @@ class Chebyshev(AbstractIdentifier):
             if val is not None and (not isinstance(val, int | np.integer) or val < 0):
                 raise ValueError(f"`{name}` must be a non-negative int or None, got {val!r}.")
         if self.quantity is not None and self.quantity not in _QUANTITIES:
-            raise ValueError(f"`quantity` must be one of {_QUANTITIES} or None, got {self.quantity!r}.")
+            raise ValueError(
+                f"`quantity` must be one of {_QUANTITIES} or None, got {self.quantity!r}."
+            )
         if not 0 <= self.edge < 0.5:
             raise ValueError(f"`edge` must be in [0, 0.5), got {self.edge!r}.")
         if self.tol is not None and not self.tol > 0:
@@ -171,7 +173,7 @@ class Chebyshev(AbstractIdentifier):
 
     def _setup(self, rec: TimeRecord) -> _Setup:
         q = self._which(rec)
-        m, n = rec.m, rec.n
+        m = rec.m
         terms, N_max = self._terms(m, q)
         w = jnp.ones(m) if rec.weights is None else rec.weights
         tau, h = cheb.time_map(rec.t)
@@ -252,9 +254,7 @@ class Chebyshev(AbstractIdentifier):
         data_ok = finite(rec.x, rec.v, rec.a, rec.f)
         lst = _lstsq.result_code(sol, n_samples, data_ok, forces_ok)
         fatal = (lst == RESULTS.nonfinite_data) | (lst == RESULTS.not_enough_samples)
-        result = RESULTS.where(
-            st.series.converged | fatal, lst, RESULTS.series_not_converged
-        )
+        result = RESULTS.where(st.series.converged | fatal, lst, RESULTS.series_not_converged)
         stats = _lstsq.stats(sol, n_samples)
         stats.update(
             expansion_residual=jnp.max(st.series.residual),
@@ -291,3 +291,9 @@ class Chebyshev(AbstractIdentifier):
         rows = Rows(x=st.y, v=st.y1, a=st.a, f=rec.f, B=rec.B, w=st.w)
         Zw = np.asarray(st.Z) * np.sqrt(np.asarray(st.w))[:, None]
         return explain_regression(solution, rows, Zw, self._labels(rec, q), "Chebyshev")
+
+
+# What `jaxvib identify FILE --method NAME` builds (the CLI composes the public API only):
+# Chebyshev() reads acceleration-only records (t, a, f, B); velocity- or displacement-only
+# records work too (the quantity is inferred from the record).
+CLI_METHODS = {"chebyshev": Chebyshev}

@@ -32,7 +32,10 @@ def _cases():
     beam = systems.cantilever_beam(actuators=[3.0])
     truss = systems.plane_truss()
     sweep = SweptSine(
-        jnp.ones(8), rng.uniform(0.05, 0.4, 8), rng.uniform(1.0, 1.6, 8), 40.0,
+        jnp.ones(8),
+        rng.uniform(0.05, 0.4, 8),
+        rng.uniform(1.0, 1.6, 8),
+        40.0,
         rng.uniform(0, 2 * np.pi, 8),
     )
     bang = BangBang(jnp.ones(8), np.linspace(0.2, 1.0, 8), rng.uniform(0, 2 * np.pi, 8))
@@ -67,8 +70,10 @@ def run() -> Report:
         res = float(sol.stats["expansion_residual"])
         deg = int(sol.stats["degree"])
         flagged = sol.result == RESULTS.series_not_converged
-        word = "series_not_converged" if flagged else (
-            "successful" if sol.result == RESULTS.successful else "failed"
+        word = (
+            "series_not_converged"
+            if flagged
+            else ("successful" if sol.result == RESULTS.successful else "failed")
         )
         rep.lines.append(
             f"{label:<26} {deg:6d} {res:9.2e} {eK:9.2e} {eC:9.2e} {ex:9.2e} {ev:9.2e} "
