@@ -8,8 +8,8 @@ swept sines, both from a nonzero initial state, accelerations corrupted by Gauss
 accelerations, started from the TRUE x0, v0 (an advantage the Chebyshev identifier does
 not get: it estimates them); and, as a reference, `StateSpace` with the exact x, v (only
 the accelerations noisy). Errors are medians over the keys of ||E - T|| / ||T|| for
-M^-1 K and M^-1 C. Times are per identification (jitted, after warm-up), as ratios to
-Chebyshev in the same run.
+M^-1 K and M^-1 C. Times are per identification (jitted, after warm-up, best of the
+repetitions), as ratios to Chebyshev in the same run.
 """
 
 import time
@@ -62,11 +62,14 @@ def _errors(model, ref):
 
 
 def _time(fn, reps: int) -> float:
+    # Best of `reps` single calls: the least disturbed by other load on a shared machine.
     jax.block_until_ready(fn())
-    t0 = time.perf_counter()
+    best = np.inf
     for _ in range(reps):
+        t0 = time.perf_counter()
         jax.block_until_ready(fn())
-    return (time.perf_counter() - t0) / reps
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def main(quick: bool = False) -> str:
@@ -111,7 +114,7 @@ def main(quick: bool = False) -> str:
                     ts = {
                         name: _time(
                             lambda d=d, i=i: jv.identify(d, i, throw=False).model,
-                            3 if quick else 10,
+                            5 if quick else 20,
                         )
                         for name, (d, i) in runs.items()
                     }
@@ -131,7 +134,9 @@ def main(quick: bool = False) -> str:
         cells = " | ".join(f"{med[k][0]:.2e} / {med[k][1]:.2e}" for k in methods)
         out.append(f"| {label} | {sigma:.1%} | {deg} | {cells} |")
     out.append("")
-    out.append("Time per identification, ratio to Chebyshev (same run, jitted, after warm-up):")
+    out.append(
+        "Time per identification (best of the repetitions), ratio to Chebyshev (same run, jitted, after warm-up):"
+    )
     out.append("")
     out.append("| case | Chebyshev (ms) | " + " | ".join(methods[1:]) + " |")
     out.append("|---|---|" + "---|" * (len(methods) - 1))

@@ -139,10 +139,11 @@ def fit(
     noise-to-signal ratio once the series has converged). With `terms=None` the number of
     terms is the smallest N at which, in every channel, the energy of the dropped terms
     N..N_max-1 is what white noise at the floor's level puts there (within `NOISE_Z`
-    standard deviations of the chi-square count) or below round-off (`ROUNDOFF`). The fit is flagged not converged when that
-    N leaves no plateau (fewer than max(4, N_max / 5) spare terms): the residual was
-    still falling at the largest degree, as for discontinuous signals; or when `tol`
-    is given and some $\rho_c$ exceeds it.
+    standard deviations of the chi-square count) or below round-off (`ROUNDOFF`). The
+    fit is flagged not converged when that N leaves no plateau (fewer than
+    max(4, N_max / 5) spare terms): the residual was still falling at the largest degree,
+    as for discontinuous signals; when a fixed `terms` leaves more than noise in the
+    dropped terms; or when `tol` is given and some $\rho_c$ exceeds it.
     """
     sw = jnp.sqrt(w)
     Phi = basis(tau, N_max) * sw[:, None]

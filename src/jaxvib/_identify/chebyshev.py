@@ -67,11 +67,14 @@ class Chebyshev(AbstractIdentifier):
       (no integration constants); both initial conditions are the series at $t_0$.
 
     **Degree.** `degree=None` picks it from the data: the smallest degree at which the
-    expansion residual (relative RMS, per channel) reaches the floor the basis can reach
-    (the noise level, or round-off for exact data) within 5%. Up to `max_degree` (default
-    $\lfloor\sqrt{9m}\rfloor - 1$ for m samples, where least squares on equispaced samples
-    stays well conditioned; a static number, so this works under `jax.jit` and
-    `jax.vmap`). The series counts as converged when the residual stops falling with at
+    expansion residual (relative RMS, per channel) reaches the floor the basis can reach,
+    the noise level or round-off for exact data (precisely: the dropped terms hold no
+    more energy than white noise at the floor's level, within three standard deviations
+    of the chi-square count). One QR of the basis matrix gives the residual at every
+    degree up to `max_degree` (default $\lfloor\sqrt{9m}\rfloor - 1$ for m samples, where
+    least squares on equispaced samples stays well conditioned); that bound is static and
+    the choice is made with masks, so the automatic degree works under `jax.jit` and
+    `jax.vmap` too (gradients flow at the chosen degree). The series counts as converged when the residual stops falling with at
     least max(4, N_max/5) spare terms; otherwise (a discontinuous signal such as the
     response to bang-bang forcing) the result is `RESULTS.series_not_converged`.
     `stats` has `expansion_residual` (largest channel), `expansion_residuals`,
