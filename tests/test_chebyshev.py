@@ -141,15 +141,17 @@ def test_transforms(chain):
 
     K = jax.jit(minvk)(base.a)
     assert rel_err(K, ref.MinvK) <= SERIES_RTOL
-    # vmap over two records (the same accelerations, scaled with their forces).
+    # vmap over two records (the same accelerations, scaled with their forces), with the
+    # automatic degree: the choice is made by masks inside the trace.
     scales = jnp.array([1.0, 2.0])
 
     def batch(s):
         r = jv.TimeRecord(t=base.t, a=s * base.a, f=s * base.f, B=base.B)
-        sol = jv.identify(r, ident, throw=False)
-        return sol.model.MinvK, sol.initial_conditions[1]
+        sol = jv.identify(r, jv.Chebyshev(), throw=False)
+        return sol.model.MinvK, sol.initial_conditions[1], sol.stats["degree"]
 
-    Ks, v0s = jax.vmap(batch)(scales)
+    Ks, v0s, degs = jax.vmap(batch)(scales)
+    assert int(degs[0]) == int(degs[1])
     assert rel_err(Ks[1], ref.MinvK) <= SERIES_RTOL
     np.testing.assert_allclose(v0s[1], 2 * v0s[0], rtol=1e-8)
     # grad of trace(M^-1 K) w.r.t. a perturbation of the accelerations, against central
