@@ -7,9 +7,8 @@ import pytest
 from numpy.polynomial import chebyshev as npcheb
 
 import jaxvib as jv
-from jaxvib import _chebyshev as cheb
-
 from helpers import rel_err
+from jaxvib import _chebyshev as cheb
 
 # Noise-free identification through the series: the "<= 1e-7 relative" (the
 # series and its integrals carry round-off of ~1e-14 relative into a regression with
@@ -26,7 +25,9 @@ def chain():
     model = jv.systems.spring_mass_chain(B=np.eye(8)[:, 7:8])
     rng = np.random.default_rng(1)
     x0, v0 = 0.1 * rng.normal(size=8), 0.1 * rng.normal(size=8)
-    rec = jv.simulate(model, jv.Harmonic(jnp.ones(1), 0.5), jnp.linspace(0.0, 60.0, 801), x0=x0, v0=v0)
+    rec = jv.simulate(
+        model, jv.Harmonic(jnp.ones(1), 0.5), jnp.linspace(0.0, 60.0, 801), x0=x0, v0=v0
+    )
     return model, rec, x0, v0
 
 
@@ -37,7 +38,10 @@ def truss():
     rng = np.random.default_rng(0)
     T = 40.0
     exc = jv.SweptSine(
-        jnp.ones(8), rng.uniform(0.05, 0.4, 8), rng.uniform(1.0, 1.6, 8), T,
+        jnp.ones(8),
+        rng.uniform(0.05, 0.4, 8),
+        rng.uniform(1.0, 1.6, 8),
+        T,
         rng.uniform(0, 2 * np.pi, 8),
     )
     x0, v0 = 0.1 * rng.normal(size=8), 0.1 * rng.normal(size=8)
@@ -106,7 +110,9 @@ def test_series_recurrences_match_numpy():
         cheb.differentiation_matrix(9) @ c, np.r_[npcheb.chebder(c), np.zeros((1, 2))], atol=1e-13
     )
     tau = np.linspace(-1, 1, 50)
-    np.testing.assert_allclose(cheb.basis(jnp.asarray(tau), 9), npcheb.chebvander(tau, 8), atol=1e-14)
+    np.testing.assert_allclose(
+        cheb.basis(jnp.asarray(tau), 9), npcheb.chebvander(tau, 8), atol=1e-14
+    )
     # Physical-time chain rule: d/dt of the integral over t returns the series.
     h = 7.0
     back = cheb.differentiate(cheb.integrate(jnp.asarray(c), h), h)
@@ -135,15 +141,17 @@ def test_transforms(chain):
 
     K = jax.jit(minvk)(base.a)
     assert rel_err(K, ref.MinvK) <= SERIES_RTOL
-    # vmap over two records (the same accelerations, scaled with their forces).
+    # vmap over two records (the same accelerations, scaled with their forces), with the
+    # automatic degree: the choice is made by masks inside the trace.
     scales = jnp.array([1.0, 2.0])
 
     def batch(s):
         r = jv.TimeRecord(t=base.t, a=s * base.a, f=s * base.f, B=base.B)
-        sol = jv.identify(r, ident, throw=False)
-        return sol.model.MinvK, sol.initial_conditions[1]
+        sol = jv.identify(r, jv.Chebyshev(), throw=False)
+        return sol.model.MinvK, sol.initial_conditions[1], sol.stats["degree"]
 
-    Ks, v0s = jax.vmap(batch)(scales)
+    Ks, v0s, degs = jax.vmap(batch)(scales)
+    assert int(degs[0]) == int(degs[1])
     assert rel_err(Ks[1], ref.MinvK) <= SERIES_RTOL
     np.testing.assert_allclose(v0s[1], 2 * v0s[0], rtol=1e-8)
     # grad of trace(M^-1 K) w.r.t. a perturbation of the accelerations, against central
