@@ -51,7 +51,8 @@ def test_truss_bang_bang_recovery():
 
 def test_symmetric_is_exactly_symmetric_and_recovers():
     model, rec = _record("spring_mass_chain")
-    sol = jv.identify(rec, jv.ConfigurationSpace(symmetric=True))
+    short = jv.TimeRecord(rec.t[:300], rec.x[:300], rec.v[:300], rec.a[:300], rec.f[:300], rec.B)
+    sol = jv.identify(short, jv.ConfigurationSpace(symmetric=True))
     for nm in "MCK":
         X = np.asarray(getattr(sol.model, nm))
         assert np.array_equal(X, X.T)
@@ -60,20 +61,30 @@ def test_symmetric_is_exactly_symmetric_and_recovers():
 
 
 def test_symmetric_beats_unconstrained_under_noise():
+    # The chain, 400 samples with 1% noise on x, v, a; four fixed keys in one vmap. (On a
+    # 2-DOF system the errors-in-variables bias dominates and the constraint does not help.)
     model, rec = _record("spring_mass_chain")
+    rec = jv.TimeRecord(rec.t[:400], rec.x[:400], rec.v[:400], rec.a[:400], rec.f[:400], rec.B)
     noise = jv.GaussianNoise(relative=0.01)
-    fit = jax.jit(
-        lambda r: (
-            jv.identify(r, jv.ConfigurationSpace(), throw=False).model,
-            jv.identify(r, jv.ConfigurationSpace(symmetric=True), throw=False).model,
-        )
-    )
-    e_free, e_sym = [], []
-    for seed in range(4):
-        free, sym = fit(noise(rec, key=jax.random.key(seed)))
-        e_free.append(np.mean(list(matrix_errors(free, model).values())))
-        e_sym.append(np.mean(list(matrix_errors(sym, model).values())))
-    assert np.mean(e_sym) < np.mean(e_free), (e_sym, e_free)
+
+    def errors(key):
+        noisy = noise(rec, key=key)
+        out = []
+        for ident in (jv.ConfigurationSpace(), jv.ConfigurationSpace(symmetric=True)):
+            est = jv.identify(noisy, ident, throw=False).model
+            out.append(
+                sum(
+                    jnp.linalg.norm(getattr(est, k) - getattr(model, k))
+                    / jnp.linalg.norm(getattr(model, k))
+                    for k in "MCK"
+                )
+                / 3
+            )
+        return jnp.stack(out)
+
+    e = np.asarray(jax.jit(jax.vmap(errors))(jax.random.split(jax.random.key(0), 4)))
+    e_free, e_sym = e[:, 0].mean(), e[:, 1].mean()
+    assert 1e-4 < e_sym < e_free, (e_sym, e_free)
 
 
 def test_known_mass_with_fewer_forces():

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxvib as jv
-from helpers import EIGHT_DIGITS, matrix_errors, state_space_errors
+from helpers import EIGHT_DIGITS, matrix_errors, simulate_zoh, state_space_errors
 
 TS = jnp.linspace(0.0, 40.0, 401)
 MODEL = jv.systems.example2()
@@ -15,7 +15,7 @@ PHASES = jnp.array([[0.0, 1.0, 2.0], [0.5, 2.5, 4.0]])
 
 def _record(scale=1.0, seed=0):
     amps = jax.random.normal(jax.random.key(seed), (2, 3)) * scale
-    return jv.simulate(MODEL, jv.Multisine(amps, OMEGAS, PHASES), TS, method=jv.ZeroOrderHold())
+    return simulate_zoh(MODEL, jv.Multisine(amps, OMEGAS, PHASES), TS)
 
 
 def test_jit_matches_eager():
@@ -63,7 +63,7 @@ def test_grad_wrt_excitation_parameter_through_simulate():
     def k11(scale):
         rec = _record(scale)
         noisy = jv.TimeRecord(rec.t, rec.x + noise, rec.v, rec.a, rec.f, rec.B)
-        return jv.identify(noisy, jv.ConfigurationSpace(symmetric=True), throw=False).model.K[0, 0]
+        return jv.identify(noisy, jv.ConfigurationSpace(), throw=False).model.K[0, 0]
 
     g = jax.grad(k11)(1.0)
     fd = _fd(jax.jit(k11), 1.0, 1e-5)

@@ -19,6 +19,15 @@ class StateSpace(AbstractIdentifier):
     the r applied force channels; r may be 1, provided the single waveform is rich enough
     to excite every mode. Works on `TimeRecord`s and `SteadyStateRecord`s (Eq. 32).
 
+    How many forces: the spring-mass chain and the cantilever beam identify from one force
+    at the free end (e.g. a multisine or swept sine). The free-free plane truss needs at
+    least three: its zero eigenvalue has geometric multiplicity 3 (rigid-body modes), so
+    (A, B) is controllable only when the forces' rigid-body resultants (Fx, Fy, moment)
+    are independent; 32 of the 56 three-force placements and 64 of the 70 four-force ones
+    qualify, every five-force placement does (the paper's "minimum of five"). Single
+    frequency sines never suffice there (the rigid-body motion follows the inputs); use
+    [`jaxvib.identifiability`][] to plan.
+
     **Arguments:** `rcond` (rank threshold relative to the largest singular value after
     column scaling).
     """
