@@ -110,3 +110,23 @@ def test_unidentifiable_record_exits_1_with_explanation(tmp_path, capsys, record
     rc = main(["identify", str(tmp_path / "short.npz"), "--method", "configuration-space"])
     err = capsys.readouterr().err
     assert rc == 1 and "record at least 6 samples" in err
+
+
+def test_chebyshev_method_reads_acceleration_only_file(tmp_path, capsys):
+    # An acceleration-only record (t, a, f, B): the Chebyshev method needs nothing else and
+    # prints the estimated initial conditions.
+    model = jv.systems.spring_mass_chain(B=np.eye(8)[:, 7:8])
+    x0 = 0.1 * np.arange(1, 9) / 8
+    rec = jv.simulate(model, jv.Harmonic(jnp.ones(1), 0.5), jnp.linspace(0.0, 60.0, 801), x0=x0)
+    path = tmp_path / "acc.npz"
+    np.savez(path, t=rec.t, a=rec.a, f=rec.f, B=rec.B)
+    out_json = tmp_path / "out.json"
+    assert main(["identify", str(path), "--method", "chebyshev", "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert "MinvK" in out and "initial displacement" in out
+    data = json.loads(out_json.read_text())
+    np.testing.assert_allclose(data["initial_conditions"]["x0"], x0, atol=1e-8)
+    ref = jv.StateSpaceModel.from_structural(model)
+    np.testing.assert_allclose(
+        np.asarray(data["matrices"]["MinvK"]), np.asarray(ref.MinvK), rtol=0, atol=1e-7
+    )

@@ -44,9 +44,19 @@ def _state_space(args):
     return StateSpace()
 
 
+def _chebyshev(args):
+    from . import Chebyshev
+
+    if args.symmetric:
+        raise ValueError("--symmetric applies only to --method configuration-space.")
+    return Chebyshev()
+
+
+# (identifier factory, matrices to print, quantities the file must hold)
 IDENTIFY_METHODS = {
-    "configuration-space": (_configuration_space, ("M", "C", "K")),
-    "state-space": (_state_space, ("MinvK", "MinvC", "D1")),
+    "configuration-space": (_configuration_space, ("M", "C", "K"), ("x", "v", "a", "f")),
+    "state-space": (_state_space, ("MinvK", "MinvC", "D1"), ("x", "v", "a", "f")),
+    "chebyshev": (_chebyshev, ("MinvK", "MinvC", "D1"), ("a", "f")),
 }
 
 
@@ -58,9 +68,9 @@ def _cmd_identify(args) -> int:
     from . import IdentificationError, identify, load_record
 
     try:
-        make, names = IDENTIFY_METHODS[args.method]
+        make, names, required = IDENTIFY_METHODS[args.method]
         identifier = make(args)
-        record = load_record(args.file)
+        record = load_record(args.file, require=required)
     except ValueError as e:
         print(f"jaxvib identify: error: {e}", file=sys.stderr)
         return 2
@@ -93,6 +103,11 @@ def _cmd_identify(args) -> int:
         print(f"  {z.real:+.8e} {z.imag:+.8e}j")
     w = np.asarray(model.natural_frequencies())
     print("natural frequencies (rad/s): " + " ".join(f"{x:.6f}" for x in w))
+    ics = None
+    if sol.initial_conditions is not None:
+        ics = [np.asarray(q).tolist() for q in sol.initial_conditions]
+        print("estimated initial displacement x0: " + " ".join(f"{q:.6g}" for q in ics[0]))
+        print("estimated initial velocity v0:     " + " ".join(f"{q:.6g}" for q in ics[1]))
     if args.json:
         out = {
             "file": str(args.file),
@@ -103,6 +118,7 @@ def _cmd_identify(args) -> int:
             "matrices": {nm: np.asarray(getattr(model, nm)).tolist() for nm in names},
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
+            "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
         }
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
