@@ -86,10 +86,11 @@ def check_times(t, name: str = "t") -> None:
         raise ValueError(f"`{name}` must hold at least 2 sample times, got {t.shape[0]}.")
     check_finite(t, name)
     if concrete(t):
-        d = np.diff(np.asarray(t))
+        tn = np.asarray(t)
+        d = np.diff(tn)
         if np.any(d <= 0):
             i = int(np.argmax(d <= 0))
             raise ValueError(
-                f"`{name}` must be strictly increasing; {name}[{i + 1}] = {float(t[i + 1])!r} "
-                f"follows {name}[{i}] = {float(t[i])!r}. Sort the record or drop duplicates."
+                f"`{name}` must be strictly increasing; {name}[{i + 1}] = {float(tn[i + 1])!r} "
+                f"follows {name}[{i}] = {float(tn[i])!r}. Sort the record or drop duplicates."
             )

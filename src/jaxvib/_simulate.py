@@ -42,51 +42,73 @@ class Diffrax(AbstractSimulator):
     max_steps: int | None = eqx.field(static=True, default=None)
 
     def integrate(self, model, excitation, ts, x0, v0):
-        n = model.n
-        factor = jsl.cho_factor(model.M, lower=True)
-
-        def field(t, y, args):
-            M_factor, C, K, B, exc = args
-            x, v = y[:n], y[n:]
-            acc = jsl.cho_solve(M_factor, B @ exc(t) - C @ v - K @ x)
-            return jnp.concatenate([v, acc])
-
-        jumps = excitation.jump_times(ts[0], ts[-1])
-        controller = diffrax.ClipStepSizeController(
-            diffrax.PIDController(rtol=self.rtol, atol=self.atol),
-            step_ts=ts,
-            jump_ts=jumps,
-        )
+        # Python floats when the times are known: under an outer jit, even indexing a
+        # constant array gives a tracer, and BangBang would then demand max_switches.
+        t = np.asarray(ts) if concrete(ts) else ts
+        jumps = excitation.jump_times(t[0], t[-1])
         max_steps = self.max_steps
         if max_steps is None:
             max_steps = _default_max_steps(model, ts, jumps)
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(field),
-            self.solver,
-            t0=ts[0],
-            t1=ts[-1],
-            dt0=None,
-            y0=jnp.concatenate([x0, v0]),
-            args=(factor, model.C, model.K, model.B, excitation),
-            saveat=diffrax.SaveAt(ts=ts),
-            stepsize_controller=controller,
-            max_steps=max_steps,
-        )
-        ys = sol.ys
-        return ys[:, :n], ys[:, n:], excitation.sample(ts)
+        return _diffrax_solve(self, model, excitation, ts, x0, v0, jumps, max_steps)
+
+
+@eqx.filter_jit
+def _diffrax_solve(method, model, excitation, ts, x0, v0, jumps, max_steps: int):
+    n = model.n
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=method.rtol, atol=method.atol),
+        step_ts=ts,
+        jump_ts=jumps,
+    )
+    sol = diffrax.diffeqsolve(
+        _TERM,
+        method.solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=jnp.concatenate([x0, v0]),
+        args=(jsl.cho_factor(model.M, lower=True), model.C, model.K, model.B, excitation),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+    )
+    ys = sol.ys
+    return ys[:, :n], ys[:, n:], excitation.sample(ts)
+
+
+def _field(t, y, args):
+    # Module level (not a closure) so that diffeqsolve's compilation cache is hit by every
+    # call with the same shapes: a fresh closure per call would recompile each time.
+    (L, lower), C, K, B, exc = args
+    n = K.shape[0]
+    x, v = y[:n], y[n:]
+    acc = jsl.cho_solve((L, lower), B @ exc(t) - C @ v - K @ x)
+    return jnp.concatenate([v, acc])
+
+
+_TERM = diffrax.ODETerm(_field)
 
 
 def _default_max_steps(model, ts, jumps) -> int:
     # A generous bound: the samples and jumps (each forces a step) plus ~600 steps per cycle
-    # of the fastest mode over the span. Falls back to 2**20 when values are traced.
+    # of the fastest mode over the span; rounded up to a power of two so that similar
+    # problems share one compilation. Falls back to 2**20 extra when values are traced.
     extra = 0 if jumps is None else int(jumps.shape[0])
     base = 4 * (int(ts.shape[0]) + extra) + 4096
-    if concrete(model.M) and concrete(model.K) and concrete(ts):
-        A, _ = model.state_space()
-        wmax = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))))
-        cycles = wmax * float(ts[-1] - ts[0]) / (2 * np.pi)
-        return base + int(600 * cycles)
-    return base + 2**20
+    if all(concrete(q) for q in (model.M, model.C, model.K, ts)):
+        # numpy, not model.state_space(): under jit even constant inputs give traced outputs.
+        M, C, K = (np.asarray(q) for q in (model.M, model.C, model.K))
+        n = M.shape[0]
+        A = np.block(
+            [[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]]
+        )
+        wmax = float(np.max(np.abs(np.linalg.eigvals(A))))
+        t = np.asarray(ts)
+        cycles = wmax * float(t[-1] - t[0]) / (2 * np.pi)
+        steps = base + int(600 * cycles)
+    else:
+        steps = base + 2**20
+    return 1 << (steps - 1).bit_length()
 
 
 class ZeroOrderHold(AbstractSimulator):
@@ -100,7 +122,7 @@ class ZeroOrderHold(AbstractSimulator):
     """
 
     def integrate(self, model, excitation, ts, x0, v0):
-        n, r = model.n, model.r
+        n = model.n
         if concrete(ts):
             d = np.diff(np.asarray(ts))
             if not np.allclose(d, d[0], rtol=1e-9, atol=0):
@@ -109,17 +131,24 @@ class ZeroOrderHold(AbstractSimulator):
                 )
         dt = ts[1] - ts[0]
         A, Bss = model.state_space()
-        aug = jnp.zeros((2 * n + r, 2 * n + r)).at[: 2 * n, : 2 * n].set(A)
-        aug = aug.at[: 2 * n, 2 * n :].set(Bss)
-        E = jsl.expm(aug * dt)
-        Phi, Gam = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
         u = excitation.sample(ts + dt / 2)
-
-        def step(g, uj):
-            return Phi @ g + Gam @ uj, g
-
-        _, gs = jax.lax.scan(step, jnp.concatenate([x0, v0]), u)
+        gs = _zoh_scan(A, Bss, dt, u, jnp.concatenate([x0, v0]))
         return gs[:, :n], gs[:, n:], u
+
+
+@jax.jit
+def _zoh_scan(A, Bss, dt, u, g0):
+    n2, r = Bss.shape
+    aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(A)
+    aug = aug.at[:n2, n2:].set(Bss)
+    E = jsl.expm(aug * dt)
+    Phi, Gam = E[:n2, :n2], E[:n2, n2:]
+
+    def step(g, uj):
+        return Phi @ g + Gam @ uj, g
+
+    _, gs = jax.lax.scan(step, g0, u)
+    return gs
 
 
 def simulate(
@@ -178,8 +207,12 @@ def simulate(
     if J is not None:
         v0 = v0 + model.mass_solve(model.B @ J)
     x, v, f = method.integrate(model, excitation, ts, x0, v0)
-    a = model.mass_solve((f @ model.B.T - v @ model.C.T - x @ model.K.T).T).T
-    return TimeRecord(t=ts, x=x, v=v, a=a, f=f, B=model.B)
+    return TimeRecord(t=ts, x=x, v=v, a=_acceleration(model, x, v, f), f=f, B=model.B)
+
+
+@eqx.filter_jit
+def _acceleration(model, x, v, f):
+    return model.mass_solve((f @ model.B.T - v @ model.C.T - x @ model.K.T).T).T
 
 
 def frequency_response(model: StructuralModel, omega) -> jax.Array:

@@ -1,6 +1,7 @@
 import math
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -12,12 +13,22 @@ from .base import AbstractExcitation
 class BangBang(AbstractExcitation):
     r"""Bang-bang (rectangular wave) forcing: $f_i(t) = a_i\,\mathrm{sign}(\sin(\omega_i t + \phi_i))$.
 
-    Discontinuous: `jump_times` lists the switching instants so that `simulate` steps onto
-    them. Under `jax.vmap`/`jit` over `omega` or `phases` the number of switches is not
-    known at trace time: pass `max_switches` (per channel, over the simulated span).
+    Discontinuous: the switching instants $t_k = (k\pi - \phi_i)/\omega_i$ are listed by
+    `jump_times`, and `simulate` steps onto them (diffrax `jump_ts`). The value is
+    evaluated from the same switching instants (the half-period index k of t, so +a_i for
+    even k and -a_i for odd k), not from the floating-point sign of a sine near zero: the
+    force is then exactly constant on every open interval between listed switches, which
+    is what an integrator that stops just before and restarts just after a jump needs. At
+    a switching instant itself the value after the switch is returned.
 
-    **Arguments:** `amplitudes` (N, per channel), `omega` (rad/s, scalar or per channel),
-    `phases` (rad, default zeros), `max_switches` (optional static bound).
+    Under `jax.vmap`/`jit` over `omega` or `phases` the number of switches is not known at
+    trace time: pass `max_switches`, an upper bound on the switches of any channel over the
+    simulated span (too small a bound is a runtime error, not a silent loss of accuracy).
+
+    **Arguments:** `amplitudes` (N, per channel), `omega` (rad/s, positive, scalar or per
+    channel), `phases` (rad, default zeros), `max_switches` (optional static bound).
+
+    **Example:** the forcing of Example 2, `BangBang([0.1, 0.0], 0.2)`.
     """
 
     amplitudes: Float[Array, " r"]
@@ -29,31 +40,65 @@ class BangBang(AbstractExcitation):
         self.amplitudes = channel_array(amplitudes, "amplitudes")
         r = self.amplitudes.shape[0]
         self.omega = channel_array(omega, "omega", r)
+        w = concrete_or_none(self.omega)
+        if w is not None and not np.all(np.isfinite(w) & (w > 0)):
+            raise ValueError(
+                f"`omega` must be positive and finite (rad/s), got {w.tolist()}; flip the sign "
+                "of the phase or amplitude instead of the frequency."
+            )
         self.phases = jnp.zeros(r) if phases is None else channel_array(phases, "phases", r)
-        if max_switches is not None and (not isinstance(max_switches, int) or max_switches < 0):
-            raise ValueError(f"`max_switches` must be a non-negative int, got {max_switches!r}.")
-        self.max_switches = max_switches
+        if max_switches is not None and (
+            isinstance(max_switches, bool)
+            or not isinstance(max_switches, int | np.integer)
+            or max_switches < 1
+        ):
+            raise ValueError(f"`max_switches` must be a positive int, got {max_switches!r}.")
+        self.max_switches = None if max_switches is None else int(max_switches)
 
     @property
     def r(self) -> int:
         return self.amplitudes.shape[0]
 
+    def _switch(self, k):
+        # The one formula for switching instants, shared by __call__ and jump_times (k has
+        # the channels on its last axis), so both see bit-identical instants.
+        return (k * jnp.pi - self.phases) / self.omega
+
     def __call__(self, t):
-        return self.amplitudes * jnp.sign(jnp.sin(self.omega * t + self.phases))
+        k = jnp.floor((self.omega * t + self.phases) / jnp.pi)
+        # Round-off may put t on the wrong side of its computed switch: correct k so that
+        # t_k <= t < t_{k+1} holds exactly for the instants that jump_times reports.
+        k = k - jnp.where(t < self._switch(k), 1.0, 0.0)
+        k = k + jnp.where(t >= self._switch(k + 1), 1.0, 0.0)
+        sign = 1.0 - 2.0 * jnp.mod(k, 2.0)
+        return self.amplitudes * sign
 
     def jump_times(self, t0, t1):
-        # Switches where omega t + phi = k pi, i.e. t = (k pi - phi) / omega.
-        w = concrete_or_none(self.omega)
+        """The switching instants of every channel after t0, covering [t0, t1]; some lie
+        beyond t1 (harmless to the step-size controller, and the shape stays static)."""
         count = self.max_switches
         if count is None:
+            w = concrete_or_none(self.omega)
             if w is None or concrete_or_none(t0) is None or concrete_or_none(t1) is None:
                 raise ValueError(
                     "BangBang under jit/vmap needs `max_switches=` (an upper bound on the "
                     "switches per channel over the simulated span), since omega is traced."
                 )
-            count = int(math.ceil(float(np.max(np.abs(w))) * (float(t1) - float(t0)) / math.pi)) + 2
-        k0 = jnp.floor((self.omega * t0 + self.phases) / jnp.pi)
-        k = k0[:, None] + jnp.arange(count)[None, :]
-        ts = (k * jnp.pi - self.phases[:, None]) / self.omega[:, None]
-        # Times outside [t0, t1] are harmless to the step-size controller; keep shape static.
-        return jnp.sort(ts.reshape(-1))
+            # At most floor(omega T / pi) + 1 switches of a channel fall in (t0, t1].
+            count = int(math.ceil(float(np.max(w)) * (float(t1) - float(t0)) / math.pi)) + 1
+        t0, t1 = (jnp.asarray(t, dtype=jnp.float64) for t in (t0, t1))
+        return _jump_times(self, t0, t1, count)
+
+
+@eqx.filter_jit
+def _jump_times(excitation: BangBang, t0, t1, count: int):
+    k0 = jnp.floor((excitation.omega * t0 + excitation.phases) / jnp.pi)
+    k = k0[None, :] + 1.0 + jnp.arange(count, dtype=k0.dtype)[:, None]
+    ts = jax.vmap(excitation._switch)(k).T
+    ts = eqx.error_if(
+        ts,
+        jnp.any(ts[:, -1] < t1),
+        "BangBang(max_switches=...) is too small: some channel switches more often over "
+        "the simulated span; raise max_switches (omega * duration / pi + 1 suffices).",
+    )
+    return jnp.sort(ts.reshape(-1))

@@ -26,7 +26,7 @@ class AbstractExcitation(eqx.Module):
 
     def sample(self, ts: Float[Array, " m"]) -> Float[Array, "m r"]:
         """Sampled values f(t_j), shape (m, r)."""
-        return jax.vmap(self)(jnp.asarray(ts, dtype=jnp.float64))
+        return _sample(self, jnp.asarray(ts, dtype=jnp.float64))
 
     def jump_times(self, t0: float, t1: float) -> Float[Array, " j"] | None:
         """Times in [t0, t1] where f is discontinuous (None: it is smooth)."""
@@ -35,3 +35,10 @@ class AbstractExcitation(eqx.Module):
     def initial_velocity_impulse(self) -> Float[Array, " r"] | None:
         """Impulse (N s) per channel applied at t0 (None: no impulse)."""
         return None
+
+
+@eqx.filter_jit
+def _sample(excitation, ts):
+    # Compiled once per excitation type and shape: op-by-op vmap would compile every
+    # primitive separately on each new shape.
+    return jax.vmap(excitation)(ts)
