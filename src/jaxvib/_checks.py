@@ -15,7 +15,10 @@ def as_float(x, name: str, *, ndim: int | None = None):
         try:
             arr = jnp.asarray(x)
         except TypeError as e:
-            raise TypeError(f"`{name}` must be an array of numbers, got {type(x).__name__}.") from e
+            what = type(x).__name__
+            if hasattr(x, "dtype"):
+                what += f" of dtype {x.dtype}"
+            raise TypeError(f"`{name}` must be an array of real numbers, got {what}.") from e
     if not (
         jnp.issubdtype(arr.dtype, jnp.floating) or jnp.issubdtype(arr.dtype, jnp.complexfloating)
     ):

@@ -3,11 +3,18 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from ._checks import concrete
 from ._excitation import AbstractExcitation, Sampled
 from ._record import TimeRecord
 
 _CHANNELS = ("x", "v", "a", "f")
+
+
+def _as_names(on) -> tuple[str, ...]:
+    # `on="f"` means one quantity, not the characters of a string.
+    return (on,) if isinstance(on, str) else tuple(on)
 
 
 class GaussianNoise(eqx.Module):
@@ -29,7 +36,7 @@ class GaussianNoise(eqx.Module):
 
     relative: float | jax.Array | None = None
     absolute: float | jax.Array | None = None
-    on: tuple[str, ...] = eqx.field(static=True, default=("x", "v", "a"))
+    on: tuple[str, ...] = eqx.field(static=True, default=("x", "v", "a"), converter=_as_names)
 
     def __check_init__(self):
         if (self.relative is None) == (self.absolute is None):
@@ -37,6 +44,12 @@ class GaussianNoise(eqx.Module):
         bad = [q for q in self.on if q not in _CHANNELS]
         if bad or not self.on:
             raise ValueError(f"`on` must name some of {_CHANNELS}, got {self.on!r}.")
+        for name in ("relative", "absolute"):
+            level = getattr(self, name)
+            if level is not None and concrete(level):
+                lv = np.asarray(level)
+                if not np.all(np.isfinite(lv)) or np.any(lv < 0):
+                    raise ValueError(f"`{name}` must be non-negative and finite, got {level!r}.")
 
     def sigma(self, values: jax.Array) -> jax.Array:
         """Per-channel standard deviation for data `values` (m, channels)."""

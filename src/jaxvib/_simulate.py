@@ -67,7 +67,14 @@ def _diffrax_solve(method, model, excitation, ts, x0, v0, jumps, max_steps: int)
         t1=ts[-1],
         dt0=None,
         y0=jnp.concatenate([x0, v0]),
-        args=(jsl.cho_factor(model.M, lower=True), model.C, model.K, model.B, excitation),
+        args=(
+            jsl.cho_factor(model.M, lower=True),
+            model.C,
+            model.K,
+            model.B,
+            excitation,
+            None if jumps is None else _guard(jumps, ts),
+        ),
         saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=controller,
         max_steps=max_steps,
@@ -76,13 +83,34 @@ def _diffrax_solve(method, model, excitation, ts, x0, v0, jumps, max_steps: int)
     return ys[:, :n], ys[:, n:], excitation.sample(ts)
 
 
+def _guard(jumps, ts):
+    # The solver stops one ulp before a jump and restarts one ulp after it. Whether the
+    # excitation, evaluated there, is already on the far side of its own discontinuity
+    # depends on how round-off falls (XLA contracts a*b + c into an FMA in one compiled
+    # program and not in another), so the force is evaluated a little inside the open
+    # interval between listed jumps instead: 1e-13 of the time scale, far below anything
+    # the response can resolve but far above round-off in the switching instants.
+    scale = jnp.maximum(jnp.max(jnp.abs(ts)), ts[-1] - ts[0])
+    return jumps, 1e-13 * scale
+
+
+def _force(exc, t, guard):
+    if guard is None:
+        return exc(t)
+    jumps, margin = guard
+    i = jnp.searchsorted(jumps, t)  # jumps[i-1] < t <= jumps[i]
+    lo = jnp.where(i > 0, jumps[jnp.maximum(i - 1, 0)] + margin, -jnp.inf)
+    hi = jnp.where(i < jumps.shape[0], jumps[jnp.minimum(i, jumps.shape[0] - 1)] - margin, jnp.inf)
+    return exc(jnp.minimum(jnp.maximum(t, lo), hi))
+
+
 def _field(t, y, args):
     # Module level (not a closure) so that diffeqsolve's compilation cache is hit by every
     # call with the same shapes: a fresh closure per call would recompile each time.
-    (L, lower), C, K, B, exc = args
+    (L, lower), C, K, B, exc, guard = args
     n = K.shape[0]
     x, v = y[:n], y[n:]
-    acc = jsl.cho_solve((L, lower), B @ exc(t) - C @ v - K @ x)
+    acc = jsl.cho_solve((L, lower), B @ _force(exc, t, guard) - C @ v - K @ x)
     return jnp.concatenate([v, acc])
 
 

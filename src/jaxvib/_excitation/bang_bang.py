@@ -14,12 +14,11 @@ class BangBang(AbstractExcitation):
     r"""Bang-bang (rectangular wave) forcing: $f_i(t) = a_i\,\mathrm{sign}(\sin(\omega_i t + \phi_i))$.
 
     Discontinuous: the switching instants $t_k = (k\pi - \phi_i)/\omega_i$ are listed by
-    `jump_times`, and `simulate` steps onto them (diffrax `jump_ts`). The value is
-    evaluated from the same switching instants (the half-period index k of t, so +a_i for
-    even k and -a_i for odd k), not from the floating-point sign of a sine near zero: the
-    force is then exactly constant on every open interval between listed switches, which
-    is what an integrator that stops just before and restarts just after a jump needs. At
-    a switching instant itself the value after the switch is returned.
+    `jump_times`, and `simulate` steps onto them (diffrax `jump_ts`). The value comes from
+    the half-period index k of t (+a_i for even k, -a_i for odd k, corrected against the
+    computed $t_k$), so it is always $\pm a_i$, never the 0 that the sign of a rounded sine
+    gives at a switch; at a switching instant it is the value after the switch, up to
+    round-off in $t_k$.
 
     Under `jax.vmap`/`jit` over `omega` or `phases` the number of switches is not known at
     trace time: pass `max_switches`, an upper bound on the switches of any channel over the
@@ -61,13 +60,14 @@ class BangBang(AbstractExcitation):
 
     def _switch(self, k):
         # The one formula for switching instants, shared by __call__ and jump_times (k has
-        # the channels on its last axis), so both see bit-identical instants.
+        # the channels on its last axis). Compiled in different programs the results may
+        # still differ by an ulp or so (FMA contraction): simulate allows for that.
         return (k * jnp.pi - self.phases) / self.omega
 
     def __call__(self, t):
         k = jnp.floor((self.omega * t + self.phases) / jnp.pi)
-        # Round-off may put t on the wrong side of its computed switch: correct k so that
-        # t_k <= t < t_{k+1} holds exactly for the instants that jump_times reports.
+        # Round-off in the phase may put t on the wrong side of its switch: correct k so
+        # that t_k <= t < t_{k+1} holds for the computed switching instants.
         k = k - jnp.where(t < self._switch(k), 1.0, 0.0)
         k = k + jnp.where(t >= self._switch(k + 1), 1.0, 0.0)
         sign = 1.0 - 2.0 * jnp.mod(k, 2.0)
