@@ -14,7 +14,9 @@ T = np.linspace(0.0, 30.0, 301)
 def test_harmonic_is_eq_22():
     a, w, ph = np.array([1.0, 2.0, 0.5]), np.array([0.3, 0.7, 1.1]), np.array([0.0, 1.0, -2.0])
     f = np.asarray(jv.Harmonic(a, w, ph).sample(T))
-    np.testing.assert_allclose(f, a[None, :] * np.sin(w[None, :] * T[:, None] + ph[None, :]), atol=1e-14)
+    np.testing.assert_allclose(
+        f, a[None, :] * np.sin(w[None, :] * T[:, None] + ph[None, :]), atol=1e-14
+    )
     # Scalar omega is shared by the channels; phases default to zero.
     g = np.asarray(jv.Harmonic(a, 0.7).sample(T))
     np.testing.assert_allclose(g, a[None, :] * np.sin(0.7 * T[:, None]), atol=1e-14)
@@ -56,7 +58,9 @@ def test_bang_bang_is_constant_between_its_listed_switches():
     mids = (jumps[:-1] + jumps[1:]) / 2
     f = np.asarray(exc.sample(mids))
     a, w, ph = (np.asarray(q) for q in (exc.amplitudes, exc.omega, exc.phases))
-    np.testing.assert_array_equal(f, a[None, :] * np.sign(np.sin(w[None, :] * mids[:, None] + ph[None, :])))
+    np.testing.assert_array_equal(
+        f, a[None, :] * np.sign(np.sin(w[None, :] * mids[:, None] + ph[None, :]))
+    )
     assert np.all(np.sum(f[1:] != f[:-1], axis=1) == 1)
     # Never the zero that sign(sin) gives on a switch.
     assert np.all(np.abs(np.asarray(exc.sample(jumps))) == a[None, :])
@@ -86,7 +90,9 @@ def test_swept_sine_instantaneous_frequency():
     f = np.asarray(exc.sample(t))
     tn = np.asarray(t)[:, None]
     ref = np.array([1.0, 2.0])[None, :] * np.sin(
-        0.1 * tn + 0.5 * (np.array([1.0, 2.0])[None, :] - 0.1) / 50 * tn**2 + np.array([0.0, 0.5])[None, :]
+        0.1 * tn
+        + 0.5 * (np.array([1.0, 2.0])[None, :] - 0.1) / 50 * tn**2
+        + np.array([0.0, 0.5])[None, :]
     )
     np.testing.assert_allclose(f, ref, atol=1e-13)
 
@@ -128,12 +134,17 @@ def test_excitations_differentiate_in_their_parameters():
     g = jax.grad(lambda a: jv.BangBang([a], 0.7, [0.5])(t)[0])(2.0)
     np.testing.assert_allclose(g, np.sign(np.sin(0.7 * t + 0.5)), rtol=1e-13)
     g = jax.grad(lambda w1: jv.SweptSine([1.0], 0.1, w1, 10.0)(t)[0])(1.0)
-    np.testing.assert_allclose(g, 0.5 * t**2 / 10.0 * np.cos(0.1 * t + 0.5 * 0.9 / 10 * t**2), rtol=1e-12)
+    np.testing.assert_allclose(
+        g, 0.5 * t**2 / 10.0 * np.cos(0.1 * t + 0.5 * 0.9 / 10 * t**2), rtol=1e-12
+    )
 
 
 BAD = [
     (lambda: jv.Harmonic(np.ones((2, 2)), 1.0), "`amplitudes` must be a scalar or a 1-D"),
-    (lambda: jv.Harmonic([1.0, 2.0], [1.0, 2.0, 3.0]), r"`omega` must have one value per force channel \(2\)"),
+    (
+        lambda: jv.Harmonic([1.0, 2.0], [1.0, 2.0, 3.0]),
+        r"`omega` must have one value per force channel \(2\)",
+    ),
     (lambda: jv.Harmonic([1.0, 2.0], 1.0, [0.0, 1.0, 2.0]), "`phases` must have one value"),
     (lambda: jv.BangBang([1.0], 0.0), "`omega` must be positive"),
     (lambda: jv.BangBang([1.0], -1.0), "`omega` must be positive"),
@@ -144,9 +155,15 @@ BAD = [
     (lambda: jv.SweptSine([1.0], 0.1, 1.0, [1.0, 2.0]), "`duration` must be a scalar"),
     (lambda: jv.SweptSine([1.0, 2.0], [0.1, 0.2, 0.3], 1.0, 1.0), "`omega0` must have one value"),
     (lambda: jv.Impulse(np.ones((2, 2))), "`impulse` must be a scalar or a 1-D"),
-    (lambda: jv.Multisine(np.ones((2, 3)), [1.0, 2.0]), "`omegas` must have one frequency per harmonic"),
+    (
+        lambda: jv.Multisine(np.ones((2, 3)), [1.0, 2.0]),
+        "`omegas` must have one frequency per harmonic",
+    ),
     (lambda: jv.Multisine(np.ones((2, 3, 1)), [1.0]), r"`amplitudes` must be \(r, L\)"),
-    (lambda: jv.Multisine(np.ones((2, 3)), [1.0, 2.0, 3.0], np.ones((3, 2))), "`phases` must have shape"),
+    (
+        lambda: jv.Multisine(np.ones((2, 3)), [1.0, 2.0, 3.0], np.ones((3, 2))),
+        "`phases` must have shape",
+    ),
     (lambda: jv.Sampled([0.0, 1.0, 1.0], [1.0, 2.0, 3.0]), "`ts` must be strictly increasing"),
     (lambda: jv.Sampled([0.0, 1.0, 2.0], [1.0, 2.0]), "`values` must be"),
     (lambda: jv.Sampled([0.0, 1.0], [1.0, np.nan]), "`values` contains NaN"),

@@ -69,7 +69,9 @@ def test_realised_force_differs_from_the_commanded_one():
     assert isinstance(real, jv.Sampled) and real.r == 2
     commanded = np.asarray(exc.sample(ts))
     e = np.asarray(real.sample(ts)) - commanded
-    np.testing.assert_allclose(e.std(axis=0) / (0.1 * rms(commanded)), 1.0, atol=5 / np.sqrt(2 * 5001))
+    np.testing.assert_allclose(
+        e.std(axis=0) / (0.1 * rms(commanded)), 1.0, atol=5 / np.sqrt(2 * 5001)
+    )
     # Linear interpolation between the noisy samples.
     mid = (ts[:-1] + ts[1:]) / 2
     np.testing.assert_allclose(

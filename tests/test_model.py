@@ -83,9 +83,7 @@ def test_state_space_model_from_structural_has_the_same_eigenvalues():
     model = jv.StructuralModel(M=M, C=C, K=K, B=B)
     ss = jv.StateSpaceModel.from_structural(model)
     np.testing.assert_allclose(ss.eigenvalues(), model.eigenvalues(), rtol=1e-11)
-    np.testing.assert_allclose(
-        ss.natural_frequencies(), model.natural_frequencies(), rtol=1e-11
-    )
+    np.testing.assert_allclose(ss.natural_frequencies(), model.natural_frequencies(), rtol=1e-11)
     assert isinstance(ss, jv.AbstractModel) and isinstance(model, jv.AbstractModel)
 
 
@@ -146,11 +144,19 @@ BAD = [
     (dict(M=np.eye(2), K=np.eye(2), C=[[np.nan, 0], [0, 1]]), ValueError, "`C` contains NaN"),
     (dict(M=np.eye(2), K=np.eye(2), B=[[np.nan], [1.0]]), ValueError, "`B` contains NaN"),
     (dict(M=[[1.0, 0.5], [0.0, 1.0]], K=np.eye(2)), ValueError, "`M` must be symmetric"),
-    (dict(M=np.eye(2), K=np.eye(2), C=[[1.0, 0.5], [0.0, 1.0]]), ValueError, "`C` must be symmetric"),
+    (
+        dict(M=np.eye(2), K=np.eye(2), C=[[1.0, 0.5], [0.0, 1.0]]),
+        ValueError,
+        "`C` must be symmetric",
+    ),
     (dict(M=np.diag([1.0, -1.0]), K=np.eye(2)), ValueError, "`M` must be positive definite"),
     (dict(M=np.diag([1.0, 0.0]), K=np.eye(2)), ValueError, "`M` must be positive definite"),
     (dict(M=np.eye(2) * 1j, K=np.eye(2)), TypeError, "`M` must be real"),
-    (dict(M=np.array([["a", "b"], ["c", "d"]]), K=np.eye(2)), TypeError, "`M` must be an array of real numbers, got ndarray of dtype <U1"),
+    (
+        dict(M=np.array([["a", "b"], ["c", "d"]]), K=np.eye(2)),
+        TypeError,
+        "`M` must be an array of real numbers, got ndarray of dtype <U1",
+    ),
     (dict(M=object(), K=np.eye(2)), TypeError, "`M` must be"),
 ]
 

@@ -86,7 +86,10 @@ BAD_STEADY = [
     (dict(omega=[[0.5, 1.0]]), "`omega` must be 1-dimensional"),
     (dict(omega=[0.5, np.nan]), "`omega` contains NaN"),
     (dict(kind="velocity"), "`kind` must be 'displacement' or 'acceleration'"),
-    (dict(force_sin=np.ones((3, 3))), r"`force_sin` must be \(K, channels\) with K = len\(omega\) = 2"),
+    (
+        dict(force_sin=np.ones((3, 3))),
+        r"`force_sin` must be \(K, channels\) with K = len\(omega\) = 2",
+    ),
     (dict(force_cos=np.ones((2, 2))), "`force_sin` and `force_cos` must have the same shape"),
     (dict(response_cos=np.ones((2, 2))), "`response_sin` and `response_cos` must have the same"),
     (dict(response_sin=np.full((2, 3), np.nan)), "`response_sin` contains NaN"),
@@ -97,8 +100,11 @@ BAD_STEADY = [
 @pytest.mark.parametrize("change, msg", BAD_STEADY)
 def test_steady_state_record_rejects_bad_input(change, msg):
     kwargs = dict(
-        omega=[0.5, 1.0], force_sin=np.ones((2, 3)), force_cos=np.zeros((2, 3)),
-        response_sin=np.ones((2, 3)), response_cos=np.ones((2, 3)),
+        omega=[0.5, 1.0],
+        force_sin=np.ones((2, 3)),
+        force_cos=np.zeros((2, 3)),
+        response_sin=np.ones((2, 3)),
+        response_cos=np.ones((2, 3)),
     )
     kwargs.update(change)
     with pytest.raises(ValueError, match=msg):

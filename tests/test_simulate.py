@@ -55,9 +55,7 @@ def _harmonic_parts(model, amps, omega, phases, ts, x0, v0):
     a e^{j phi}, plus expm(A t) times the initial mismatch (valid with rigid-body modes)."""
     M, C, K, B = (np.asarray(getattr(model, q)) for q in "MCKB")
     n = M.shape[0]
-    A = np.block(
-        [[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]]
-    )
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
     X = np.linalg.solve(K - omega**2 * M + 1j * omega * C, B @ (amps * np.exp(1j * phases)))
     e = np.exp(1j * omega * ts)[:, None]
     xp, vp = np.imag(X[None, :] * e), np.imag(1j * omega * X[None, :] * e)
@@ -191,8 +189,13 @@ def test_swept_sine_matches_dop853(name):
         return np.concatenate([y[n:], np.linalg.solve(M, B @ f - C @ y[n:] - K @ y[:n])])
 
     ref = si.solve_ivp(
-        rhs, (0.0, 100.0), np.concatenate([x0, v0]), method="DOP853", t_eval=ts,
-        rtol=1e-13, atol=1e-300,
+        rhs,
+        (0.0, 100.0),
+        np.concatenate([x0, v0]),
+        method="DOP853",
+        t_eval=ts,
+        rtol=1e-13,
+        atol=1e-300,
     )
     assert ref.success
     assert max_rel(rec.x, ref.y[:n].T) <= SIM_EXACT

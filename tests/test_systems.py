@@ -66,7 +66,9 @@ def test_chain_matrices_of_fig1():
 
 
 def test_chain_with_unequal_dashpots_is_non_proportional():
-    model = jv.systems.spring_mass_chain(n=4, m=[1.0, 2, 3, 4], k=[5.0, 6, 7, 8], c=[1.0, 0, 2, 0.5])
+    model = jv.systems.spring_mass_chain(
+        n=4, m=[1.0, 2, 3, 4], k=[5.0, 6, 7, 8], c=[1.0, 0, 2, 0.5]
+    )
     M, C, K = (np.asarray(getattr(model, q)) for q in "MCK")
     np.testing.assert_array_equal(np.diag(M), [1, 2, 3, 4])
     assert K[0, 0] == 5 + 6 and K[0, 1] == -6 and K[3, 3] == 8
@@ -106,7 +108,7 @@ def test_beam_eigenfunctions_are_mass_orthonormal_and_clamped():
     # The textbook form (fine for the first modes, before cosh overflows the digits).
     b, xi = beta[None, :3], (s / 3.0)[:, None]
     sigma = (np.cosh(b) + np.cos(b)) / (np.sinh(b) + np.sin(b))
-    text = (np.cosh(b * xi) - np.cos(b * xi) - sigma * (np.sinh(b * xi) - np.sin(b * xi)))
+    text = np.cosh(b * xi) - np.cos(b * xi) - sigma * (np.sinh(b * xi) - np.sin(b * xi))
     np.testing.assert_allclose(phi[:, :3], text / np.sqrt(2.4 * 3.0), atol=1e-9)
 
 
@@ -153,7 +155,11 @@ BAD_BUILDERS = [
     (jv.systems.spring_mass_chain, dict(m=-1.0), "`m` must be positive"),
     (jv.systems.spring_mass_chain, dict(k=np.nan), "`k` must be finite"),
     (jv.systems.spring_mass_chain, dict(c=-1.0), "`c` must be finite and non-negative"),
-    (jv.systems.spring_mass_chain, dict(m=[1.0, 2.0]), r"`m` must be a scalar or have shape \(8,\)"),
+    (
+        jv.systems.spring_mass_chain,
+        dict(m=[1.0, 2.0]),
+        r"`m` must be a scalar or have shape \(8,\)",
+    ),
     (jv.systems.spring_mass_chain, dict(B=np.ones((3, 1))), "`B` must be n x r"),
     (jv.systems.plane_truss, dict(m=0.0), "`m` must be positive"),
     (jv.systems.plane_truss, dict(k=[1.0, 2.0]), r"`k` must be a scalar or have shape \(5,\)"),
@@ -162,7 +168,11 @@ BAD_BUILDERS = [
     (jv.systems.cantilever_beam, dict(n_modes=0), "`n_modes` must be a positive integer"),
     (jv.systems.cantilever_beam, dict(EI=-1.0), "`EI` must be positive"),
     (jv.systems.cantilever_beam, dict(sensors=[1.0, 2.0]), "`sensors` must hold 6 positions"),
-    (jv.systems.cantilever_beam, dict(sensors=[0.5, 1, 1.5, 2, 2.5, 3.5]), r"`sensors` must lie in \(0, 3.0\]"),
+    (
+        jv.systems.cantilever_beam,
+        dict(sensors=[0.5, 1, 1.5, 2, 2.5, 3.5]),
+        r"`sensors` must lie in \(0, 3.0\]",
+    ),
     (jv.systems.cantilever_beam, dict(actuators=[[1.0]]), "`actuators` must be a 1-D list"),
     (jv.systems.cantilever_beam, dict(sensors=[1.0] * 6), "do not observe every mode"),
     (jv.systems.cantilever_beam, dict(zeta=-0.1), "`zeta` must be finite and non-negative"),

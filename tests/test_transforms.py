@@ -23,7 +23,9 @@ def _closed_form(omega, x0, v0):
     """Harmonic response of Example 2 (steady state + expm homogeneous part)."""
     M, C, K, B = (np.asarray(getattr(MODEL, q)) for q in "MCKB")
     ts = np.asarray(TS)
-    X = np.linalg.solve(K - omega**2 * M + 1j * omega * C, B @ (np.asarray(AMPS) * np.exp(1j * np.asarray(PHASES))))
+    X = np.linalg.solve(
+        K - omega**2 * M + 1j * omega * C, B @ (np.asarray(AMPS) * np.exp(1j * np.asarray(PHASES)))
+    )
     e = np.exp(1j * omega * ts)[:, None]
     xp = np.imag(X[None, :] * e)
     vp = np.imag(1j * omega * X[None, :] * e)
