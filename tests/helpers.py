@@ -63,3 +63,71 @@ def rich_excitations(model, kind: str, seed: int = 0):
 
 
 EXCITATION_KINDS = ("harmonic", "bang_bang", "swept_sine", "multisine")
+
+
+# --- exact solutions for simulate (foundation) ---------------------------------------
+
+
+def _state_matrices(model):
+    M, C, K, B = (np.asarray(getattr(model, q)) for q in "MCKB")
+    n, r = B.shape
+    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
+    return A, np.concatenate([np.zeros((n, r)), np.linalg.solve(M, B)])
+
+
+def expm_taylor(Z):
+    """exp(Z) for a batch (..., k, k) of matrices by scaling, a 30-term Taylor series and
+    squaring: an oracle independent of scipy's and jax's Pade-based expm."""
+    Z = np.asarray(Z)
+    norm = float(np.max(np.sum(np.abs(Z), axis=-2)))
+    s = max(0, int(np.ceil(np.log2(max(norm, 1e-300) / 0.25))))
+    Z = Z / 2.0**s
+    term = np.broadcast_to(np.eye(Z.shape[-1]), Z.shape).copy()
+    out = term.copy()
+    for k in range(1, 31):
+        term = term @ Z / k
+        out = out + term
+    for _ in range(s):
+        out = out @ out
+    return out
+
+
+def harmonic_closed_form(model, amps, omega, phases, ts, x0, v0):
+    """Exact response of Eq. (1) to f = a sin(omega t + phi) on a uniform grid ts: the
+    particular part Im(X e^{j omega t}) with X = H(omega) a e^{j phi}, plus the homogeneous
+    part expm(A (t - t0)) times the initial mismatch (valid with rigid-body modes too).
+    Returns x, v."""
+    M, C, K, B = (np.asarray(getattr(model, q)) for q in "MCKB")
+    n = M.shape[0]
+    ts = np.asarray(ts)
+    X = np.linalg.solve(K - omega**2 * M + 1j * omega * C, B @ (amps * np.exp(1j * phases)))
+    e = np.exp(1j * omega * ts)[:, None]
+    xp, vp = np.imag(X[None, :] * e), np.imag(1j * omega * X[None, :] * e)
+    A, _ = _state_matrices(model)
+    E = expm_taylor(A * (ts[1] - ts[0]))
+    g = [np.concatenate([x0 - xp[0], v0 - vp[0]])]
+    for _ in ts[1:]:
+        g.append(E @ g[-1])
+    g = np.stack(g)
+    return xp + g[:, :n], vp + g[:, n:]
+
+
+def exact_piecewise_constant(model, excitation, ts, x0, v0, jumps):
+    """Exact response to a force that is constant between consecutive knots (the sample
+    times and the switching instants `jumps`): the augmented matrix exponential
+    [[A, B], [0, 0]] h over every sub-interval. Returns x, v at ts."""
+    A, Bss = _state_matrices(model)
+    n2, r = Bss.shape
+    aug = np.zeros((n2 + r, n2 + r))
+    aug[:n2, :n2], aug[:n2, n2:] = A, Bss
+    ts, jumps = np.asarray(ts), np.asarray(jumps)
+    knots = np.unique(np.concatenate([ts, jumps[(jumps > ts[0]) & (jumps < ts[-1])]]))
+    E = expm_taylor(aug[None, :, :] * np.diff(knots)[:, None, None])
+    forces = np.asarray(excitation.sample((knots[:-1] + knots[1:]) / 2))
+    g = np.concatenate([np.asarray(x0, float), np.asarray(v0, float)])
+    states = {ts[0]: g}
+    for b, Ej, u in zip(knots[1:], E, forces, strict=True):
+        g = Ej[:n2, :n2] @ g + Ej[:n2, n2:] @ u
+        states[b] = g
+    G = np.stack([states[t] for t in ts])
+    return G[:, : n2 // 2], G[:, n2 // 2 :]

@@ -84,7 +84,7 @@ def test_swept_sine_instantaneous_frequency():
     # d(phase)/dt = omega0 + (omega1 - omega0) t / T.
     phase = lambda t: jnp.arcsin(jv.SweptSine([1.0, 1.0], 0.1, [1.0, 2.0], 50.0)(t))
     early = jnp.array([0.0, 0.5, 1.0])  # phase < pi/2: arcsin on its principal branch
-    rate = jax.vmap(jax.jacfwd(phase))(early)
+    rate = jax.jit(jax.vmap(jax.jacfwd(phase)))(early)
     np.testing.assert_allclose(rate[:, 0], 0.1 + 0.9 * early / 50, rtol=1e-12)
     np.testing.assert_allclose(rate[:, 1], 0.1 + 1.9 * early / 50, rtol=1e-12)
     f = np.asarray(exc.sample(t))
@@ -129,11 +129,11 @@ def test_sampled_interpolates_linearly_or_holds():
 
 def test_excitations_differentiate_in_their_parameters():
     t = 2.3
-    g = jax.grad(lambda w: jv.Harmonic([2.0], w, [0.5])(t)[0])(0.7)
+    g = jax.jit(jax.grad(lambda w: jv.Harmonic([2.0], w, [0.5])(t)[0]))(0.7)
     np.testing.assert_allclose(g, 2.0 * t * np.cos(0.7 * t + 0.5), rtol=1e-13)
-    g = jax.grad(lambda a: jv.BangBang([a], 0.7, [0.5])(t)[0])(2.0)
+    g = jax.jit(jax.grad(lambda a: jv.BangBang([a], 0.7, [0.5])(t)[0]))(2.0)
     np.testing.assert_allclose(g, np.sign(np.sin(0.7 * t + 0.5)), rtol=1e-13)
-    g = jax.grad(lambda w1: jv.SweptSine([1.0], 0.1, w1, 10.0)(t)[0])(1.0)
+    g = jax.jit(jax.grad(lambda w1: jv.SweptSine([1.0], 0.1, w1, 10.0)(t)[0]))(1.0)
     np.testing.assert_allclose(
         g, 0.5 * t**2 / 10.0 * np.cos(0.1 * t + 0.5 * 0.9 / 10 * t**2), rtol=1e-12
     )

@@ -126,7 +126,7 @@ def test_model_builds_under_jit_and_differentiates():
     w1 = lambda k: jv.StructuralModel(
         M=jnp.eye(2), K=k * jnp.array([[2.0, -1.0], [-1.0, 1.0]])
     ).natural_frequencies()[0]
-    np.testing.assert_allclose(jax.grad(w1)(3.0), w1(3.0) / 6.0, rtol=1e-10)
+    np.testing.assert_allclose(jax.jit(jax.grad(w1))(3.0), w1(3.0) / 6.0, rtol=1e-10)
 
 
 BAD = [

@@ -14,6 +14,7 @@ import scipy.integrate as si
 import scipy.linalg as sl
 
 import jaxvib as jv
+from helpers import exact_piecewise_constant, harmonic_closed_form
 
 # "Exact" means the integrator's tolerance (rtol 1e-11), accumulated over ~40 cycles.
 SIM_EXACT = 1e-9
@@ -43,63 +44,6 @@ def acceleration(model, x, v, f):
     return np.linalg.solve(M, (f @ B.T - v @ C.T - x @ K.T).T).T
 
 
-def closed_form_harmonic(model, amps, omega, phases, ts, x0, v0):
-    x_p, v_p, A, g0 = _harmonic_parts(model, amps, omega, phases, ts, x0, v0)
-    gh = free_response(A, g0, ts)
-    n = x_p.shape[1]
-    return x_p + gh[:, :n], v_p + gh[:, n:]
-
-
-def _harmonic_parts(model, amps, omega, phases, ts, x0, v0):
-    """Eq. (1) with f = a sin(omega t + phi): particular Im(X e^{j omega t}), X = H(omega)
-    a e^{j phi}, plus expm(A t) times the initial mismatch (valid with rigid-body modes)."""
-    M, C, K, B = (np.asarray(getattr(model, q)) for q in "MCKB")
-    n = M.shape[0]
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])
-    X = np.linalg.solve(K - omega**2 * M + 1j * omega * C, B @ (amps * np.exp(1j * phases)))
-    e = np.exp(1j * omega * ts)[:, None]
-    xp, vp = np.imag(X[None, :] * e), np.imag(1j * omega * X[None, :] * e)
-    return xp + 0, vp + 0, A, np.concatenate([x0 - xp[0], v0 - vp[0]])
-
-
-def free_response(A, g0, ts):
-    """expm(A (t - t0)) g0 on a uniform grid, by powers of one scipy expm."""
-    E = sl.expm(A * (ts[1] - ts[0]))
-    out = [g0]
-    for _ in ts[1:]:
-        out.append(E @ out[-1])
-    return np.stack(out)
-
-
-def exact_piecewise_constant(model, excitation, ts, x0, v0, jumps):
-    """Exact response to a force that is constant between consecutive knots (samples and
-    switching instants): the augmented matrix exponential over each sub-interval."""
-    M, C, K, B = (np.asarray(getattr(model, q)) for q in "MCKB")
-    n, r = B.shape
-    aug = np.zeros((2 * n + r, 2 * n + r))
-    aug[:n, n : 2 * n] = np.eye(n)
-    aug[n : 2 * n, :n] = -np.linalg.solve(M, K)
-    aug[n : 2 * n, n : 2 * n] = -np.linalg.solve(M, C)
-    aug[n : 2 * n, 2 * n :] = np.linalg.solve(M, B)
-    jumps = np.asarray(jumps)
-    knots = np.unique(np.concatenate([ts, jumps[(jumps > ts[0]) & (jumps < ts[-1])]]))
-    mids = (knots[:-1] + knots[1:]) / 2
-    forces = np.asarray(excitation.sample(mids))
-    cache = {}
-    g = np.concatenate([x0, v0])
-    states = {ts[0]: g}
-    for a, b, u in zip(knots[:-1], knots[1:], forces, strict=True):
-        h = b - a
-        key = round(h, 13)  # uniform-grid steps differ by ulps only: share their expm
-        if key not in cache:
-            cache[key] = sl.expm(aug * h)
-        E = cache[key]
-        g = E[: 2 * n, : 2 * n] @ g + E[: 2 * n, 2 * n :] @ u
-        states[b] = g
-    G = np.stack([states[t] for t in ts])
-    return G[:, :n], G[:, n:]
-
-
 @pytest.mark.parametrize("name", list(MODELS))
 def test_harmonic_matches_closed_form(name):
     model = MODELS[name]()
@@ -111,7 +55,7 @@ def test_harmonic_matches_closed_form(name):
     rec = jv.simulate(
         model, jv.Harmonic(amps, omega, phases), TS, x0=x0, v0=v0, method=HARMONIC_SIM
     )
-    x_ref, v_ref = closed_form_harmonic(model, amps, omega, phases, TS, x0, v0)
+    x_ref, v_ref = harmonic_closed_form(model, amps, omega, phases, TS, x0, v0)
     f_ref = amps[None, :] * np.sin(omega * TS[:, None] + phases[None, :])
     assert max_rel(rec.x, x_ref) <= SIM_EXACT
     assert max_rel(rec.v, v_ref) <= SIM_EXACT

@@ -4,9 +4,9 @@ finite differences)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg as sl
 
 import jaxvib as jv
+from helpers import exact_piecewise_constant, harmonic_closed_form
 
 # ---------------------------------------------------------------------------------------
 # simulate
@@ -20,19 +20,8 @@ PHASES = jnp.array([0.3, 1.1])
 
 
 def _closed_form(omega, x0, v0):
-    """Harmonic response of Example 2 (steady state + expm homogeneous part)."""
-    M, C, K, B = (np.asarray(getattr(MODEL, q)) for q in "MCKB")
-    ts = np.asarray(TS)
-    X = np.linalg.solve(
-        K - omega**2 * M + 1j * omega * C, B @ (np.asarray(AMPS) * np.exp(1j * np.asarray(PHASES)))
-    )
-    e = np.exp(1j * omega * ts)[:, None]
-    xp = np.imag(X[None, :] * e)
-    vp = np.imag(1j * omega * X[None, :] * e)
-    A = np.asarray(MODEL.state_space()[0])
-    g0 = np.concatenate([x0 - xp[0], v0 - vp[0]])
-    gh = np.stack([sl.expm(A * t) @ g0 for t in ts])
-    return xp + gh[:, :2]
+    x, _ = harmonic_closed_form(MODEL, np.asarray(AMPS), omega, np.asarray(PHASES), TS, x0, v0)
+    return x
 
 
 @jax.jit
@@ -81,19 +70,8 @@ def test_vmap_over_bang_bang_frequency_with_max_switches():
     xs = jax.jit(jax.vmap(response))(omegas)
     assert xs.shape == (3, 401, 2)
     # Against the exact solution for piecewise-constant forcing (expm between switches).
-    M, C, K, B = (np.asarray(getattr(MODEL, q)) for q in "MCKB")
-    aug = np.zeros((6, 6))
-    aug[:4, :4] = np.asarray(MODEL.state_space()[0])
-    aug[2:4, 4:] = np.linalg.solve(M, B)
     for omega, x in zip(np.asarray(omegas), xs, strict=True):
         exc = jv.BangBang(AMPS, omega, PHASES)
-        sw = np.asarray(exc.jump_times(0.0, 40.0))
-        knots = np.unique(np.concatenate([np.asarray(TS), sw[(sw > 0) & (sw < 40)]]))
-        u = np.asarray(exc.sample((knots[:-1] + knots[1:]) / 2))
-        g, out = np.zeros(4), {0.0: np.zeros(4)}
-        for a, b, uj in zip(knots[:-1], knots[1:], u, strict=True):
-            E = sl.expm(aug * (b - a))
-            g = E[:4, :4] @ g + E[:4, 4:] @ uj
-            out[b] = g
-        ref = np.stack([out[t] for t in np.asarray(TS)])[:, :2]
+        jumps = exc.jump_times(0.0, 40.0)
+        ref, _ = exact_piecewise_constant(MODEL, exc, TS, np.zeros(2), np.zeros(2), jumps)
         assert float(np.max(np.abs(np.asarray(x) - ref)) / np.max(np.abs(ref))) <= 1e-9

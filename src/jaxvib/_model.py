@@ -32,13 +32,15 @@ class AbstractModel(eqx.Module):
     """A linear second-order model that can report its eigenvalues.
 
     Every identified model is one of these, so results from different identifiers compare
-    directly.
+    directly. The numerical views (eigenvalues, modes, state space) are compiled once per
+    model shape, so eager calls cost one dispatch rather than a compilation per primitive.
     """
 
     @abc.abstractmethod
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
         """The plant matrix A and input matrix B of Eqs. (10)-(12)."""
 
+    @eqx.filter_jit
     def eigenvalues(self) -> Complex[Array, " 2n"]:
         """Damped eigenvalues lambda = -alpha +- j omega_d (rad/s) of the state matrix A,
         sorted by ascending damped frequency, conjugates adjacent."""
@@ -123,10 +125,12 @@ class StructuralModel(AbstractModel):
         """Number of force channels."""
         return self.B.shape[1]
 
+    @eqx.filter_jit
     def mass_solve(self, y: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
         """$M^{-1} y$ by a Cholesky solve (no explicit inverse)."""
         return jsl.cho_solve(jsl.cho_factor(self.M, lower=True), y)
 
+    @eqx.filter_jit
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
         """A and B of Eqs. (10)-(12): A = [[0, I], [-M^-1 K, -M^-1 C]], B = [0; M^-1 B]."""
         n = self.n
@@ -135,6 +139,7 @@ class StructuralModel(AbstractModel):
         D1 = self.mass_solve(self.B)
         return _state_matrix(MinvK, MinvC), jnp.concatenate([jnp.zeros((n, self.r)), D1])
 
+    @eqx.filter_jit
     def modes(self) -> tuple[Float[Array, " n"], Float[Array, "n n"]]:
         r"""Undamped modes: `(omega, E)` with $E^T M E = I$ and
         $E^T K E = \mathrm{diag}(\omega^2)$ (Eqs. 34-35), omega ascending in rad/s.
@@ -145,10 +150,12 @@ class StructuralModel(AbstractModel):
         E = jsl.solve_triangular(L.T, V, lower=False)
         return jnp.sqrt(jnp.clip(w2, 0.0)), E
 
+    @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
         """Undamped natural frequencies sqrt(eig(K, M)) in rad/s, ascending."""
         return self.modes()[0]
 
+    @eqx.filter_jit
     def complex_modes(self) -> tuple[Complex[Array, " 2n"], Complex[Array, "2n 2n"]]:
         """Damped eigenvalues and state-space eigenvectors [a; lambda a] (Eq. 56), sorted as
         `eigenvalues()`. Eigenvectors are scaled to unit 2-norm."""
@@ -157,6 +164,7 @@ class StructuralModel(AbstractModel):
         order = jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
         return lam[order], V[:, order]
 
+    @eqx.filter_jit
     def damping_ratios(self) -> Float[Array, " 2n"]:
         """zeta = -Re(lambda)/|lambda| for each eigenvalue, in the order of `eigenvalues()`."""
         lam = self.eigenvalues()
@@ -192,10 +200,12 @@ class StateSpaceModel(AbstractModel):
         """The state-space view of a `StructuralModel`, for comparing with identified ones."""
         return cls(model.mass_solve(model.K), model.mass_solve(model.C), model.mass_solve(model.B))
 
+    @eqx.filter_jit
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
         n, r = self.D1.shape
         return _state_matrix(self.MinvK, self.MinvC), jnp.concatenate([jnp.zeros((n, r)), self.D1])
 
+    @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
         """sqrt of the eigenvalues of M^-1 K (real parts, clipped at 0), ascending."""
         w2 = jnp.sort(jnp.linalg.eigvals(self.MinvK).real)
