@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate as si
-import scipy.linalg as sl
 
 import jaxvib as jv
 from helpers import exact_piecewise_constant, harmonic_closed_form
@@ -191,28 +190,30 @@ def test_steady_state_two_phases_superpose():
 
 
 def test_impulse_is_an_initial_velocity():
-    # Example 2: "an impulsive force on the second mass"; free response = expm(A t) g0.
-    model = jv.systems.example2()
-    ts = np.linspace(0.0, 20.0, 201)  # the shape of the next test: one compilation
-    rec = jv.simulate(model, jv.Impulse([0.0, 1.0]), ts, method=jv.ZeroOrderHold())
-    np.testing.assert_array_equal(rec.f, np.zeros((201, 2)))
-    A = np.asarray(model.state_space()[0])
-    g0 = np.array([0.0, 0.0, 0.0, 0.5])  # M^-1 B J with M = diag(1, 2)
-    G = np.stack([sl.expm(A * t) @ g0 for t in ts[::10]])
-    assert max_rel(rec.x[::10], G[:, :2]) <= 1e-12
-    assert max_rel(rec.v[::10], G[:, 2:]) <= 1e-12
+    # "An impulsive force on the second mass": the free response from v0 = M^-1 B J.
+    # (The chain's shapes, so the zero-order-hold compilation is shared.)
+    model = jv.systems.spring_mass_chain()
+    J = np.zeros(8)
+    J[1] = 1.0
+    rec = jv.simulate(model, jv.Impulse(J), TS, method=jv.ZeroOrderHold())
+    np.testing.assert_array_equal(rec.f, np.zeros((2001, 8)))
+    x_ref, v_ref = exact_piecewise_constant(
+        model, jv.Impulse(J), TS, np.zeros(8), J / 100.0, np.array([])
+    )
+    assert max_rel(rec.x, x_ref) <= 1e-12
+    assert max_rel(rec.v, v_ref) <= 1e-12
 
 
 def test_zero_order_hold_is_exact_for_held_samples():
-    # A Sampled(..., "zoh") force is piecewise constant on the grid: both methods agree.
-    model = jv.systems.example2()
-    ts = np.linspace(0.0, 20.0, 201)
-    u = np.random.default_rng(10).normal(size=(201, 2))
-    exc = jv.Sampled(ts, u, interpolation="zoh")
-    zoh = jv.simulate(model, exc, ts, method=jv.ZeroOrderHold())
-    x_ref, v_ref = exact_piecewise_constant(model, exc, ts, np.zeros(2), np.zeros(2), ts)
-    assert max_rel(zoh.x, x_ref) <= 1e-12
-    assert max_rel(zoh.v, v_ref) <= 1e-12
+    # A Sampled(..., "zoh") force is piecewise constant on the grid.
+    model = jv.systems.plane_truss()
+    u = np.random.default_rng(10).normal(size=(2001, 8))
+    exc = jv.Sampled(TS, u, interpolation="zoh")
+    x0, v0 = initial_state(8, 11)
+    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, method=jv.ZeroOrderHold())
+    x_ref, v_ref = exact_piecewise_constant(model, exc, TS, x0, v0, TS)
+    assert max_rel(zoh.x, x_ref) <= 1e-11
+    assert max_rel(zoh.v, v_ref) <= 1e-11
     np.testing.assert_array_equal(zoh.f, u)
 
 

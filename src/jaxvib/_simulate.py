@@ -245,8 +245,11 @@ def _acceleration(model, x, v, f):
 
 def frequency_response(model: StructuralModel, omega) -> jax.Array:
     r"""Receptance $H(\omega) = (K - \omega^2 M + j\omega C)^{-1} B$, shape (K, n, r)."""
-    omega = as_float(omega, "omega")
-    w = jnp.atleast_1d(omega)
+    return _receptance(model, jnp.atleast_1d(as_float(omega, "omega")))
+
+
+@eqx.filter_jit
+def _receptance(model, w):
     Z = (
         model.K[None]
         - (w**2)[:, None, None] * model.M[None]
@@ -282,13 +285,9 @@ def steady_state(
             f"`force_sin`/`force_cos` must be (K, r) = ({omega.shape[0]}, {model.r}), got "
             f"{S.shape} and {Cc.shape}."
         )
-    H = frequency_response(model, omega)
-    X = jnp.einsum("knr,kr->kn", H, Cc - 1j * S)
-    A, Bc = -X.imag, X.real
-    if kind == "acceleration":
-        A, Bc = -(omega**2)[:, None] * A, -(omega**2)[:, None] * Bc
-    elif kind != "displacement":
+    if kind not in ("displacement", "acceleration"):
         raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
+    A, Bc = _steady_amplitudes(model, omega, S, Cc, kind == "acceleration")
     return SteadyStateRecord(
         omega=omega,
         force_sin=S,
@@ -298,3 +297,12 @@ def steady_state(
         kind=kind,
         B=model.B,
     )
+
+
+@eqx.filter_jit
+def _steady_amplitudes(model, omega, S, Cc, acceleration: bool):
+    X = jnp.einsum("knr,kr->kn", _receptance(model, omega), Cc - 1j * S)
+    A, Bc = -X.imag, X.real
+    if acceleration:
+        A, Bc = -(omega**2)[:, None] * A, -(omega**2)[:, None] * Bc
+    return A, Bc

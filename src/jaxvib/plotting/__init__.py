@@ -1,0 +1,13 @@
+"""Plots of jaxvib objects (matplotlib only here; install the `plot` extra).
+
+Every function takes jaxvib objects, draws on `ax` (a new figure's axes when None) and
+returns the Axes. matplotlib is imported only when a function is called, so
+`import jaxvib.plotting` works without it.
+"""
+
+from ._eigenvalues import plot_eigenvalues as plot_eigenvalues
+from ._frf import plot_frf as plot_frf
+from ._modes import plot_modes as plot_modes
+from ._record import plot_record as plot_record
+
+__all__ = ["plot_eigenvalues", "plot_frf", "plot_modes", "plot_record"]
