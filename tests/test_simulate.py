@@ -237,6 +237,8 @@ def test_simulate_rejects_bad_input():
         jv.simulate(model, exc, ts[:1])
     with pytest.raises(ValueError, match=r"`x0` must have shape \(2,\)"):
         jv.simulate(model, exc, ts, x0=np.zeros(3))
+    with pytest.raises(ValueError, match="`x0` contains NaN"):
+        jv.simulate(model, exc, ts, x0=np.array([np.nan, 0.0]))
     with pytest.raises(ValueError, match="`v0`"):
         jv.simulate(model, exc, ts, v0=np.zeros((2, 1)))
     with pytest.raises(ValueError, match="uniformly spaced"):

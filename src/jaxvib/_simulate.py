@@ -11,7 +11,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_times, concrete
+from ._checks import as_float, check_finite, check_times, concrete
 from ._excitation import AbstractExcitation
 from ._model import StructuralModel
 from ._record import SteadyStateRecord, TimeRecord
@@ -223,7 +223,12 @@ def simulate(
             f"`excitation` has {excitation.r} channels but the model has r = {model.r} force "
             "channels (columns of B); match them."
         )
+    ts_given = ts
     ts = as_float(ts, "ts", ndim=1)
+    if not concrete(ts) and not isinstance(ts_given, jax.core.Tracer):
+        # Known times (e.g. a numpy array closed over by an outer jit): integrate on a
+        # float64 numpy copy so the step budget and the switching instants stay concrete.
+        ts = np.asarray(ts_given, dtype=np.float64)
     check_times(ts, "ts")
     n = model.n
     x0 = jnp.zeros(n) if x0 is None else as_float(x0, "x0", ndim=1)
@@ -231,10 +236,12 @@ def simulate(
     for name, val in (("x0", x0), ("v0", v0)):
         if val.shape != (n,):
             raise ValueError(f"`{name}` must have shape ({n},), got {val.shape}.")
+        check_finite(val, name)
     J = excitation.initial_velocity_impulse()
     if J is not None:
         v0 = v0 + model.mass_solve(model.B @ J)
     x, v, f = method.integrate(model, excitation, ts, x0, v0)
+    ts = jnp.asarray(ts)
     return TimeRecord(t=ts, x=x, v=v, a=_acceleration(model, x, v, f), f=f, B=model.B)
 
 

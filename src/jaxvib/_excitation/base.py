@@ -29,7 +29,8 @@ class AbstractExcitation(eqx.Module):
         return _sample(self, jnp.asarray(ts, dtype=jnp.float64))
 
     def jump_times(self, t0: float, t1: float) -> Float[Array, " j"] | None:
-        """Times in [t0, t1] where f is discontinuous (None: it is smooth)."""
+        """Times where f is discontinuous, covering [t0, t1] (some may lie outside; the
+        solver ignores those). None: f is smooth."""
         return None
 
     def initial_velocity_impulse(self) -> Float[Array, " r"] | None:
