@@ -28,12 +28,17 @@ class AbstractSimulator(eqx.Module):
 
 
 class Diffrax(AbstractSimulator):
-    """Adaptive integration with diffrax, stepping onto every sample time and every
-    discontinuity of the excitation (`jump_times`), so bang-bang forcing keeps full accuracy.
+    """Adaptive integration with diffrax, stepping onto every sample time (`step_ts`) and
+    every discontinuity of the excitation (`jump_ts` from `jump_times`), so bang-bang
+    forcing keeps full accuracy: about 1e-13 relative against the exact solution, where
+    an integrator told nothing about the switches reaches about 1e-10. Between listed
+    jumps the force is evaluated at least 1e-13 of the time scale inside the open
+    interval, so round-off in the switching instants cannot put a stage on the wrong side.
 
     **Arguments:** `solver` (default `diffrax.Dopri8()`), `rtol` (1e-11), `atol` (1e-16:
     effectively a pure relative tolerance, since responses may be tiny in SI units),
-    `max_steps` (default: 64 per sample plus 4096).
+    `max_steps` (static; default from the samples, the jumps and ~600 steps per cycle of
+    the fastest mode, rounded up to a power of two).
     """
 
     solver: diffrax.AbstractSolver = diffrax.Dopri8()
@@ -46,6 +51,8 @@ class Diffrax(AbstractSimulator):
         # constant array gives a tracer, and BangBang would then demand max_switches.
         t = np.asarray(ts) if concrete(ts) else ts
         jumps = excitation.jump_times(t[0], t[-1])
+        if jumps is not None and jumps.shape[0] == 0:
+            jumps = None
         max_steps = self.max_steps
         if max_steps is None:
             max_steps = _default_max_steps(model, ts, jumps)
@@ -91,7 +98,7 @@ def _guard(jumps, ts):
     # interval between listed jumps instead: 1e-13 of the time scale, far below anything
     # the response can resolve but far above round-off in the switching instants.
     scale = jnp.maximum(jnp.max(jnp.abs(ts)), ts[-1] - ts[0])
-    return jumps, 1e-13 * scale
+    return jnp.sort(jumps), 1e-13 * scale
 
 
 def _force(exc, t, guard):
