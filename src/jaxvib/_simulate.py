@@ -11,7 +11,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_times, concrete
+from ._checks import as_float, check_finite, check_times, concrete
 from ._excitation import AbstractExcitation
 from ._model import StructuralModel
 from ._record import SteadyStateRecord, TimeRecord
@@ -28,12 +28,17 @@ class AbstractSimulator(eqx.Module):
 
 
 class Diffrax(AbstractSimulator):
-    """Adaptive integration with diffrax, stepping onto every sample time and every
-    discontinuity of the excitation (`jump_times`), so bang-bang forcing keeps full accuracy.
+    """Adaptive integration with diffrax, stepping onto every sample time (`step_ts`) and
+    every discontinuity of the excitation (`jump_ts` from `jump_times`), so bang-bang
+    forcing keeps full accuracy: about 1e-13 relative against the exact solution, where
+    an integrator told nothing about the switches reaches about 1e-10. Between listed
+    jumps the force is evaluated at least 1e-13 of the time scale inside the open
+    interval, so round-off in the switching instants cannot put a stage on the wrong side.
 
     **Arguments:** `solver` (default `diffrax.Dopri8()`), `rtol` (1e-11), `atol` (1e-16:
     effectively a pure relative tolerance, since responses may be tiny in SI units),
-    `max_steps` (default: 64 per sample plus 4096).
+    `max_steps` (static; default from the samples, the jumps and ~600 steps per cycle of
+    the fastest mode, rounded up to a power of two).
     """
 
     solver: diffrax.AbstractSolver = diffrax.Dopri8()
@@ -42,58 +47,103 @@ class Diffrax(AbstractSimulator):
     max_steps: int | None = eqx.field(static=True, default=None)
 
     def integrate(self, model, excitation, ts, x0, v0):
-        n = model.n
-        factor = jsl.cho_factor(model.M, lower=True)
-
-        def field(t, y, args):
-            M_factor, C, K, B, exc = args
-            x, v = y[:n], y[n:]
-            acc = jsl.cho_solve(M_factor, B @ exc(t) - C @ v - K @ x)
-            return jnp.concatenate([v, acc])
-
-        jumps = excitation.jump_times(ts[0], ts[-1])
-        controller = diffrax.ClipStepSizeController(
-            diffrax.PIDController(rtol=self.rtol, atol=self.atol),
-            step_ts=ts,
-            jump_ts=jumps,
-        )
+        # Python floats when the times are known: under an outer jit, even indexing a
+        # constant array gives a tracer, and BangBang would then demand max_switches.
+        t = np.asarray(ts) if concrete(ts) else ts
+        jumps = excitation.jump_times(t[0], t[-1])
+        if jumps is not None and jumps.shape[0] == 0:
+            jumps = None
         max_steps = self.max_steps
         if max_steps is None:
             max_steps = _default_max_steps(model, ts, jumps)
-        sol = diffrax.diffeqsolve(
-            diffrax.ODETerm(field),
-            self.solver,
-            t0=ts[0],
-            t1=ts[-1],
-            dt0=None,
-            y0=jnp.concatenate([x0, v0]),
-            args=(factor, model.C, model.K, model.B, excitation),
-            saveat=diffrax.SaveAt(ts=ts),
-            stepsize_controller=controller,
-            max_steps=max_steps,
-        )
-        ys = sol.ys
-        return ys[:, :n], ys[:, n:], excitation.sample(ts)
+        return _diffrax_solve(self, model, excitation, ts, x0, v0, jumps, max_steps)
+
+
+@eqx.filter_jit
+def _diffrax_solve(method, model, excitation, ts, x0, v0, jumps, max_steps: int):
+    n = model.n
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=method.rtol, atol=method.atol),
+        step_ts=ts,
+        jump_ts=jumps,
+    )
+    sol = diffrax.diffeqsolve(
+        _TERM,
+        method.solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=jnp.concatenate([x0, v0]),
+        args=(
+            jsl.cho_factor(model.M, lower=True),
+            model.C,
+            model.K,
+            model.B,
+            excitation,
+            None if jumps is None else _guard(jumps, ts),
+        ),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        max_steps=max_steps,
+    )
+    ys = sol.ys
+    return ys[:, :n], ys[:, n:], excitation.sample(ts)
+
+
+def _guard(jumps, ts):
+    # The solver stops one ulp before a jump and restarts one ulp after it. Whether the
+    # excitation, evaluated there, is already on the far side of its own discontinuity
+    # depends on how round-off falls (XLA contracts a*b + c into an FMA in one compiled
+    # program and not in another), so the force is evaluated a little inside the open
+    # interval between listed jumps instead: 1e-13 of the time scale, far below anything
+    # the response can resolve but far above round-off in the switching instants.
+    scale = jnp.maximum(jnp.max(jnp.abs(ts)), ts[-1] - ts[0])
+    return jnp.sort(jumps), 1e-13 * scale
+
+
+def _force(exc, t, guard):
+    if guard is None:
+        return exc(t)
+    jumps, margin = guard
+    i = jnp.searchsorted(jumps, t)  # jumps[i-1] < t <= jumps[i]
+    lo = jnp.where(i > 0, jumps[jnp.maximum(i - 1, 0)] + margin, -jnp.inf)
+    hi = jnp.where(i < jumps.shape[0], jumps[jnp.minimum(i, jumps.shape[0] - 1)] - margin, jnp.inf)
+    return exc(jnp.minimum(jnp.maximum(t, lo), hi))
+
+
+def _field(t, y, args):
+    # Module level (not a closure) so that diffeqsolve's compilation cache is hit by every
+    # call with the same shapes: a fresh closure per call would recompile each time.
+    (L, lower), C, K, B, exc, guard = args
+    n = K.shape[0]
+    x, v = y[:n], y[n:]
+    acc = jsl.cho_solve((L, lower), B @ _force(exc, t, guard) - C @ v - K @ x)
+    return jnp.concatenate([v, acc])
+
+
+_TERM = diffrax.ODETerm(_field)
 
 
 def _default_max_steps(model, ts, jumps) -> int:
     # A generous bound: the samples and jumps (each forces a step) plus ~600 steps per cycle
-    # of the fastest mode over the span. Falls back to 2**20 when values are traced.
+    # of the fastest mode over the span; rounded up to a power of two so that similar
+    # problems share one compilation. Falls back to 2**20 extra when values are traced.
     extra = 0 if jumps is None else int(jumps.shape[0])
     base = 4 * (int(ts.shape[0]) + extra) + 4096
     if all(concrete(q) for q in (model.M, model.C, model.K, ts)):
-        # In NumPy: under an outer jit, model.state_space() would be traced even though
-        # the model's arrays are concrete constants.
+        # numpy, not model.state_space(): under jit even constant inputs give traced outputs.
         M, C, K = (np.asarray(q) for q in (model.M, model.C, model.K))
         n = M.shape[0]
         A = np.block(
             [[np.zeros((n, n)), np.eye(n)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]]
         )
         wmax = float(np.max(np.abs(np.linalg.eigvals(A))))
-        tn = np.asarray(ts)
-        cycles = wmax * float(tn[-1] - tn[0]) / (2 * np.pi)
-        return base + int(600 * cycles)
-    return base + 2**20
+        t = np.asarray(ts)
+        cycles = wmax * float(t[-1] - t[0]) / (2 * np.pi)
+        steps = base + int(600 * cycles)
+    else:
+        steps = base + 2**20
+    return 1 << (steps - 1).bit_length()
 
 
 class ZeroOrderHold(AbstractSimulator):
@@ -107,7 +157,7 @@ class ZeroOrderHold(AbstractSimulator):
     """
 
     def integrate(self, model, excitation, ts, x0, v0):
-        n, r = model.n, model.r
+        n = model.n
         if concrete(ts):
             d = np.diff(np.asarray(ts))
             if not np.allclose(d, d[0], rtol=1e-9, atol=0):
@@ -116,17 +166,24 @@ class ZeroOrderHold(AbstractSimulator):
                 )
         dt = ts[1] - ts[0]
         A, Bss = model.state_space()
-        aug = jnp.zeros((2 * n + r, 2 * n + r)).at[: 2 * n, : 2 * n].set(A)
-        aug = aug.at[: 2 * n, 2 * n :].set(Bss)
-        E = jsl.expm(aug * dt)
-        Phi, Gam = E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
         u = excitation.sample(ts + dt / 2)
-
-        def step(g, uj):
-            return Phi @ g + Gam @ uj, g
-
-        _, gs = jax.lax.scan(step, jnp.concatenate([x0, v0]), u)
+        gs = _zoh_scan(A, Bss, dt, u, jnp.concatenate([x0, v0]))
         return gs[:, :n], gs[:, n:], u
+
+
+@jax.jit
+def _zoh_scan(A, Bss, dt, u, g0):
+    n2, r = Bss.shape
+    aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(A)
+    aug = aug.at[:n2, n2:].set(Bss)
+    E = jsl.expm(aug * dt)
+    Phi, Gam = E[:n2, :n2], E[:n2, n2:]
+
+    def step(g, uj):
+        return Phi @ g + Gam @ uj, g
+
+    _, gs = jax.lax.scan(step, g0, u)
+    return gs
 
 
 def simulate(
@@ -173,7 +230,12 @@ def simulate(
             f"`excitation` has {excitation.r} channels but the model has r = {model.r} force "
             "channels (columns of B); match them."
         )
+    ts_given = ts
     ts = as_float(ts, "ts", ndim=1)
+    if not concrete(ts) and not isinstance(ts_given, jax.core.Tracer):
+        # Known times (e.g. a numpy array closed over by an outer jit): integrate on a
+        # float64 numpy copy so the step budget and the switching instants stay concrete.
+        ts = np.asarray(ts_given, dtype=np.float64)
     check_times(ts, "ts")
     n = model.n
     x0 = jnp.zeros(n) if x0 is None else as_float(x0, "x0", ndim=1)
@@ -181,18 +243,27 @@ def simulate(
     for name, val in (("x0", x0), ("v0", v0)):
         if val.shape != (n,):
             raise ValueError(f"`{name}` must have shape ({n},), got {val.shape}.")
+        check_finite(val, name)
     J = excitation.initial_velocity_impulse()
     if J is not None:
         v0 = v0 + model.mass_solve(model.B @ J)
     x, v, f = method.integrate(model, excitation, ts, x0, v0)
-    a = model.mass_solve((f @ model.B.T - v @ model.C.T - x @ model.K.T).T).T
-    return TimeRecord(t=ts, x=x, v=v, a=a, f=f, B=model.B)
+    ts = jnp.asarray(ts)
+    return TimeRecord(t=ts, x=x, v=v, a=_acceleration(model, x, v, f), f=f, B=model.B)
+
+
+@eqx.filter_jit
+def _acceleration(model, x, v, f):
+    return model.mass_solve((f @ model.B.T - v @ model.C.T - x @ model.K.T).T).T
 
 
 def frequency_response(model: StructuralModel, omega) -> jax.Array:
     r"""Receptance $H(\omega) = (K - \omega^2 M + j\omega C)^{-1} B$, shape (K, n, r)."""
-    omega = as_float(omega, "omega")
-    w = jnp.atleast_1d(omega)
+    return _receptance(model, jnp.atleast_1d(as_float(omega, "omega")))
+
+
+@eqx.filter_jit
+def _receptance(model, w):
     Z = (
         model.K[None]
         - (w**2)[:, None, None] * model.M[None]
@@ -228,13 +299,9 @@ def steady_state(
             f"`force_sin`/`force_cos` must be (K, r) = ({omega.shape[0]}, {model.r}), got "
             f"{S.shape} and {Cc.shape}."
         )
-    H = frequency_response(model, omega)
-    X = jnp.einsum("knr,kr->kn", H, Cc - 1j * S)
-    A, Bc = -X.imag, X.real
-    if kind == "acceleration":
-        A, Bc = -(omega**2)[:, None] * A, -(omega**2)[:, None] * Bc
-    elif kind != "displacement":
+    if kind not in ("displacement", "acceleration"):
         raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
+    A, Bc = _steady_amplitudes(model, omega, S, Cc, kind == "acceleration")
     return SteadyStateRecord(
         omega=omega,
         force_sin=S,
@@ -244,3 +311,12 @@ def steady_state(
         kind=kind,
         B=model.B,
     )
+
+
+@eqx.filter_jit
+def _steady_amplitudes(model, omega, S, Cc, acceleration: bool):
+    X = jnp.einsum("knr,kr->kn", _receptance(model, omega), Cc - 1j * S)
+    A, Bc = -X.imag, X.real
+    if acceleration:
+        A, Bc = -(omega**2)[:, None] * A, -(omega**2)[:, None] * Bc
+    return A, Bc
