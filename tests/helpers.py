@@ -50,13 +50,17 @@ def rich_excitations(model, kind: str, seed: int = 0):
         return jv.BangBang(jnp.ones(r), np.linspace(0.2, 0.9, r) * wmax, phases)
     if kind == "swept_sine":
         return jv.SweptSine(
-            jnp.ones(r), rng.uniform(0.05, 0.3, r) * wmax, rng.uniform(1.1, 1.6, r) * wmax,
-            60.0 * 2 * np.pi / float(w[w > 1e-6][0]), phases,
+            jnp.ones(r),
+            rng.uniform(0.05, 0.3, r) * wmax,
+            rng.uniform(1.1, 1.6, r) * wmax,
+            60.0 * 2 * np.pi / float(w[w > 1e-6][0]),
+            phases,
         )
     if kind == "multisine":
         L = 12
         return jv.Multisine(
-            rng.normal(size=(r, L)), np.linspace(0.05, 1.3, L) * wmax,
+            rng.normal(size=(r, L)),
+            np.linspace(0.05, 1.3, L) * wmax,
             rng.uniform(0, 2 * np.pi, (r, L)),
         )
     raise KeyError(kind)
@@ -108,6 +112,8 @@ def drive_only(model, excitation, ts, dofs):
     rec = simulate_zoh(model, silenced, ts)
     idx = np.asarray(list(dofs))
     return jv.TimeRecord(rec.t, rec.x, rec.v, rec.a, rec.f[:, idx], np.asarray(rec.B)[:, idx])
+
+
 # --- exact solutions for simulate (foundation) ---------------------------------------
 
 

@@ -127,8 +127,10 @@ class StructuralModel(AbstractModel):
 
     @eqx.filter_jit
     def mass_solve(self, y: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
-        """$M^{-1} y$ by a Cholesky solve (no explicit inverse)."""
-        return jsl.cho_solve(jsl.cho_factor(self.M, lower=True), y)
+        """$M^{-1} y$ by an LU solve (no explicit inverse). LU rather than Cholesky, so that
+        identified models whose noisy or reduced-order M is not positive definite still
+        give finite state-space matrices and eigenvalues."""
+        return jnp.linalg.solve(self.M, y)
 
     @eqx.filter_jit
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
@@ -152,8 +154,14 @@ class StructuralModel(AbstractModel):
 
     @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
-        """Undamped natural frequencies sqrt(eig(K, M)) in rad/s, ascending."""
-        return self.modes()[0]
+        """Undamped natural frequencies sqrt(eig(K, M)) in rad/s, ascending.
+
+        Through the symmetric-definite eigenproblem when M is positive definite; otherwise
+        (identified models) from the real parts of eig(M^-1 K), clipped at 0."""
+        w = self.modes()[0]
+        w2 = jnp.sort(jnp.linalg.eigvals(self.mass_solve(self.K)).real)
+        general = jnp.sqrt(jnp.clip(w2, 0.0))
+        return jnp.where(jnp.all(jnp.isfinite(w)), w, general)
 
     @eqx.filter_jit
     def complex_modes(self) -> tuple[Complex[Array, " 2n"], Complex[Array, "2n 2n"]]:
