@@ -1,0 +1,243 @@
+"""Damped-modal fit and ERA: jaxvib vs scipy.optimize.least_squares and mdof's ERA.
+
+Same free-response data for every method (a lightly damped 8-DOF spring-mass chain, c = 9
+N s/m, zeta 0.014-0.15; impulse on every mass; 1000 samples at dt = 0.25 s; 8 channels);
+Gaussian noise of 0%, 1% and 5% of each channel's RMS, fixed keys.
+
+- jaxvib `fit_damped_modes` (Gauss-Newton on optimistix, variable projection) and
+  scipy `least_squares` (MINPACK Levenberg-Marquardt, analytic Jacobian, all 2k + 2kp
+  unknowns of Eq. 58) start from the same ERA estimate.
+- jaxvib `era` vs mdof `realize.era` (Juang and Pappa), both at order 16.
+
+The numpy baselines run in a subprocess with one BLAS thread. Timings are per fit, after
+warm-up; "batched" is one `jax.vmap` call over all trials of a noise level.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+DT, M_SAMPLES, ORDER = 0.25, 1000, 16
+
+
+def _match(est_w, est_z, true_w, true_z):
+    # Nearest estimated mode for each true one: worst relative errors over the modes.
+    est_w, est_z = np.asarray(est_w), np.asarray(est_z)
+    idx = [int(np.argmin(np.abs(est_w - w))) for w in true_w]
+    ew = np.max(np.abs(est_w[idx] - true_w) / true_w)
+    ez = np.max(np.abs(est_z[idx] - true_z) / true_z)
+    return float(ew), float(ez)
+
+
+# ---------------------------------------------------------------- numpy baselines
+def _basis(t, a, w):
+    env = 2 * np.exp(-t[:, None] * a[None, :])
+    return np.concatenate([env * np.cos(t[:, None] * w[None, :]), -env * np.sin(t[:, None] * w[None, :])], 1)
+
+
+def _scipy_fit(t, X, a0, w0):
+    from scipy.optimize import least_squares
+
+    k, p = a0.shape[0], X.shape[1]
+    coef0 = np.linalg.lstsq(_basis(t, a0, w0), X, rcond=None)[0]  # (2k, p)
+    y0 = np.concatenate([a0, w0, coef0.reshape(-1)])
+
+    def unpack(y):
+        return y[:k], y[k : 2 * k], y[2 * k :].reshape(2 * k, p)
+
+    def fun(y):
+        a, w, c = unpack(y)
+        return (_basis(t, a, w) @ c - X).reshape(-1)
+
+    def jac(y):
+        a, w, c = unpack(y)
+        env = 2 * np.exp(-t[:, None] * a[None, :])
+        cs, sn = np.cos(t[:, None] * w[None, :]), np.sin(t[:, None] * w[None, :])
+        C, S = c[:k], c[k:]  # (k, p)
+        # x_j = sum_i env_i (C_ij cos - S_ij sin)
+        g = env * 0  # placeholder shape (m, k)
+        da = (-t[:, None, None] * env[:, :, None]) * (C[None] * cs[:, :, None] - S[None] * sn[:, :, None])
+        dw = (t[:, None, None] * env[:, :, None]) * (-C[None] * sn[:, :, None] - S[None] * cs[:, :, None])
+        m = t.shape[0]
+        J = np.zeros((m, p, 2 * k + 2 * k * p))
+        J[:, :, :k] = da.transpose(0, 2, 1)
+        J[:, :, k : 2 * k] = dw.transpose(0, 2, 1)
+        B = _basis(t, a, w)  # (m, 2k)
+        for j in range(p):
+            J[:, j, 2 * k + j :: p] = B
+        del g
+        return J.reshape(m * p, -1)
+
+    sol = least_squares(fun, y0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    a, w, _ = unpack(sol.x)
+    return a, np.abs(w), sol.nfev
+
+
+def _mdof_era(X):
+    from mdof import realize
+
+    A, _, _, _ = realize.era(X.T[:, None, :], order=ORDER)
+    lam = np.log(np.linalg.eigvals(A).astype(complex)) / DT
+    lam = lam[lam.imag > 0]
+    return -lam.real, lam.imag
+
+
+def _baseline(path):
+    d = np.load(path)
+    t = d["t"]
+    out = {"scipy": [], "mdof": []}
+    for key in sorted(k for k in d.files if k.startswith("X_")):
+        X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
+        t0 = time.perf_counter()
+        a, w, nfev = _scipy_fit(t, X, a0, w0)
+        ts = time.perf_counter() - t0
+        out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
+        t0 = time.perf_counter()
+        _mdof_era(X)
+        a, w = _mdof_era(X)
+        tm = (time.perf_counter() - t0) / 2
+        out["mdof"].append([key, a.tolist(), w.tolist(), tm])
+    print(json.dumps(out))
+
+
+# ---------------------------------------------------------------- jaxvib side
+def main(quick: bool = False) -> str:
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxvib as jv
+
+    trials = 2 if quick else 8
+    noises = (0.0, 0.01, 0.05)
+    model = jv.systems.spring_mass_chain(c=9.0)
+    lam = np.asarray(model.eigenvalues())
+    lam = lam[lam.imag > 0]
+    lam = lam[np.argsort(lam.imag)]
+    true_w, true_z = lam.imag, -lam.real / np.abs(lam)
+    ts = jnp.arange(M_SAMPLES) * DT
+    J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
+    clean = jv.simulate(model, jv.Impulse(J), ts, method=jv.ZeroOrderHold())
+    t = np.asarray(ts)
+
+    @eqx.filter_jit
+    def era_one(x):
+        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0).value
+
+    @eqx.filter_jit
+    def fit_one(x, a0, w0):
+        return jv.fit_damped_modes(jv.TimeRecord(ts, x=x), (a0, w0), throw=False)
+
+    fit_batch = eqx.filter_jit(jax.vmap(lambda x, a0, w0: fit_one(x, a0, w0)))
+
+    data = {"t": t}
+    rows = {}
+    for lvl in noises:
+        Xs, A0, W0 = [], [], []
+        for i in range(trials if lvl > 0 else 1):
+            rec = clean
+            if lvl > 0:
+                rec = jv.GaussianNoise(relative=lvl, on=("x",))(clean, key=jax.random.key(100 * i + int(lvl * 1000)))
+            X = rec.x
+            start = era_one(X)
+            Xs.append(np.asarray(X))
+            A0.append(np.asarray(start.alpha))
+            W0.append(np.asarray(start.omega))
+        Xs, A0, W0 = np.stack(Xs), np.stack(A0), np.stack(W0)
+        res = {"era": [], "fit": [], "ok": 0}
+        for X, a0, w0 in zip(Xs, A0, W0, strict=True):
+            res["era"].append(_match(w0, a0 / np.hypot(a0, w0), true_w, true_z))
+            sol = fit_one(jnp.asarray(X), jnp.asarray(a0), jnp.asarray(w0))
+            v = sol.value
+            res["fit"].append(_match(v.omega, v.zeta, true_w, true_z))
+            res["ok"] += int(sol.result == jv.RESULTS.successful)
+        # timings (warm): one at a time, and one vmap over the trials
+        x0, a00, w00 = jnp.asarray(Xs[0]), jnp.asarray(A0[0]), jnp.asarray(W0[0])
+        jax.block_until_ready(fit_one(x0, a00, w00))
+        reps = 3
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(fit_one(x0, a00, w00))
+        res["t_one"] = (time.perf_counter() - t0) / reps
+        xb, ab, wb = (jnp.asarray(np.repeat(v, 8 // v.shape[0] if v.shape[0] < 8 else 1, 0)) for v in (Xs, A0, W0))
+        jax.block_until_ready(fit_batch(xb, ab, wb))
+        t0 = time.perf_counter()
+        jax.block_until_ready(fit_batch(xb, ab, wb))
+        res["t_batch"] = (time.perf_counter() - t0) / xb.shape[0]
+        jax.block_until_ready(era_one(x0))
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            jax.block_until_ready(era_one(x0))
+        res["t_era"] = (time.perf_counter() - t0) / reps
+        rows[lvl] = res
+        for i in range(Xs.shape[0]):
+            tag = f"{int(lvl * 1000):03d}_{i:02d}"
+            data["X_" + tag], data["a0_" + tag], data["w0_" + tag] = Xs[i], A0[i], W0[i]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "data.npz")
+        np.savez(path, **data)
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+        env.pop("OPENBLAS_CORETYPE", None)
+        env.pop("OPENBLAS_L2_SIZE", None)
+        out = subprocess.run(
+            [sys.executable, __file__, "--baseline", path], env=env, capture_output=True, text=True, check=True
+        )
+    base = json.loads(out.stdout.strip().splitlines()[-1])
+
+    def per_level(entries, lvl):
+        tag = f"X_{int(lvl * 1000):03d}_"
+        return [e for e in entries if e[0].startswith(tag)]
+
+    lines = [
+        "## Damped-modal fit and ERA (bench_modal.py)",
+        "",
+        f"8-DOF chain, c = 9 N s/m (zeta {true_z.min():.3f}-{true_z.max():.3f}), impulse on every mass, "
+        f"{M_SAMPLES} samples at dt = {DT} s, 8 channels; {trials} noise trials per level "
+        "(one at 0%). Errors: worst relative error over the 8 modes, median over trials.",
+        "",
+        "| noise | jaxvib GN freq | scipy LM freq | jaxvib GN zeta | scipy LM zeta | jaxvib ERA freq | mdof ERA freq | jaxvib ERA zeta | mdof ERA zeta | GN converged |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    timing = [
+        "",
+        "Time per fit (s, warm; numpy baselines single-threaded) and ratios (baseline / jaxvib):",
+        "",
+        "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | scipy LM nfev |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for lvl in noises:
+        r = rows[lvl]
+        sc = per_level(base["scipy"], lvl)
+        md = per_level(base["mdof"], lvl)
+        sc_err = [_match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z) for e in sc]
+        md_err = [_match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z) for e in md]
+
+        def med(errs, j):
+            return f"{np.median([e[j] for e in errs]):.1e}"
+
+        lines.append(
+            f"| {lvl:.0%} | {med(r['fit'], 0)} | {med(sc_err, 0)} | {med(r['fit'], 1)} | {med(sc_err, 1)} | "
+            f"{med(r['era'], 0)} | {med(md_err, 0)} | {med(r['era'], 1)} | {med(md_err, 1)} | "
+            f"{r['ok']}/{len(r['fit'])} |"
+        )
+        t_sc = float(np.median([e[3] for e in sc]))
+        t_md = float(np.median([e[3] for e in md]))
+        nfev = int(np.median([e[4] for e in sc]))
+        timing.append(
+            f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
+            f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | {nfev} |"
+        )
+    return "\n".join(lines + timing) + "\n"
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--baseline":
+        _baseline(sys.argv[2])
+    else:
+        print(main(quick="--quick" in sys.argv))
