@@ -37,7 +37,9 @@ def _match(est_w, est_z, true_w, true_z):
 # ---------------------------------------------------------------- numpy baselines
 def _basis(t, a, w):
     env = 2 * np.exp(-t[:, None] * a[None, :])
-    return np.concatenate([env * np.cos(t[:, None] * w[None, :]), -env * np.sin(t[:, None] * w[None, :])], 1)
+    return np.concatenate(
+        [env * np.cos(t[:, None] * w[None, :]), -env * np.sin(t[:, None] * w[None, :])], 1
+    )
 
 
 def _scipy_fit(t, X, a0, w0):
@@ -60,9 +62,12 @@ def _scipy_fit(t, X, a0, w0):
         cs, sn = np.cos(t[:, None] * w[None, :]), np.sin(t[:, None] * w[None, :])
         C, S = c[:k], c[k:]  # (k, p)
         # x_j = sum_i env_i (C_ij cos - S_ij sin)
-        g = env * 0  # placeholder shape (m, k)
-        da = (-t[:, None, None] * env[:, :, None]) * (C[None] * cs[:, :, None] - S[None] * sn[:, :, None])
-        dw = (t[:, None, None] * env[:, :, None]) * (-C[None] * sn[:, :, None] - S[None] * cs[:, :, None])
+        da = (-t[:, None, None] * env[:, :, None]) * (
+            C[None] * cs[:, :, None] - S[None] * sn[:, :, None]
+        )
+        dw = (t[:, None, None] * env[:, :, None]) * (
+            -C[None] * sn[:, :, None] - S[None] * cs[:, :, None]
+        )
         m = t.shape[0]
         J = np.zeros((m, p, 2 * k + 2 * k * p))
         J[:, :, :k] = da.transpose(0, 2, 1)
@@ -70,7 +75,6 @@ def _scipy_fit(t, X, a0, w0):
         B = _basis(t, a, w)  # (m, 2k)
         for j in range(p):
             J[:, j, 2 * k + j :: p] = B
-        del g
         return J.reshape(m * p, -1)
 
     sol = least_squares(fun, y0, jac=jac, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
@@ -97,10 +101,10 @@ def _baseline(path):
         a, w, nfev = _scipy_fit(t, X, a0, w0)
         ts = time.perf_counter() - t0
         out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
+        _mdof_era(X)  # warm-up (imports, caches)
         t0 = time.perf_counter()
-        _mdof_era(X)
         a, w = _mdof_era(X)
-        tm = (time.perf_counter() - t0) / 2
+        tm = time.perf_counter() - t0
         out["mdof"].append([key, a.tolist(), w.tolist(), tm])
     print(json.dumps(out))
 
@@ -113,7 +117,7 @@ def main(quick: bool = False) -> str:
 
     import jaxvib as jv
 
-    trials = 2 if quick else 8
+    trials = 2 if quick else 4
     noises = (0.0, 0.01, 0.05)
     model = jv.systems.spring_mass_chain(c=9.0)
     lam = np.asarray(model.eigenvalues())
@@ -142,20 +146,23 @@ def main(quick: bool = False) -> str:
         for i in range(trials if lvl > 0 else 1):
             rec = clean
             if lvl > 0:
-                rec = jv.GaussianNoise(relative=lvl, on=("x",))(clean, key=jax.random.key(100 * i + int(lvl * 1000)))
+                rec = jv.GaussianNoise(relative=lvl, on=("x",))(
+                    clean, key=jax.random.key(100 * i + int(lvl * 1000))
+                )
             X = rec.x
             start = era_one(X)
             Xs.append(np.asarray(X))
             A0.append(np.asarray(start.alpha))
             W0.append(np.asarray(start.omega))
         Xs, A0, W0 = np.stack(Xs), np.stack(A0), np.stack(W0)
-        res = {"era": [], "fit": [], "ok": 0}
+        res = {"era": [], "fit": [], "ok": 0, "iters": []}
         for X, a0, w0 in zip(Xs, A0, W0, strict=True):
             res["era"].append(_match(w0, a0 / np.hypot(a0, w0), true_w, true_z))
             sol = fit_one(jnp.asarray(X), jnp.asarray(a0), jnp.asarray(w0))
             v = sol.value
             res["fit"].append(_match(v.omega, v.zeta, true_w, true_z))
             res["ok"] += int(sol.result == jv.RESULTS.successful)
+            res["iters"].append(int(sol.stats["iterations"]))
         # timings (warm): one at a time, and one vmap over the trials
         x0, a00, w00 = jnp.asarray(Xs[0]), jnp.asarray(A0[0]), jnp.asarray(W0[0])
         jax.block_until_ready(fit_one(x0, a00, w00))
@@ -164,7 +171,10 @@ def main(quick: bool = False) -> str:
         for _ in range(reps):
             jax.block_until_ready(fit_one(x0, a00, w00))
         res["t_one"] = (time.perf_counter() - t0) / reps
-        xb, ab, wb = (jnp.asarray(np.repeat(v, 8 // v.shape[0] if v.shape[0] < 8 else 1, 0)) for v in (Xs, A0, W0))
+        xb, ab, wb = (
+            jnp.asarray(np.repeat(v, 8 // v.shape[0] if v.shape[0] < 8 else 1, 0))
+            for v in (Xs, A0, W0)
+        )
         jax.block_until_ready(fit_batch(xb, ab, wb))
         t0 = time.perf_counter()
         jax.block_until_ready(fit_batch(xb, ab, wb))
@@ -186,7 +196,11 @@ def main(quick: bool = False) -> str:
         env.pop("OPENBLAS_CORETYPE", None)
         env.pop("OPENBLAS_L2_SIZE", None)
         out = subprocess.run(
-            [sys.executable, __file__, "--baseline", path], env=env, capture_output=True, text=True, check=True
+            [sys.executable, __file__, "--baseline", path],
+            env=env,
+            capture_output=True,
+            text=True,
+            check=True,
         )
     base = json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -208,15 +222,21 @@ def main(quick: bool = False) -> str:
         "",
         "Time per fit (s, warm; numpy baselines single-threaded) and ratios (baseline / jaxvib):",
         "",
-        "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | scipy LM nfev |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib GN iterations | scipy LM nfev |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lvl in noises:
         r = rows[lvl]
         sc = per_level(base["scipy"], lvl)
         md = per_level(base["mdof"], lvl)
-        sc_err = [_match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z) for e in sc]
-        md_err = [_match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z) for e in md]
+        sc_err = [
+            _match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z)
+            for e in sc
+        ]
+        md_err = [
+            _match(np.array(e[2]), np.array(e[1]) / np.hypot(e[1], e[2]), true_w, true_z)
+            for e in md
+        ]
 
         def med(errs, j):
             return f"{np.median([e[j] for e in errs]):.1e}"
@@ -231,9 +251,17 @@ def main(quick: bool = False) -> str:
         nfev = int(np.median([e[4] for e in sc]))
         timing.append(
             f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
-            f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | {nfev} |"
+            f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | {int(np.median(r['iters']))} | {nfev} |"
         )
-    return "\n".join(lines + timing) + "\n"
+    notes = [
+        "",
+        "The worst mode dominates the noisy errors: with noise the weakest, most damped modes "
+        "are the first to go, for every method. GN not converged means the result code "
+        "`fit_not_converged` within 100 steps (the estimate is still returned). The batched "
+        "time is one `vmap` over all trials divided by their number; on CPU the vmapped QR "
+        "and while-loop (which runs until the slowest trial stops) cost more than they save.",
+    ]
+    return "\n".join(lines + timing + notes) + "\n"
 
 
 if __name__ == "__main__":
