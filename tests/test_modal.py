@@ -122,6 +122,15 @@ def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
     assert float(sol.stats["forced_residual"]) < 1e-8  # the forced record agrees
 
 
+def test_free_forced_unforced_record_is_a_result_code(example2_records):
+    model, free, _ = example2_records
+    still = jv.simulate(model, jv.BangBang([0.0, 0.0], 0.2), TS_2DOF, method=ZOH)
+    sol = jv.identify((free, still), jv.FreeForced(), throw=False)
+    assert sol.result == jv.RESULTS.rank_deficient
+    with pytest.raises(jv.IdentificationError, match="do not respond"):
+        jv.identify((free, still), jv.FreeForced())
+
+
 def test_free_forced_structural_errors(example2_records):
     _, free, forced = example2_records
     with pytest.raises(ValueError, match="forced"):

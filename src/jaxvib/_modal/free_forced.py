@@ -27,9 +27,12 @@ def _sandwich(E, D):
 
 def _weighted_scalar_lstsq(q, h, w):
     # Per row i: the scalar s_i minimising sum_t w |s_i q_i(t) - h_i(t)|^2 (complex-safe).
+    # A mode the force does not reach (h = 0) or that does not respond (q = 0) has no
+    # scale: NaN, reported as rank deficiency with the mode named.
     num = jnp.sum(w[None, :] * jnp.conj(q) * h, axis=1)
     den = jnp.sum(w[None, :] * jnp.abs(q) ** 2, axis=1)
-    s = num / jnp.where(den > 0, den, jnp.nan)
+    hn = jnp.sum(w[None, :] * jnp.abs(h) ** 2, axis=1)
+    s = jnp.where((den > 0) & (hn > 0), num / jnp.where(den > 0, den, 1.0), jnp.nan)
     r = s[:, None] * q - h
     rel = jnp.sqrt(jnp.sum(w[None, :] * jnp.abs(r) ** 2)) / jnp.sqrt(
         jnp.maximum(jnp.sum(w[None, :] * jnp.abs(h) ** 2), jnp.finfo(float).tiny)
