@@ -151,6 +151,11 @@ def era(
         raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
     U, s, Vt, H1 = _factor(Y, rows, cols)
     if order is None:
+        if isinstance(s, jax.core.Tracer):
+            raise ValueError(
+                "era chooses the order from the singular values only outside jit/vmap: pass "
+                "`order=` (fit_damped_modes: `n_modes=` or an explicit `initial`)."
+            )
         order = _order_from_singular_values(s)
     if order < 2 or order % 2 or order > s.shape[0]:
         raise ValueError(
