@@ -4,6 +4,7 @@ projection on optimistix."""
 import equinox as eqx
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
+import lineax as lx
 import optimistix as optx
 from jaxtyping import Array, Float
 
@@ -94,7 +95,9 @@ def fit_damped_modes(
     record,
     initial=None,
     *,
-    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(rtol=1e-10, atol=1e-12),
+    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(
+        rtol=1e-10, atol=1e-12, linear_solver=lx.QR()
+    ),
     max_steps: int = 100,
     damped: bool = True,
     n_modes: int | None = None,
@@ -118,9 +121,11 @@ def fit_damped_modes(
       Algorithm, [`jaxvib.era`][], which separates closely spaced modes), `"fft"` (peaks of
       the power spectral density, [`jaxvib.spectral_peaks`][]), a `DampedModes`, or a pair
       `(alpha, omega)`. Under `jit`/`vmap` give the arrays, or `n_modes` with `"era"`.
-    - `solver`: an optimistix least-squares solver, e.g. `optx.GaussNewton(rtol, atol)`
-      (default) or `optx.LevenbergMarquardt(rtol, atol)`; tolerances act on
-      (alpha, omega) divided by the largest starting frequency.
+    - `solver`: an optimistix least-squares solver, e.g. `optx.GaussNewton(rtol, atol,
+      linear_solver=lx.QR())` (default: QR for the Gauss-Newton step, which is also about
+      30x faster under `vmap` on CPU than the automatic choice) or
+      `optx.LevenbergMarquardt(rtol, atol)`; tolerances act on (alpha, omega) divided by the
+      largest starting frequency.
     - `max_steps`: iteration budget.
     - `damped`: fit the damped model (default) or the undamped Eq. (46).
     - `n_modes`: number of modes for the automatic start (default: ERA's order choice).
@@ -144,7 +149,7 @@ def fit_damped_modes(
     if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise TypeError(
             "`solver` must be an optimistix least-squares solver such as "
-            f"optx.GaussNewton(rtol=1e-10, atol=1e-12), got {type(solver).__name__}."
+            f"optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()), got {type(solver).__name__}."
         )
     tau, X, w = free_response(record, quantity, "fit_damped_modes")
     alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
