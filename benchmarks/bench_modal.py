@@ -99,12 +99,15 @@ def _baseline(path):
         X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
         t0 = time.perf_counter()
         a, w, nfev = _scipy_fit(t, X, a0, w0)
-        ts = time.perf_counter() - t0
+        ts = time.perf_counter() - t0  # one run: LM fits take seconds
         out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
         _mdof_era(X)  # warm-up (imports, caches)
-        t0 = time.perf_counter()
-        a, w = _mdof_era(X)
-        tm = time.perf_counter() - t0
+        tm = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            a, w = _mdof_era(X)
+            tm.append(time.perf_counter() - t0)
+        tm = min(tm)
         out["mdof"].append([key, a.tolist(), w.tolist(), tm])
     print(json.dumps(out))
 
@@ -163,27 +166,32 @@ def main(quick: bool = False) -> str:
             res["fit"].append(_match(v.omega, v.zeta, true_w, true_z))
             res["ok"] += int(sol.result == jv.RESULTS.successful)
             res["iters"].append(int(sol.stats["iterations"]))
-        # timings (warm): one at a time, and one vmap over the trials
-        x0, a00, w00 = jnp.asarray(Xs[0]), jnp.asarray(A0[0]), jnp.asarray(W0[0])
-        jax.block_until_ready(fit_one(x0, a00, w00))
-        reps = 3
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            jax.block_until_ready(fit_one(x0, a00, w00))
-        res["t_one"] = (time.perf_counter() - t0) / reps
-        xb, ab, wb = (
-            jnp.asarray(np.repeat(v, 8 // v.shape[0] if v.shape[0] < 8 else 1, 0))
-            for v in (Xs, A0, W0)
-        )
-        jax.block_until_ready(fit_batch(xb, ab, wb))
-        t0 = time.perf_counter()
-        jax.block_until_ready(fit_batch(xb, ab, wb))
-        res["t_batch"] = (time.perf_counter() - t0) / xb.shape[0]
-        jax.block_until_ready(era_one(x0))
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            jax.block_until_ready(era_one(x0))
-        res["t_era"] = (time.perf_counter() - t0) / reps
+        # Timings (warm). One at a time: all trials in sequence, per fit; batched: one vmap
+        # over the same trials, per fit (min of `reps` runs each, against machine noise).
+        xs, a0s, w0s = jnp.asarray(Xs), jnp.asarray(A0), jnp.asarray(W0)
+        if xs.shape[0] == 1:  # 0% noise: batch 4 copies of the one record
+            xs, a0s, w0s = (jnp.repeat(v, 4, 0) for v in (xs, a0s, w0s))
+        nb = xs.shape[0]
+
+        def best(fn, *args):
+            fn(*args)
+            out = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                fn(*args)
+                out.append(time.perf_counter() - t0)
+            return min(out)
+
+        def sequential(xs, a0s, w0s):
+            for i in range(xs.shape[0]):
+                jax.block_until_ready(fit_one(xs[i], a0s[i], w0s[i]))
+
+        def batched(xs, a0s, w0s):
+            jax.block_until_ready(fit_batch(xs, a0s, w0s))
+
+        res["t_one"] = best(sequential, xs, a0s, w0s) / nb
+        res["t_batch"] = best(batched, xs, a0s, w0s) / nb
+        res["t_era"] = best(lambda x: jax.block_until_ready(era_one(x)), xs[0])
         rows[lvl] = res
         for i in range(Xs.shape[0]):
             tag = f"{int(lvl * 1000):03d}_{i:02d}"
@@ -246,7 +254,7 @@ def main(quick: bool = False) -> str:
             f"{med(r['era'], 0)} | {med(md_err, 0)} | {med(r['era'], 1)} | {med(md_err, 1)} | "
             f"{r['ok']}/{len(r['fit'])} |"
         )
-        t_sc = float(np.median([e[3] for e in sc]))
+        t_sc = float(np.mean([e[3] for e in sc]))
         t_md = float(np.median([e[3] for e in md]))
         nfev = int(np.median([e[4] for e in sc]))
         timing.append(
