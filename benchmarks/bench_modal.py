@@ -265,9 +265,12 @@ def main(quick: bool = False) -> str:
         "",
         "The worst mode dominates the noisy errors: with noise the weakest, most damped modes "
         "are the first to go, for every method. GN not converged means the result code "
-        "`fit_not_converged` within 100 steps (the estimate is still returned). The batched "
-        "time is one `vmap` over all trials divided by their number; on CPU the vmapped QR "
-        "and while-loop (which runs until the slowest trial stops) cost more than they save.",
+        "`fit_not_converged` within 100 steps (the estimate is still returned). 'One' is "
+        "all trials fitted in sequence, per fit; 'batched' is one `vmap` over the same "
+        "trials, per fit: its while loop runs until the slowest trial stops (100 steps when "
+        "one does not converge), so on CPU it wins only when all trials converge alike. "
+        "scipy is the mean over the same trials. The Gauss-Newton step uses lineax's QR; "
+        "with optimistix's automatic linear solver the vmapped fit was ~30x slower on CPU.",
     ]
     return "\n".join(lines + timing + notes) + "\n"
 
