@@ -39,6 +39,14 @@ from ._simulate import (  # noqa: E402
     simulate as simulate,
     steady_state as steady_state,
 )
+from ._study import (  # noqa: E402
+    MonteCarloResult as MonteCarloResult,
+    Study as Study,
+    Sweep as Sweep,
+    monte_carlo as monte_carlo,
+    sweep as sweep,
+    use_host_devices as use_host_devices,
+)
 from ._solution import (  # noqa: E402
     RESULTS as RESULTS,
     Identification as Identification,

@@ -60,9 +60,7 @@ class Report:
     def render(self) -> str:
         out = [self.title, "=" * len(self.title), *self.lines]
         bad = [c for c in self.checks if not c.ok]
-        out.append(
-            f"-> {len(self.checks) - len(bad)}/{len(self.checks)} checks within tolerance"
-        )
+        out.append(f"-> {len(self.checks) - len(bad)}/{len(self.checks)} checks within tolerance")
         for c in bad:
             out.append(
                 f"   MISMATCH {c.label}: computed {c.computed:.6g}, paper {c.target}, "

@@ -1,0 +1,439 @@
+"""`monte_carlo` and `sweep`: chunked, vmapped, sharded, resumable Monte Carlo studies."""
+
+import itertools
+import sys
+import time
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .._solution import RESULTS
+from ._settings import (
+    Point,
+    Study,
+    layout,
+    prepare,
+    simulate_all,
+    traced_noise,
+    wishart_supported,
+    with_level,
+)
+from ._store import ChunkStore, settings_hash
+from ._summary import summarise
+from ._trials import METHODS, run_chunk
+
+FORMAT = "jaxvib-study-1"
+_CODE_NAMES = {int(item._value): name for name, item in RESULTS._name_to_item.items()}
+
+
+class MonteCarloResult(eqx.Module):
+    """Per-trial results and summary of [`jaxvib.monte_carlo`][] (numpy arrays, host side).
+
+    **Fields:**
+
+    - `eigenvalues`: (trials, 2n) identified eigenvalues, sorted like
+      `StructuralModel.eigenvalues()`; `true_eigenvalues`: (2n,).
+    - `estimates`: {name: (trials, ...)} identified matrices (`M, C, K`, or
+      `MinvK, MinvC, D1` for `StateSpace`); `truth`: the true ones.
+    - `errors`: {name: (trials,)} relative Frobenius errors of each matrix.
+    - `result`: (trials,) `RESULTS` codes as integers (0 = successful; names via
+      `result_names`); `rank`, `condition_number`: (trials,) regressor diagnostics.
+    - `summary`: statistics over the successful trials (see `jaxvib.monte_carlo`).
+    - `method`: the sampling path used; `settings`: the grid point (for sweeps);
+      `complete`: False when `max_chunks` stopped the study early.
+    """
+
+    eigenvalues: np.ndarray
+    true_eigenvalues: np.ndarray
+    estimates: dict[str, np.ndarray]
+    truth: dict[str, np.ndarray]
+    errors: dict[str, np.ndarray]
+    result: np.ndarray
+    rank: np.ndarray
+    condition_number: np.ndarray
+    summary: dict[str, Any]
+    method: str = eqx.field(static=True)
+    settings: dict[str, Any] = eqx.field(static=True)
+    complete: bool = eqx.field(static=True)
+
+    @property
+    def trials(self) -> int:
+        return int(self.result.shape[0])
+
+    @property
+    def successful(self) -> np.ndarray:
+        """(trials,) True where the trial's result code is `successful`."""
+        return self.result == int(RESULTS.successful._value)
+
+    def result_names(self) -> list[str]:
+        """The result code of each trial by name (e.g. `'successful'`, `'rank_deficient'`)."""
+        return [_CODE_NAMES[int(c)] for c in self.result]
+
+
+class Sweep(eqx.Module):
+    """Results of [`jaxvib.sweep`][]: one [`jaxvib.MonteCarloResult`][] per grid point.
+
+    `points[i]` is a dict of the grid coordinates of `results[i]` (`noise_level`,
+    `sampling_interval`, `record_length`, `excitation` index), in row-major order of the
+    axes given.
+    """
+
+    points: tuple[dict[str, Any], ...] = eqx.field(static=True)
+    results: tuple[MonteCarloResult, ...]
+    axes: dict[str, tuple] = eqx.field(static=True)
+
+    def __len__(self) -> int:
+        return len(self.results)
+
+
+class _Progress:
+    def __init__(self, total: int, enabled: bool, desc: str):
+        self.enabled, self.total, self.desc, self.done = enabled, total, desc, 0
+        self.bar = None
+        if enabled:
+            try:
+                from tqdm.auto import tqdm
+            except ImportError:
+                tqdm = None
+            if tqdm is not None:
+                self.bar = tqdm(total=total, unit="trial", desc=desc, file=sys.stderr)
+
+    def update(self, n: int, seconds: float) -> None:
+        self.done += n
+        if not self.enabled:
+            return
+        if self.bar is not None:
+            self.bar.update(n)
+            return
+        rate = n / seconds if seconds > 0 else float("inf")
+        print(
+            f"\r{self.desc}: {self.done}/{self.total} trials, {rate:,.0f} trials/s",
+            end="",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif self.enabled:
+            print(file=sys.stderr)
+
+
+def _resolve_method(method: str, study: Study, point: Point) -> str:
+    if method == "auto":
+        return "wishart" if point.compressed is not None else "explicit"
+    if method not in METHODS:
+        raise ValueError(f"`method` must be 'auto' or one of {METHODS}, got {method!r}.")
+    if method == "wishart" and point.compressed is None:
+        why = wishart_supported(study, point.records)
+        raise ValueError(
+            f"method='wishart' is not exact here ({why}); use method='explicit' or 'auto'."
+        )
+    return method
+
+
+def _default_chunk(point: Point, method: str, ndev: int, trials: int) -> int:
+    q = sum(c.R.shape[0] for c in point.compressed) if method == "wishart" else None
+    if method == "wishart":
+        per_trial = 40 * q * q * 8
+    else:
+        cells = sum(r.m * sum(w for _, w in layout(r)) for r in point.records)
+        per_trial = cells * 8 * 6
+    chunk = int(np.clip((64 << 20) // per_trial, 16, 2048))
+    chunk = min(chunk, -(-trials // ndev) * ndev)
+    return max(ndev, chunk // ndev * ndev)
+
+
+def _flatten(out: dict) -> dict:
+    flat = {k: np.asarray(out[k]) for k in ("eigenvalues", "result", "rank", "condition_number")}
+    for nm, v in out["errors"].items():
+        flat[f"error__{nm}"] = np.asarray(v)
+    for nm, v in out["estimates"].items():
+        flat[f"estimate__{nm}"] = np.asarray(v)
+    return flat
+
+
+def _run_point(
+    study,
+    point,
+    *,
+    trials,
+    key,
+    chunk_size,
+    devices,
+    path,
+    progress,
+    method,
+    max_chunks,
+    settings,
+    desc,
+) -> MonteCarloResult:
+    if not isinstance(trials, int | np.integer) or trials < 1:
+        raise ValueError(f"`trials` must be a positive integer, got {trials!r}.")
+    if not (isinstance(key, jax.Array) and jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)):
+        raise TypeError("`key` must be a typed JAX key: `jax.random.key(seed)`.")
+    method = _resolve_method(method, study, point)
+    devices = list(jax.devices() if devices is None else devices)
+    ndev = len(devices)
+    if chunk_size is None:
+        chunk_size = _default_chunk(point, method, ndev, trials)
+    if chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be positive, got {chunk_size}.")
+    padded = -(-chunk_size // ndev) * ndev
+    mesh = Mesh(np.asarray(devices), ("trials",)) if ndev > 1 else None
+    n_chunks = -(-trials // chunk_size)
+    store = None
+    if path is not None:
+        digest = settings_hash(
+            eqx.filter(point, eqx.is_array),
+            key,
+            str(eqx.filter(point, eqx.is_array, inverse=True)),
+            np.asarray([trials, chunk_size]),
+            method.encode(),
+            FORMAT.encode(),
+        )
+        store = ChunkStore(
+            path,
+            digest,
+            {
+                "trials": trials,
+                "chunk_size": chunk_size,
+                "method": method,
+                "settings": {k: str(v) for k, v in settings.items()},
+                "format": FORMAT,
+            },
+        )
+    bar = _Progress(trials, progress, desc)
+    parts, computed = [], 0
+    try:
+        for c in range(n_chunks):
+            start, stop = c * chunk_size, min(trials, (c + 1) * chunk_size)
+            flat = None if store is None else store.load(c)
+            if flat is None:
+                if max_chunks is not None and computed >= max_chunks:
+                    break
+                t0 = time.perf_counter()
+                idx = jnp.arange(start, start + padded)
+                if mesh is not None:
+                    idx = jax.device_put(idx, NamedSharding(mesh, PartitionSpec("trials")))
+                out = run_chunk(point, method, key, idx)
+                flat = {k: v[: stop - start] for k, v in _flatten(out).items()}
+                computed += 1
+                if store is not None:
+                    store.save(c, flat)
+                bar.update(stop - start, time.perf_counter() - t0)
+            else:
+                bar.update(stop - start, 0.0)
+            parts.append(flat)
+    finally:
+        bar.close()
+    cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else None
+    if cat is None:
+        raise ValueError("`max_chunks=0` computed nothing and no chunks were on disk.")
+    return _result(point, cat, method, settings, complete=len(parts) == n_chunks)
+
+
+def _result(point: Point, cat: dict, method, settings, complete) -> MonteCarloResult:
+    names = tuple(point.truth)
+    errors = {nm: cat[f"error__{nm}"] for nm in names}
+    estimates = {nm: cat[f"estimate__{nm}"] for nm in names}
+    truth = {nm: np.asarray(v) for nm, v in point.truth.items()}
+    lam0 = np.asarray(point.true_eigenvalues)
+    ok = cat["result"] == int(RESULTS.successful._value)
+    codes, counts = np.unique(cat["result"], return_counts=True)
+    tally = {_CODE_NAMES[int(c)]: int(k) for c, k in zip(codes, counts, strict=True)}
+    summary = summarise(cat["eigenvalues"], lam0, errors, estimates, truth, ok, tally)
+    return MonteCarloResult(
+        eigenvalues=cat["eigenvalues"],
+        true_eigenvalues=lam0,
+        estimates=estimates,
+        truth=truth,
+        errors=errors,
+        result=cat["result"],
+        rank=cat["rank"],
+        condition_number=cat["condition_number"],
+        summary=summary,
+        method=method,
+        settings=dict(settings),
+        complete=complete,
+    )
+
+
+def monte_carlo(
+    study: Study,
+    *,
+    trials: int,
+    key: jax.Array,
+    chunk_size: int | None = None,
+    devices=None,
+    path=None,
+    progress: bool = True,
+    method: str = "auto",
+    max_chunks: int | None = None,
+) -> MonteCarloResult:
+    r"""Run `trials` independent noisy identifications of one [`jaxvib.Study`][].
+
+    The noise-free record is simulated once; trial i draws its noise from
+    `jax.random.fold_in(key, i)`, so results do not depend on the chunk size or the number
+    of devices. Each trial is `identify(noisy_record, identifier, throw=False)`: a failed
+    trial (rank deficient, too few samples, ...) is a result code, never an exception.
+    Trials run `jax.vmap`ped and jitted in chunks of `chunk_size`, each chunk sharded over
+    `devices` (a 1-D `jax.sharding.Mesh`; on a CPU call [`jaxvib.use_host_devices`][]
+    first to get one device per core).
+
+    **Methods:**
+
+    - `"wishart"` (exact fast path; the default through `"auto"` wherever it is exact:
+      `GaussianNoise`, `ConfigurationSpace` (also `symmetric=True`, `known_mass`) or
+      `StateSpace`, 0/1 weights). These estimators depend on the noisy data only through
+      the Gram matrix $G = D^T W D$ of the raw columns $D = [a\ v\ x\ f]$, which for white
+      Gaussian noise is noncentral Wishart. It is drawn exactly from the thin QR of the
+      noise-free data and Bartlett's decomposition with O(q^2) random numbers per trial
+      (q raw columns) instead of O(m q), and the identifier runs on a 2q-row square root
+      of G: the same estimator, the same result codes (rank from the singular values of
+      the column-scaled square root, as in the explicit path).
+    - `"explicit"`: the reference: noise added to every sample, identification on the full
+      noisy record (any noise model, any identifier).
+    - `"gram"`: the explicit noise, compressed to a q x q square root of its Gram matrix
+      before the identification (same random numbers as `"explicit"`, a q-row solve; the
+      Gram matrix squares the condition number, so it loses digits when
+      cond(Z)^2 * 1e-16 approaches the noise level).
+
+    **Arguments:**
+
+    - `study`: a [`jaxvib.Study`][].
+    - `trials`: number of trials; `key`: a `jax.random.key(seed)` (any implementation,
+      e.g. `impl="rbg"` for faster random bits).
+    - `chunk_size`: trials per compiled call (default: sized to ~64 MiB per chunk).
+    - `devices`: devices to shard over (default `jax.devices()`).
+    - `path`: a folder; each finished chunk is saved there (`chunk_000000.npz`, ... and
+      `meta.json` with a hash of the settings) as it completes, and a rerun with the same
+      settings resumes, loading finished chunks instead of recomputing them.
+    - `progress`: show a progress bar with trials/s (tqdm if installed, else a line on
+      stderr).
+    - `max_chunks`: compute at most this many new chunks, then return the partial result
+      (`complete=False`); with `path` a later call resumes.
+
+    **Returns:** a [`jaxvib.MonteCarloResult`][]. Its `summary` holds, over the
+    successful trials, for the eigenvalue errors (`eigenvalue_real_error`,
+    `eigenvalue_imag_error`: $\hat\lambda - \lambda$ per eigenvalue, whose `mean` is the
+    bias; `eigenvalue_relative_error`: $|\hat\lambda-\lambda|/|\lambda|$), for each
+    matrix's relative error (`matrix_relative_error`) and for each matrix entry's error
+    (`estimate_error`): `mean`, `std`, `quantiles` (at `levels`) and their Monte Carlo
+    standard errors `mean_se`, `std_se`, `quantiles_se`; plus `result_counts`.
+    """
+    if not isinstance(study, Study):
+        raise TypeError(f"`study` must be a jaxvib.Study, got {type(study).__name__}.")
+    records = simulate_all(study, study.excitations)
+    point = prepare(study, records, traced_noise(study.noise), fast=method in ("auto", "wishart"))
+    return _run_point(
+        study,
+        point,
+        trials=trials,
+        key=key,
+        chunk_size=chunk_size,
+        devices=devices,
+        path=path,
+        progress=progress,
+        method=method,
+        max_chunks=max_chunks,
+        settings={},
+        desc="monte_carlo",
+    )
+
+
+def sweep(
+    study: Study,
+    *,
+    trials: int,
+    key: jax.Array,
+    noise_levels=None,
+    sampling_intervals=None,
+    record_lengths=None,
+    excitations=None,
+    chunk_size: int | None = None,
+    devices=None,
+    path=None,
+    progress: bool = True,
+    method: str = "auto",
+) -> Sweep:
+    """[`jaxvib.monte_carlo`][] over the Cartesian grid of the axes given, in one call.
+
+    **Arguments** (each axis optional; an axis left out keeps the study's setting):
+
+    - `noise_levels`: levels replacing the `GaussianNoise`'s `relative` (or `absolute`).
+    - `sampling_intervals`: dt values, each a multiple of the spacing of `study.ts`
+      (every k-th sample is kept through 0/1 weights: one simulation, one shape).
+    - `record_lengths`: durations in seconds from `ts[0]` (also through 0/1 weights).
+      Noise standard deviations stay those of the full base record, so a shorter or
+      coarser record sees the same sensor noise.
+    - `excitations`: a sequence of excitations (or tuples of them) to compare; each is
+      simulated once.
+    - the rest as in `monte_carlo`; with `path`, point i is stored in `path/point_000i`.
+
+    Every grid point uses the same `key` (common random numbers), so differences between
+    points are not blurred by independent noise draws.
+
+    **Returns:** a [`jaxvib.Sweep`][] with `points` (grid coordinates) and `results`.
+    """
+    if not isinstance(study, Study):
+        raise TypeError(f"`study` must be a jaxvib.Study, got {type(study).__name__}.")
+    axes = {}
+    if noise_levels is not None:
+        axes["noise_level"] = tuple(float(v) for v in np.atleast_1d(noise_levels))
+    if sampling_intervals is not None:
+        axes["sampling_interval"] = tuple(float(v) for v in np.atleast_1d(sampling_intervals))
+    if record_lengths is not None:
+        axes["record_length"] = tuple(float(v) for v in np.atleast_1d(record_lengths))
+    exc_options = list(excitations) if excitations is not None else [study.excitation]
+    if excitations is not None:
+        axes["excitation"] = tuple(range(len(exc_options)))
+    sims = {}
+    points, results = [], []
+    grid = list(itertools.product(*axes.values())) if axes else [()]
+    base_noise = traced_noise(study.noise)
+    for j, combo in enumerate(grid):
+        s = dict(zip(axes, combo, strict=True))
+        ei = s.get("excitation", 0)
+        exc = exc_options[ei]
+        sub = Study(
+            model=study.model,
+            excitation=exc,
+            ts=study.ts,
+            noise=study.noise,
+            identifier=study.identifier,
+            simulator=study.simulator,
+        )
+        if ei not in sims:
+            sims[ei] = simulate_all(sub, sub.excitations)
+        noise = with_level(study.noise, s["noise_level"]) if "noise_level" in s else base_noise
+        point = prepare(
+            sub,
+            sims[ei],
+            noise,
+            dt=s.get("sampling_interval"),
+            duration=s.get("record_length"),
+            fast=method in ("auto", "wishart"),
+        )
+        res = _run_point(
+            sub,
+            point,
+            trials=trials,
+            key=key,
+            chunk_size=chunk_size,
+            devices=devices,
+            path=None if path is None else f"{path}/point_{j:04d}",
+            progress=progress,
+            method=method,
+            max_chunks=None,
+            settings=s,
+            desc=f"point {j + 1}/{len(grid)}",
+        )
+        points.append(s)
+        results.append(res)
+    return Sweep(points=tuple(points), results=tuple(results), axes=axes)
