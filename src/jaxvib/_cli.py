@@ -44,6 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--section", action="append", help="run only this section (repeatable); default all"
     )
     p.set_defaults(func=_cmd_reproduce)
+    from ._study_cli import add_parser as _add_study
+
+    _add_study(sub)
     return parser
 
 

@@ -1,0 +1,87 @@
+"""Plots of Monte Carlo studies (matplotlib only here)."""
+
+import numpy as np
+
+from .._study import MonteCarloResult, Sweep
+
+_LABELS = {
+    "noise_level": "noise level",
+    "sampling_interval": "sampling interval (s)",
+    "record_length": "record length (s)",
+    "excitation": "excitation",
+}
+
+
+def _axes(ax):
+    if ax is None:
+        import matplotlib.pyplot as plt
+
+        _, ax = plt.subplots()
+    return ax
+
+
+def plot_error_vs(sweep: Sweep, axis: str = "noise_level", quantity: str = "K", *, ax=None):
+    """Median relative error of one identified matrix (with the 25-75% band) versus a sweep
+    axis; one line per combination of the other axes.
+
+    **Arguments:** `sweep` from [`jaxvib.sweep`][]; `axis`: `"noise_level"`,
+    `"sampling_interval"`, `"record_length"` or `"excitation"`; `quantity`: a matrix name
+    (`"M"`, `"C"`, `"K"`, or `"MinvK"`, ... for StateSpace); `ax`: Axes to draw into.
+
+    **Returns:** the matplotlib Axes.
+    """
+    if axis not in sweep.axes:
+        raise ValueError(f"the sweep has no axis {axis!r}; it has {list(sweep.axes)}.")
+    ax = _axes(ax)
+    others = [a for a in sweep.axes if a != axis]
+    groups: dict[tuple, list] = {}
+    for pt, res in zip(sweep.points, sweep.results, strict=True):
+        groups.setdefault(tuple(pt[a] for a in others), []).append((pt[axis], res))
+    for key, rows in groups.items():
+        rows.sort(key=lambda r: r[0])
+        xs = np.array([r[0] for r in rows], dtype=float)
+        qs = np.array([r[1].summary["matrix_relative_error"][quantity]["quantiles"] for r in rows])
+        lv = list(rows[0][1].summary["matrix_relative_error"][quantity]["levels"])
+        label = ", ".join(f"{_LABELS.get(a, a)} {v:g}" for a, v in zip(others, key, strict=True))
+        (line,) = ax.plot(xs, qs[:, lv.index(0.5)], "o-", label=label or quantity)
+        ax.fill_between(
+            xs, qs[:, lv.index(0.25)], qs[:, lv.index(0.75)], alpha=0.2, color=line.get_color()
+        )
+    if axis == "noise_level":
+        ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(_LABELS.get(axis, axis))
+    ax.set_ylabel(f"relative error of {quantity} (median, 25-75%)")
+    if len(groups) > 1 or others:
+        ax.legend(fontsize="small")
+    return ax
+
+
+def plot_error_histogram(result: MonteCarloResult, quantity: str = "K", *, bins: int = 40, ax=None):
+    """Histogram of one matrix's relative error over the successful trials, with the median.
+
+    **Returns:** the matplotlib Axes.
+    """
+    ax = _axes(ax)
+    err = result.errors[quantity][result.successful]
+    ax.hist(err, bins=bins, alpha=0.8)
+    ax.axvline(np.median(err), color="k", ls="--", label=f"median {np.median(err):.3g}")
+    ax.set_xlabel(f"relative error of {quantity}")
+    ax.set_ylabel("trials")
+    ax.legend(fontsize="small")
+    return ax
+
+
+def plot_eigenvalue_errors(result: MonteCarloResult, *, ax=None):
+    """Bias and standard deviation of each eigenvalue's relative error (one bar per
+    eigenvalue with positive imaginary part, or every eigenvalue when some are real).
+
+    **Returns:** the matplotlib Axes.
+    """
+    ax = _axes(ax)
+    s = result.summary["eigenvalue_relative_error"]
+    idx = np.arange(s["mean"].shape[0])
+    ax.bar(idx, s["mean"], yerr=s["std"], capsize=2)
+    ax.set_xlabel("eigenvalue (sorted by damped frequency)")
+    ax.set_ylabel("relative error |dlambda| / |lambda| (mean +- std)")
+    return ax
