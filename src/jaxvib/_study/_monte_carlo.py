@@ -208,6 +208,19 @@ def _run_point(
                 "format": FORMAT,
             },
         )
+    if method == "wishart":
+        # The exact sampler reads sigma from `compressed`; dropping the noise model (a static
+        # part of the compiled program) lets e.g. noise on x, v, a and noise on f share one
+        # compilation.
+        point = Point(
+            records=point.records,
+            noise=None,
+            identifier=point.identifier,
+            truth=point.truth,
+            true_eigenvalues=point.true_eigenvalues,
+            n_samples=point.n_samples,
+            compressed=point.compressed,
+        )
     bar = _Progress(trials, progress, desc)
     parts, computed = [], 0
     try:
