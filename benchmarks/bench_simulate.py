@@ -59,13 +59,18 @@ def main(quick: bool = False) -> str:
     err = lambda x: float(np.max(np.abs(np.asarray(x) - ref)) / scale)
 
     tsj = jnp.asarray(ts)
-    sim = jax.jit(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj).x)
+    # An explicit max_steps: the default bound is computed from concrete values and fails
+    # when the model is a constant inside jit (reported upstream of this benchmark).
+    dfx = jv.Diffrax(max_steps=200_000)
+    sim = jax.jit(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=dfx).x)
     zoh = jax.jit(
         lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=jv.ZeroOrderHold()).x
     )
     B = 16 if quick else 64
     phases = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (B, n))).at[0].set(phase)
-    vsim = jax.jit(jax.vmap(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj).x))
+    vsim = jax.jit(
+        jax.vmap(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=dfx).x)
+    )
     ph0 = jnp.asarray(phase)
     t_single = _best(lambda: sim(ph0).block_until_ready())
     e_single = err(sim(ph0))
@@ -82,7 +87,7 @@ def main(quick: bool = False) -> str:
         return np.concatenate([v, Mi @ (Bn @ (amp * np.sin(omega * t + phase)) - Cn @ v - Kn @ x)])
 
     rows = []
-    for rtol in (1e-8, 1e-10, 1e-12):
+    for rtol in (1e-8, 1e-10, 1e-12, 1e-13):
         run = lambda rtol=rtol: solve_ivp(
             rhs, (0, 200), np.zeros(2 * n), "DOP853", t_eval=ts, rtol=rtol, atol=1e-14 * scale
         )
@@ -109,8 +114,13 @@ def main(quick: bool = False) -> str:
         )
     lines += [
         "",
-        f"Equal accuracy: scipy at rtol {eq[0]:g} (error {eq[2]:.1e} <= diffrax's {e_single:.1e}). "
-        "ZeroOrderHold holds the force at the interval midpoint, so on a smooth harmonic force "
+        (
+            f"Equal accuracy: scipy at rtol {eq[0]:g} (error {eq[2]:.1e} <= diffrax's {e_single:.1e}). "
+            if eq[2] <= e_single
+            else f"No scipy tolerance tried reached diffrax's error {e_single:.1e}; the ratio column "
+            f"compares with scipy's most accurate run (rtol {eq[0]:g}, error {eq[2]:.1e}). "
+        )
+        + "ZeroOrderHold holds the force at the interval midpoint, so on a smooth harmonic force "
         "its error is the hold error O((omega dt)^2), not round-off; it is exact (round-off) "
         "when the force really is piecewise constant on the sample grid (bang-bang switching "
         "on samples, digital controllers), and the fast path for long records.",

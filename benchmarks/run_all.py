@@ -49,6 +49,14 @@ def _run_one(path: Path, quick: bool) -> tuple[str, float]:
     return out.stdout.strip(), dt
 
 
+def _sections(text: str):
+    """(name, body) of each `<!-- bench_x -->` ... `<!-- /bench_x -->` block."""
+    import re
+
+    for m in re.finditer(r"<!-- (bench_\w+) -->\n(.*?)\n<!-- /\1 -->", text, re.S):
+        yield m.group(1), m.group(2)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="small sizes (a few minutes)")
@@ -58,11 +66,13 @@ def main(argv=None) -> int:
     scripts = sorted(HERE.glob("bench_*.py"))
     if args.only:
         scripts = [s for s in scripts if s.stem.removeprefix("bench_") in args.only]
-    sections = []
+    out = Path(args.output)
+    # With --only, the other scripts' sections of an existing RESULTS.md are kept.
+    sections = dict(_sections(out.read_text())) if args.only and out.exists() else {}
     for s in scripts:
         print(f"running {s.name} ...", file=sys.stderr, flush=True)
         text, dt = _run_one(s, args.quick)
-        sections.append(f"{text}\n\n_{s.name}: {dt:.0f} s_")
+        sections[s.stem] = f"{text}\n\n_{s.name}: {dt:.0f} s{' (--quick)' if args.quick else ''}_"
         print(f"  {s.name}: {dt:.0f} s", file=sys.stderr, flush=True)
     now = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     head = [
@@ -73,7 +83,8 @@ def main(argv=None) -> int:
         "run. See benchmarks/README.md for what each script measures.",
         "",
     ]
-    Path(args.output).write_text("\n".join(head) + "\n\n".join(sections) + "\n")
+    body = "\n\n".join(f"<!-- {k} -->\n{v}\n<!-- /{k} -->" for k, v in sorted(sections.items()))
+    out.write_text("\n".join(head) + body + "\n")
     print(f"wrote {args.output}", file=sys.stderr)
     return 0
 

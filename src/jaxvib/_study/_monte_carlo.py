@@ -96,7 +96,7 @@ class _Progress:
         self.bar = None
         if enabled:
             try:
-                from tqdm.auto import tqdm
+                from tqdm import tqdm
             except ImportError:
                 tqdm = None
             if tqdm is not None:
@@ -140,7 +140,7 @@ def _resolve_method(method: str, study: Study, point: Point) -> str:
 def _default_chunk(point: Point, method: str, ndev: int, trials: int) -> int:
     q = sum(c.R.shape[0] for c in point.compressed) if method == "wishart" else None
     if method == "wishart":
-        per_trial = 40 * q * q * 8
+        per_trial = 8 * q * q * 8
     else:
         cells = sum(r.m * sum(w for _, w in layout(r)) for r in point.records)
         per_trial = cells * 8 * 6
@@ -220,6 +220,7 @@ def _run_point(
             true_eigenvalues=point.true_eigenvalues,
             n_samples=point.n_samples,
             compressed=point.compressed,
+            gram=point.gram,
         )
     bar = _Progress(trials, progress, desc)
     parts, computed = [], 0
@@ -320,8 +321,10 @@ def monte_carlo(
     **Arguments:**
 
     - `study`: a [`jaxvib.Study`][].
-    - `trials`: number of trials; `key`: a `jax.random.key(seed)` (any implementation,
-      e.g. `impl="rbg"` for faster random bits).
+    - `trials`: number of trials; `key`: a `jax.random.key(seed)`. The default threefry
+      keys make the results independent of chunk size and device count; `impl="rbg"`
+      keys work too, but their batching under `vmap` shares one stream per batch, so
+      their results depend on the chunking.
     - `chunk_size`: trials per compiled call (default: sized to ~64 MiB per chunk).
     - `devices`: devices to shard over (default `jax.devices()`).
     - `path`: a folder; each finished chunk is saved there (`chunk_000000.npz`, ... and
