@@ -39,6 +39,11 @@ from ._simulate import (  # noqa: E402
     simulate as simulate,
     steady_state as steady_state,
 )
+from ._solution import (  # noqa: E402
+    RESULTS as RESULTS,
+    Identification as Identification,
+    IdentificationError as IdentificationError,
+)
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     Study as Study,
@@ -46,11 +51,6 @@ from ._study import (  # noqa: E402
     monte_carlo as monte_carlo,
     sweep as sweep,
     use_host_devices as use_host_devices,
-)
-from ._solution import (  # noqa: E402
-    RESULTS as RESULTS,
-    Identification as Identification,
-    IdentificationError as IdentificationError,
 )
 
 __version__ = "0.1.0"
