@@ -220,7 +220,6 @@ def _run_point(
             true_eigenvalues=point.true_eigenvalues,
             n_samples=point.n_samples,
             compressed=point.compressed,
-            gram=point.gram,
         )
     bar = _Progress(trials, progress, desc)
     parts, computed = [], 0

@@ -1,7 +1,5 @@
 """The settings of a Monte Carlo study, and their preparation into one grid point."""
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -119,7 +117,6 @@ class Point(eqx.Module):
     true_eigenvalues: jax.Array
     n_samples: jax.Array
     compressed: tuple[Compressed, ...] | None
-    gram: Any = None
 
 
 def layout(record: TimeRecord) -> tuple[tuple[str, int], ...]:
@@ -256,12 +253,6 @@ def prepare(study: Study, record_list, noise, dt=None, duration=None, fast=True)
     comp = None
     if fast and wishart_supported(study, recs) is None:
         comp = tuple(compress(r, noise) for r in recs)
-    lays = {layout(r) for r in recs}
-    gram = None
-    if len(lays) == 1 and recs[0].B is not None:
-        from ._gram import gram_solver
-
-        gram = gram_solver(study.identifier, layout(recs[0]), recs[0].B)
     return Point(
         records=recs,
         noise=noise,
@@ -270,5 +261,4 @@ def prepare(study: Study, record_list, noise, dt=None, duration=None, fast=True)
         true_eigenvalues=lam,
         n_samples=jnp.asarray(n_samples),
         compressed=comp,
-        gram=gram,
     )

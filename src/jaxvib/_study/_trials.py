@@ -24,7 +24,6 @@ from jax.sharding import NamedSharding, PartitionSpec
 from .._identify import ConfigurationSpace, identify
 from .._model import StructuralModel, _sort_eigenvalues as sort_eigenvalues
 from .._solution import RESULTS
-from ._gram import solve as gram_solve
 from ._settings import Compressed, Point, estimated_matrices, layout, stack, unstack
 
 METHODS = ("explicit", "gram", "wishart")
@@ -51,25 +50,6 @@ def wishart_root(c: Compressed, key) -> jax.Array:
     return jnp.linalg.qr(jnp.concatenate([top, bottom]), mode="r")
 
 
-def wishart_gram(c: Compressed, key) -> jax.Array:
-    """An exact draw of the noisy data's q x q Gram matrix (no square root needed)."""
-    q = c.R.shape[0]
-    k1, k2 = jax.random.split(key)
-    top = c.R + jax.random.normal(k1, (q, q), jnp.float64) * c.sigma[None, :]
-    if c.small_dof is None:
-        bottom = bartlett(k2, q, c.rows - q).T * c.sigma[None, :]
-    else:
-        bottom = jax.random.normal(k2, (c.small_dof, q), jnp.float64) * c.sigma[None, :]
-    return top.T @ top + bottom.T @ bottom
-
-
-def record_gram(record) -> jax.Array:
-    D = stack(record, layout(record))
-    if record.weights is not None:
-        D = D * jnp.sqrt(record.weights)[:, None]
-    return D.T @ D
-
-
 def gram_root(record) -> jax.Array:
     """q x q square root of the weighted Gram matrix of a record's raw columns."""
     D = stack(record, layout(record))
@@ -81,7 +61,7 @@ def gram_root(record) -> jax.Array:
 
 def _data(point: Point, method: str, key):
     # One record: its noise is drawn from the trial's key itself (easy to reproduce).
-    keys = _keys(point, key)
+    keys = [key] if len(point.records) == 1 else list(jax.random.split(key, len(point.records)))
     if method == "wishart":
         recs = [
             unstack(wishart_root(c, k), c.layout, c.B)
@@ -105,24 +85,8 @@ def eigenvalues(model) -> jax.Array:
     return model.eigenvalues()
 
 
-def _keys(point, key):
-    return [key] if len(point.records) == 1 else list(jax.random.split(key, len(point.records)))
-
-
-def _gram_trial(point: Point, method: str, key):
-    keys = _keys(point, key)
-    if method == "wishart":
-        Gs = [wishart_gram(c, k) for c, k in zip(point.compressed, keys, strict=True)]
-    else:
-        Gs = [record_gram(point.noise(r, key=k)) for r, k in zip(point.records, keys, strict=True)]
-    return gram_solve(point.gram, sum(Gs[1:], Gs[0]), point.n_samples, point.records[0].B)
-
-
 def trial(point: Point, method: str, key) -> dict:
     """Identify one noisy draw; never raises (throw=False): failures are result codes."""
-    if method != "explicit" and point.gram is not None:
-        model, result, stats = _gram_trial(point, method, key)
-        return _outputs(point, model, result, stats)
     data = _data(point, method, key)
     sol = identify(data, point.identifier, throw=False)
     result = sol.result
@@ -132,22 +96,18 @@ def trial(point: Point, method: str, key) -> dict:
         if isinstance(point.identifier, ConfigurationSpace) and point.identifier.symmetric:
             need = need / point.records[0].n
         result = RESULTS.where(point.n_samples >= need, result, RESULTS.not_enough_samples)
-    return _outputs(point, sol.model, result, sol.stats)
-
-
-def _outputs(point: Point, model, result, stats) -> dict:
-    est = estimated_matrices(model, tuple(point.truth))
+    est = estimated_matrices(sol.model, tuple(point.truth))
     errors = {
         nm: jnp.linalg.norm(est[nm] - point.truth[nm]) / jnp.linalg.norm(point.truth[nm])
         for nm in point.truth
     }
     return {
-        "eigenvalues": eigenvalues(model),
+        "eigenvalues": eigenvalues(sol.model),
         "estimates": est,
         "errors": errors,
         "result": result._value,
-        "rank": stats["rank"],
-        "condition_number": stats["condition_number"],
+        "rank": sol.stats["rank"],
+        "condition_number": sol.stats["condition_number"],
     }
 
 
