@@ -58,6 +58,14 @@ from ._solution import (  # noqa: E402
     Identification as Identification,
     IdentificationError as IdentificationError,
 )
+from ._study import (  # noqa: E402
+    MonteCarloResult as MonteCarloResult,
+    Study as Study,
+    Sweep as Sweep,
+    monte_carlo as monte_carlo,
+    sweep as sweep,
+    use_host_devices as use_host_devices,
+)
 
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402

@@ -157,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON to OUT")
     p.set_defaults(func=_cmd_identify)
+    from ._study_cli import add_parser as _add_study
+
+    _add_study(sub)
     return parser
 
 

@@ -9,5 +9,18 @@ from ._eigenvalues import plot_eigenvalues as plot_eigenvalues
 from ._frf import plot_frf as plot_frf
 from ._modes import plot_modes as plot_modes
 from ._record import plot_record as plot_record
+from ._study import (
+    plot_eigenvalue_errors as plot_eigenvalue_errors,
+    plot_error_histogram as plot_error_histogram,
+    plot_error_vs as plot_error_vs,
+)
 
-__all__ = ["plot_eigenvalues", "plot_frf", "plot_modes", "plot_record"]
+__all__ = [
+    "plot_eigenvalue_errors",
+    "plot_eigenvalues",
+    "plot_error_histogram",
+    "plot_error_vs",
+    "plot_frf",
+    "plot_modes",
+    "plot_record",
+]
