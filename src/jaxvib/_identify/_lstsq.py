@@ -101,5 +101,7 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
     norms = jnp.linalg.norm(F, axis=0)
-    s = jnp.linalg.svd(F / jnp.where(norms > 0, norms, 1.0)[None, :], compute_uv=False)
+    s = jnp.linalg.svd(
+        F / jnp.where(norms > 0, norms, 1.0)[None, :], full_matrices=False, compute_uv=False
+    )
     return jnp.sum(s > rcond * s[0])
