@@ -134,31 +134,11 @@ def run(args) -> int:
 
 def _plots(sw, out: Path) -> None:
     try:
-        import matplotlib
+        from .plotting._study import save_study_figures
+
+        save_study_figures(sw, out)
     except ImportError:
         print("matplotlib not installed (pip install 'jaxvib[plot]'): no plots", file=sys.stderr)
-        return
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .plotting._study import plot_error_histogram, plot_error_vs
-
-    names = list(sw.results[0].errors)
-    for axis in sw.axes:
-        if axis == "excitation":
-            continue
-        fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2))
-        for ax, nm in zip(axs, names, strict=True):
-            plot_error_vs(sw, axis, nm, ax=ax)
-        fig.tight_layout()
-        fig.savefig(out / f"error_vs_{axis}.png", dpi=110)
-        plt.close(fig)
-    fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2))
-    for ax, nm in zip(axs, names, strict=True):
-        plot_error_histogram(sw.results[0], nm, ax=ax)
-    fig.tight_layout()
-    fig.savefig(out / "histograms.png", dpi=110)
-    plt.close(fig)
 
 
 def add_parser(sub) -> None:

@@ -91,13 +91,18 @@ def _initial(record, initial, n_modes, damped, quantity):
     )
 
 
+def default_solver() -> optx.AbstractLeastSquaresSolver:
+    """Gauss-Newton with a QR linear solve (about 30x faster under vmap on CPU than the
+    automatic choice). Built on demand: constructing optimistix solvers initialises the
+    JAX backend, which must not happen at import (host device counts are set before)."""
+    return optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+
+
 def fit_damped_modes(
     record,
     initial=None,
     *,
-    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(
-        rtol=1e-10, atol=1e-12, linear_solver=lx.QR()
-    ),
+    solver: optx.AbstractLeastSquaresSolver | None = None,
     max_steps: int = 100,
     damped: bool = True,
     n_modes: int | None = None,
@@ -146,6 +151,8 @@ def fit_damped_modes(
     sol.value.eigenvalues(), sol.value.zeta, sol.stats["iterations"]
     ```
     """
+    if solver is None:
+        solver = default_solver()
     if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise TypeError(
             "`solver` must be an optimistix least-squares solver such as "

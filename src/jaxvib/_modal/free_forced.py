@@ -3,7 +3,6 @@
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optimistix as optx
 
@@ -97,9 +96,7 @@ class FreeForced(AbstractIdentifier):
     impulse: jax.Array | None = None
     prior_mass: jax.Array | None = None
     estimate: str = eqx.field(static=True, default="gauss_newton")
-    solver: optx.AbstractLeastSquaresSolver = optx.GaussNewton(
-        rtol=1e-10, atol=1e-12, linear_solver=lx.QR()
-    )
+    solver: optx.AbstractLeastSquaresSolver | None = None
     max_steps: int = eqx.field(static=True, default=100)
 
     def __check_init__(self):

@@ -85,3 +85,42 @@ def plot_eigenvalue_errors(result: MonteCarloResult, *, ax=None):
     ax.set_xlabel("eigenvalue (sorted by damped frequency)")
     ax.set_ylabel("relative error |dlambda| / |lambda| (mean +- std)")
     return ax
+
+
+def save_study_figures(sweep: Sweep, out) -> list:
+    """Write `error_vs_<axis>.png` for each swept axis and `histograms.png` (errors of the
+    first grid point) into the folder `out`, with the non-interactive Agg backend. Returns
+    the paths written. Raises ImportError when matplotlib is missing."""
+    import pathlib
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = pathlib.Path(out)
+    names = list(sweep.results[0].errors)
+    written = []
+
+    def row():
+        fig, axs = plt.subplots(1, len(names), figsize=(4 * len(names), 3.2), squeeze=False)
+        return fig, axs[0]
+
+    for axis in sweep.axes:
+        if axis == "excitation":
+            continue
+        fig, axs = row()
+        for ax, nm in zip(axs, names, strict=True):
+            plot_error_vs(sweep, axis, nm, ax=ax)
+        fig.tight_layout()
+        fig.savefig(out / f"error_vs_{axis}.png", dpi=110)
+        plt.close(fig)
+        written.append(out / f"error_vs_{axis}.png")
+    fig, axs = row()
+    for ax, nm in zip(axs, names, strict=True):
+        plot_error_histogram(sweep.results[0], nm, ax=ax)
+    fig.tight_layout()
+    fig.savefig(out / "histograms.png", dpi=110)
+    plt.close(fig)
+    written.append(out / "histograms.png")
+    return written
