@@ -16,7 +16,13 @@ def test_truss_planning():
     plan = jv.identifiability(truss, bang, TS, jv.StateSpace(), B=five)
     assert plan.verdict == "identifiable" and plan.identifiable and plan.controllable
     assert plan.rank == plan.unknowns == 21
-    assert 1 < plan.condition_number < 1e6
+    # The planner's condition number is that of the column-scaled regressor [x v f] of the
+    # noise-free response, recomputed here independently with numpy.
+    model5 = jv.StructuralModel(M=truss.M, C=truss.C, K=truss.K, B=five)
+    rec = jv.simulate(model5, bang, TS, method=jv.ZeroOrderHold())  # the planner's default
+    Z = np.hstack([np.asarray(rec.x), np.asarray(rec.v), np.asarray(rec.f)])
+    s = np.linalg.svd(Z / np.linalg.norm(Z, axis=0), compute_uv=False)
+    np.testing.assert_allclose(plan.condition_number, s[0] / s[-1], rtol=1e-6)
     # Single-frequency sines: controllable, yet rank deficient (rigid-body motion).
     harm = jv.Harmonic(jnp.ones(5), np.linspace(0.3, 1.2, 5), np.arange(5.0))
     plan = jv.identifiability(truss, harm, TS, jv.StateSpace(), B=five)
