@@ -1,5 +1,6 @@
 """`monte_carlo` and `sweep`: chunked, vmapped, sharded, resumable Monte Carlo studies."""
 
+import dataclasses
 import itertools
 import sys
 import time
@@ -212,15 +213,7 @@ def _run_point(
         # The exact sampler reads sigma from `compressed`; dropping the noise model (a static
         # part of the compiled program) lets e.g. noise on x, v, a and noise on f share one
         # compilation.
-        point = Point(
-            records=point.records,
-            noise=None,
-            identifier=point.identifier,
-            truth=point.truth,
-            true_eigenvalues=point.true_eigenvalues,
-            n_samples=point.n_samples,
-            compressed=point.compressed,
-        )
+        point = dataclasses.replace(point, noise=None)
     bar = _Progress(trials, progress, desc)
     parts, computed = [], 0
     try:
@@ -416,14 +409,7 @@ def sweep(
         s = dict(zip(axes, combo, strict=True))
         ei = s.get("excitation", 0)
         exc = exc_options[ei]
-        sub = Study(
-            model=study.model,
-            excitation=exc,
-            ts=study.ts,
-            noise=study.noise,
-            identifier=study.identifier,
-            simulator=study.simulator,
-        )
+        sub = dataclasses.replace(study, excitation=exc)
         if ei not in sims:
             sims[ei] = simulate_all(sub, sub.excitations)
         noise = with_level(study.noise, s["noise_level"]) if "noise_level" in s else base_noise
