@@ -60,16 +60,10 @@ def _forced_at(model: StructuralModel, dofs) -> StructuralModel:
 
 def _frequencies(model) -> np.ndarray:
     """|lambda| of the eigenvalues with positive imaginary part (the undamped natural
-    frequency for modal damping), ascending. Solves with M by LU: an identified reduced
-    model's M need not be positive definite."""
-    if isinstance(model, StructuralModel):
-        M, C, K = (np.asarray(getattr(model, k)) for k in "MCK")
-        MinvK, MinvC = np.linalg.solve(M, K), np.linalg.solve(M, C)
-    else:
-        MinvK, MinvC = np.asarray(model.MinvK), np.asarray(model.MinvC)
-    n = MinvK.shape[0]
-    A = np.block([[np.zeros((n, n)), np.eye(n)], [-MinvK, -MinvC]])
-    lam = np.linalg.eigvals(A)
+    frequency for modal damping), ascending. `eigenvalues()` solves with M by LU, so an
+    identified reduced model whose M is not positive definite still gives finite values."""
+    n = model.state_space()[0].shape[0] // 2
+    lam = np.asarray(model.eigenvalues())
     osc = lam[lam.imag > 1e-9 * max(np.abs(lam).max(), 1.0)]
     # Rigid-body modes: zero eigenvalues (a Jordan block), reported as 0.
     rigid = n - osc.size

@@ -22,7 +22,6 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 from .._identify import ConfigurationSpace, identify
-from .._model import StructuralModel, _sort_eigenvalues as sort_eigenvalues
 from .._solution import RESULTS
 from ._settings import Compressed, Point, estimated_matrices, layout, stack, unstack
 
@@ -74,17 +73,6 @@ def _data(point: Point, method: str, key):
     return recs[0] if len(recs) == 1 else recs
 
 
-def eigenvalues(model) -> jax.Array:
-    """Eigenvalues of an identified model. A noisy identified M need not be positive
-    definite, so the state matrix uses an LU solve, not the Cholesky of `mass_solve`."""
-    if isinstance(model, StructuralModel):
-        n = model.M.shape[0]
-        MK, MC = jnp.split(jnp.linalg.solve(model.M, jnp.concatenate([model.K, model.C], 1)), 2, 1)
-        A = jnp.block([[jnp.zeros((n, n)), jnp.eye(n)], [-MK, -MC]])
-        return sort_eigenvalues(jnp.linalg.eigvals(A))
-    return model.eigenvalues()
-
-
 def trial(point: Point, method: str, key) -> dict:
     """Identify one noisy draw; never raises (throw=False): failures are result codes."""
     data = _data(point, method, key)
@@ -102,7 +90,7 @@ def trial(point: Point, method: str, key) -> dict:
         for nm in point.truth
     }
     return {
-        "eigenvalues": eigenvalues(sol.model),
+        "eigenvalues": sol.model.eigenvalues(),
         "estimates": est,
         "errors": errors,
         "result": result._value,
