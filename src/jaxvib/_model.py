@@ -136,9 +136,10 @@ class StructuralModel(AbstractModel):
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
         """A and B of Eqs. (10)-(12): A = [[0, I], [-M^-1 K, -M^-1 C]], B = [0; M^-1 B]."""
         n = self.n
-        MinvK = self.mass_solve(self.K)
-        MinvC = self.mass_solve(self.C)
-        D1 = self.mass_solve(self.B)
+        # One LU solve for all three (a single chain of LAPACK calls, see `_lstsq.after`).
+        MinvK, MinvC, D1 = jnp.split(
+            self.mass_solve(jnp.concatenate([self.K, self.C, self.B], axis=1)), [n, 2 * n], axis=1
+        )
         return _state_matrix(MinvK, MinvC), jnp.concatenate([jnp.zeros((n, self.r)), D1])
 
     @eqx.filter_jit

@@ -16,7 +16,7 @@ class ConfigurationSpace(AbstractIdentifier):
     r"""Least-squares identification of M, C, K in configuration space, Eqs. (2)-(8).
 
     Each sample gives one row $[\ddot x^T\ \dot x^T\ x^T][M; C; K]^T = f^T$ (forces in DOF
-    space, $f = B u$); stacking m rows gives $ZP = U$, solved by SVD through lineax
+    space, $f = B u$); stacking m rows gives $ZP = U$, solved by QR and SVD (`_lstsq.solve`)
     (never normal equations). Works on `TimeRecord`s and on `SteadyStateRecord`s (whose
     sine and cosine amplitudes give the rows of Eqs. 25-28 or 30-31).
 
@@ -97,7 +97,7 @@ class ConfigurationSpace(AbstractIdentifier):
             sol,
             n_samples * (n if self.symmetric else 1),
             finite(rows.x, rows.v, rows.a, rows.f),
-            _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1],
+            _lstsq.force_rank(rows.f, rows.w, self.rcond, sol.P) == rows.f.shape[1],
         )
         return Identification(model=model, result=result, stats=_lstsq.stats(sol, n_samples))
 

@@ -299,9 +299,9 @@ def monte_carlo(
       `StateSpace`, 0/1 weights). These estimators depend on the noisy data only through
       the Gram matrix $G = D^T W D$ of the raw columns $D = [a\ v\ x\ f]$, which for white
       Gaussian noise is noncentral Wishart. It is drawn exactly from the thin QR of the
-      noise-free data and Bartlett's decomposition with O(q^2) random numbers per trial
-      (q raw columns) instead of O(m q), and the identifier runs on a 2q-row square root
-      of G: the same estimator, the same result codes (rank from the singular values of
+      noise-free data and Bartlett's decomposition with O(q k) random numbers per trial
+      (q raw columns, k of them noisy) instead of O(m k), and the identifier runs on a
+      (q + k)-row square root of G: the same estimator, the same result codes (rank from the singular values of
       the column-scaled square root, as in the explicit path).
     - `"explicit"`: the reference: noise added to every sample, identification on the full
       noisy record (any noise model, any identifier).

@@ -97,7 +97,8 @@ class Compressed(eqx.Module):
     """What the exact Wishart sampler needs of one noise-free record: the triangular factor
     R of its thin QR (q x q, over the samples with weight 1), the noise standard deviation
     of each raw column (0 where no noise), the force distribution B, and the number of
-    kept samples (`small_dof` = rows - q when that is < q, a singular Wishart)."""
+    kept samples (`small_dof` = rows - q when that is < k, the number of noisy columns
+    `noisy`: a singular Wishart)."""
 
     R: jax.Array
     sigma: jax.Array
@@ -105,6 +106,7 @@ class Compressed(eqx.Module):
     rows: jax.Array
     small_dof: int | None = eqx.field(static=True)
     layout: tuple[tuple[str, int], ...] = eqx.field(static=True)
+    noisy: tuple[int, ...] = eqx.field(static=True)
 
 
 class Point(eqx.Module):
@@ -202,13 +204,16 @@ def compress(record: TimeRecord, noise: GaussianNoise) -> Compressed:
     if record.weights is not None:
         D = D[np.asarray(record.weights) > 0]
     R = np.linalg.qr(D, mode="r")
+    sigma = np.concatenate(sig)
+    k = int(np.sum(sigma > 0))
     return Compressed(
         R=jnp.asarray(R),
-        sigma=jnp.asarray(np.concatenate(sig)),
+        sigma=jnp.asarray(sigma),
         B=record.B,
         rows=jnp.asarray(float(D.shape[0])),
-        small_dof=None if D.shape[0] >= 2 * D.shape[1] else int(D.shape[0] - D.shape[1]),
+        small_dof=None if D.shape[0] >= D.shape[1] + k else int(D.shape[0] - D.shape[1]),
         layout=lay,
+        noisy=tuple(int(i) for i in np.flatnonzero(sigma > 0)),
     )
 
 

@@ -10,43 +10,71 @@ r"""One Monte Carlo trial, three ways to draw it, and the sharded, vmapped chunk
   iid standard normal N, write $N = Q A + Q_\perp B$: A (q x q) and B ((m'-q) x q) are
   independent iid standard normal, so
   $G = (D_0 + E)^T(D_0 + E) = (R + A\Sigma^{1/2})^T (R + A\Sigma^{1/2})
-  + \Sigma^{1/2} B^T B \Sigma^{1/2}$ with $B^T B \sim \mathrm{Wishart}_{m'-q}(I)$, drawn by
-  Bartlett's decomposition $B^T B = L L^T$. The 2q x q matrix
-  $Y = [R + A\Sigma^{1/2};\ L^T\Sigma^{1/2}]$ has $Y^T Y = G$ exactly (and so has the R of
-  its QR, q x q): O(q^2) random numbers per trial instead of O(m q).
+  + \Sigma^{1/2} B^T B \Sigma^{1/2}$. Only the k noisy columns (nonzero $\Sigma$) matter:
+  A needs q k normals, and the k x k block of $B^T B \sim \mathrm{Wishart}_{m'-q}(I_k)$ is
+  drawn by Bartlett's decomposition $L L^T$ (k chi-squares, k(k-1)/2 normals). The
+  (q + k) x q matrix $Y = [R + A\Sigma^{1/2};\ L^T\Sigma^{1/2}]$ (noisy columns filled)
+  has $Y^T Y = G$ exactly: O(q k) random numbers per trial instead of O(m k), and the
+  identifier runs unchanged on the rows of Y.
 """
+
+import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from .._identify import ConfigurationSpace, identify
+from .._identify._lstsq import after
 from .._solution import RESULTS
 from ._settings import Compressed, Point, estimated_matrices, layout, stack, unstack
 
 METHODS = ("explicit", "gram", "wishart")
 
 
-def bartlett(key, q: int, dof: int) -> jax.Array:
-    """Lower-triangular L with $L L^T \\sim \\mathrm{Wishart}_{dof}(I_q)$ (needs dof >= q)."""
+def bartlett(key, q: int, dof) -> jax.Array:
+    r"""Lower-triangular L with $L L^T \sim \mathrm{Wishart}_{dof}(I_q)$ (needs dof >= q):
+    chi-square diagonal, q(q-1)/2 standard normals below it."""
     k1, k2 = jax.random.split(key)
     chi2 = 2.0 * jax.random.gamma(k1, (dof - jnp.arange(q, dtype=jnp.float64)) / 2.0)
-    below = jnp.tril(jax.random.normal(k2, (q, q), jnp.float64), -1)
-    return below + jnp.diag(jnp.sqrt(chi2))
+    rows, cols = np.tril_indices(q, -1)
+    below = jax.random.normal(k2, (rows.size,), jnp.float64)
+    return jnp.zeros((q, q)).at[rows, cols].set(below) + jnp.diag(jnp.sqrt(chi2))
 
 
 def wishart_root(c: Compressed, key) -> jax.Array:
-    """A q x q matrix whose Gram matrix is an exact draw of the noisy data's Gram matrix."""
+    """A (q + k) x q matrix whose Gram matrix is an exact draw of the noisy data's Gram
+    matrix.
+
+    Only the k noisy columns (sigma > 0) carry random numbers: q k normals for the
+    projection onto the data's column space and a k x k Bartlett factor (k(k-1)/2 normals
+    and k chi-squares) for the rest."""
     q = c.R.shape[0]
+    cols = np.asarray(c.noisy, dtype=int)
+    k = cols.size
     k1, k2 = jax.random.split(key)
-    top = c.R + jax.random.normal(k1, (q, q), jnp.float64) * c.sigma[None, :]
-    if c.small_dof is None:  # dof = rows - q >= q (a traced number: one compilation per shape)
-        bottom = bartlett(k2, q, c.rows - q).T * c.sigma[None, :]
-    else:  # singular Wishart: draw its dof x q factor directly
-        bottom = jax.random.normal(k2, (c.small_dof, q), jnp.float64) * c.sigma[None, :]
-    # Reduce to q rows (R of a QR: same Gram matrix): a smaller regression per trial.
-    return jnp.linalg.qr(jnp.concatenate([top, bottom]), mode="r")
+    sig = c.sigma[cols]
+    top = _into_columns(c.R, jax.random.normal(k1, (q, k), jnp.float64) * sig[None, :], cols)
+    if c.small_dof is None:  # dof = rows - q >= k (a traced number: one compilation per shape)
+        low = bartlett(k2, k, c.rows - q).T
+    else:  # singular Wishart: draw its dof x k factor directly
+        low = jax.random.normal(k2, (c.small_dof, k), jnp.float64)
+    bottom = _into_columns(jnp.zeros((low.shape[0], q)), low * sig[None, :], cols)
+    # (q + k) x q; the identifier's own QR reduces it (one QR per trial).
+    return jnp.concatenate([top, bottom])
+
+
+def _into_columns(base, values, cols: np.ndarray):
+    """`base` with `values` added to its columns `cols` (static), by contiguous slices."""
+    start = 0
+    for run in np.split(cols, np.flatnonzero(np.diff(cols) != 1) + 1):
+        if run.size:
+            w = run.size
+            base = base.at[:, run[0] : run[0] + w].add(values[:, start : start + w])
+            start += w
+    return base
 
 
 def gram_root(record) -> jax.Array:
@@ -61,15 +89,20 @@ def gram_root(record) -> jax.Array:
 def _data(point: Point, method: str, key):
     # One record: its noise is drawn from the trial's key itself (easy to reproduce).
     keys = [key] if len(point.records) == 1 else list(jax.random.split(key, len(point.records)))
-    if method == "wishart":
-        recs = [
-            unstack(wishart_root(c, k), c.layout, c.B)
-            for c, k in zip(point.compressed, keys, strict=True)
-        ]
-    else:
-        recs = [point.noise(r, key=k) for r, k in zip(point.records, keys, strict=True)]
-        if method == "gram":
-            recs = [unstack(gram_root(r), layout(r), r.B) for r in recs]
+    recs, prev = [], None
+    for i, k in enumerate(keys):
+        if method == "wishart":
+            c = point.compressed[i]
+            root = wishart_root(c, k if prev is None else after(prev, k))
+            rec, prev = unstack(root, c.layout, c.B), root
+        else:
+            rec = point.noise(point.records[i], key=k)
+            if method == "gram":
+                lay = layout(rec)
+                root = gram_root(rec if prev is None else after(prev, rec))
+                rec, prev = unstack(root, lay, rec.B), root
+        recs.append(rec)
+    # (Each record's LAPACK call waits for the previous one's: see `_lstsq.after`.)
     return recs[0] if len(recs) == 1 else recs
 
 
@@ -84,13 +117,15 @@ def trial(point: Point, method: str, key) -> dict:
         if isinstance(point.identifier, ConfigurationSpace) and point.identifier.symmetric:
             need = need / point.records[0].n
         result = RESULTS.where(point.n_samples >= need, result, RESULTS.not_enough_samples)
-    est = estimated_matrices(sol.model, tuple(point.truth))
+    # The eigenvalues' LAPACK calls wait for the identifier's (see `_lstsq.after`).
+    model = after(result._value, sol.model)
+    est = estimated_matrices(model, tuple(point.truth))
     errors = {
         nm: jnp.linalg.norm(est[nm] - point.truth[nm]) / jnp.linalg.norm(point.truth[nm])
         for nm in point.truth
     }
     return {
-        "eigenvalues": sol.model.eigenvalues(),
+        "eigenvalues": model.eigenvalues(),
         "estimates": est,
         "errors": errors,
         "result": result._value,
@@ -99,8 +134,23 @@ def trial(point: Point, method: str, key) -> dict:
     }
 
 
-@eqx.filter_jit
-def _local(point: Point, method: str, key, idx):
+class _Static:
+    """The non-array part of a Point, hashable, as a static argument of `jax.jit`."""
+
+    def __init__(self, tree):
+        self.leaves, self.treedef = jax.tree_util.tree_flatten(tree)
+        self._key = (self.treedef, tuple(self.leaves))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Static) and self._key == other._key
+
+
+@functools.partial(jax.jit, static_argnames=("static", "method"))
+def _local(dynamic, static: _Static, method: str, key, idx):
+    point = eqx.combine(dynamic, jax.tree_util.tree_unflatten(static.treedef, static.leaves))
     return jax.vmap(lambda i: trial(point, method, jax.random.fold_in(key, i)))(idx)
 
 
@@ -108,18 +158,26 @@ def run_chunk(point: Point, method: str, key, idx):
     """Trials `idx` (trial i draws from `fold_in(key, i)`), vmapped and jitted.
 
     `idx` may be sharded (a `NamedSharding` over a 1-D mesh of devices): each device then
-    runs the same compiled program on its own shard (dispatched asynchronously, so the
-    devices work at once) and the outputs are assembled into arrays with the same
-    sharding. Per-shard execution keeps every trial's arithmetic independent of how many
-    devices there are, and works with any identifier (the LAPACK calls inside need no
-    partitioning rules)."""
+    runs the same single-device program on its own shard, and the outputs are assembled
+    into arrays with the same sharding, so every trial's arithmetic is independent of how
+    many devices there are. On CPU host devices the shards run one after the other:
+    jaxlib 0.10's batched LAPACK kernels deadlock when two run at once on a small thread
+    pool (see `_lstsq.after`), and each program already uses every core for its large
+    fused operations. On GPUs and multi-host meshes the shards are dispatched at once.
+    (One `shard_map` program would be the textbook form; it hits the same deadlock.)"""
+    dynamic, static = eqx.partition(point, eqx.is_array)
+    static = _Static(static)
     shards = idx.addressable_shards
     if len(shards) == 1:
-        return _local(point, method, key, idx)
-    outs = [
-        _local(jax.device_put(point, s.device), method, jax.device_put(key, s.device), s.data)
-        for s in shards
-    ]
+        return _local(dynamic, static, method, key, idx)
+    outs = []
+    for s in shards:
+        out = _local(
+            jax.device_put(dynamic, s.device), static, method, jax.device_put(key, s.device), s.data
+        )
+        if s.device.platform == "cpu":
+            jax.block_until_ready(out)
+        outs.append(out)
     leaves = [jax.tree_util.tree_leaves(o) for o in outs]
     treedef = jax.tree_util.tree_structure(outs[0])
     n = idx.shape[0]
