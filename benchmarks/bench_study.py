@@ -68,8 +68,10 @@ if __name__ == "__main__":
     t = time.perf_counter(); [A @ A for _ in range(5)]; g = 5 * 2e9 / (time.perf_counter() - t)
     rng = np.random.default_rng(0)
     t = time.perf_counter(); rng.standard_normal(10_000_000); ns = (time.perf_counter() - t) / 1e7 * 1e9
+    A16 = rng.standard_normal((16, 16))
+    t = time.perf_counter(); [np.linalg.eigvals(A16) for _ in range(2000)]; eig = (time.perf_counter() - t) / 2000
     print(json.dumps({"seconds": dt, "trials": len(res), "K_err_median": float(np.median(res[:, 2])),
-                      "gflops": g / 1e9, "ns_per_normal": ns}))
+                      "gflops": g / 1e9, "ns_per_normal": ns, "eig_seconds": eig}))
 """
 
 JAX = """
@@ -140,16 +142,16 @@ def main(quick: bool = False) -> str:
         np2 = _run(NUMPY, [rec, np_trials, 2], _env())
     jx = JAX.format(setup=SETUP)
     runs = {
-        "explicit (SVD of the full noisy record)": _run(
-            jx, [ex_trials, "explicit", "threefry2x32", 250], _env(2)
+        "explicit (QR of the full noisy record)": _run(
+            jx, [ex_trials, "explicit", "threefry2x32", 256], _env(1)
         ),
         "gram (explicit noise, q x q Gram root)": _run(
-            jx, [ex_trials if quick else trials, "gram", "threefry2x32", 250], _env(2)
+            jx, [ex_trials if quick else trials, "gram", "threefry2x32", 256], _env(1)
         ),
-        "gram, rbg random bits": _run(jx, [ex_trials, "gram", "rbg", 250], _env(2)),
         "wishart (exact fast path, default)": _run(
-            jx, [trials, "wishart", "threefry2x32", 1000], _env(2)
+            jx, [trials, "wishart", "threefry2x32", 1024], _env(1)
         ),
+        "wishart, two host devices": _run(jx, [trials, "wishart", "threefry2x32", 1024], _env(2)),
     }
     per_np1 = np1["seconds"] / np1["trials"]
     per_np2 = np2["seconds"] / np2["trials"]
@@ -159,8 +161,10 @@ def main(quick: bool = False) -> str:
     # study must draw q^2 + q(q+1)/2 normals and solve a q x q problem (~ 4 q^3 flops).
     gf1 = np1["gflops"]  # one BLAS thread
     ns = np1["ns_per_normal"]
-    floor_explicit = (m * 3 * n * ns * 1e-9 + 2 * m * q * q / (gf1 * 1e9)) / 2
-    floor_wishart = ((q * q + q * (q + 1) / 2) * ns * 1e-9 + 4 * q**3 / (gf1 * 1e9)) / 2
+    k = 3 * n  # noisy columns
+    eig = np1["eig_seconds"]  # the 16 eigenvalues every trial reports (numpy/LAPACK dgeev)
+    floor_explicit = (m * k * ns * 1e-9 + 2 * m * q * q / (gf1 * 1e9) + eig) / 2
+    floor_wishart = ((q * k + k * (k - 1) / 2) * ns * 1e-9 + 4 * q**3 / (gf1 * 1e9) + eig) / 2
     lines = [
         "## Monte Carlo study (bench_study.py)",
         "",
@@ -168,8 +172,9 @@ def main(quick: bool = False) -> str:
         "eight independent bang-bang forces, 2001 samples (dt = 0.1 s), 1% noise on x, v, a; "
         "per trial: noise, M, C, K, 16 eigenvalues, relative errors. numpy: "
         "`numpy.linalg.lstsq` per trial, one BLAS thread, one process and two processes "
-        f"({np_trials} trials, rate extrapolated to 10,000). jaxvib: two host devices "
-        "(`use_host_devices(2)`), time after compilation.",
+        f"({np_trials} trials, rate extrapolated to 10,000). jaxvib: one CPU device (XLA "
+        "uses both cores for its large fused operations) and, for the fast path, two host "
+        "devices (`use_host_devices(2)`); time after compilation, summary statistics included.",
         "",
         "| path | trials | seconds | trials/s | x numpy (1 proc) | x numpy (2 procs) | median rel. error of K |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",
@@ -183,7 +188,7 @@ def main(quick: bool = False) -> str:
             f"{per_np1 / per:.1f} | {per_np2 / per:.1f} | {r['K_err_median']:.4f} +- {r['K_err_median_se']:.4f} |"
         )
     w = runs["wishart (exact fast path, default)"]
-    e = runs["explicit (SVD of the full noisy record)"]
+    e = runs["explicit (QR of the full noisy record)"]
     lines += [
         "",
         f"Distribution check: mean relative error of M is {e['M_err_mean']:.5f} +- "
@@ -191,11 +196,16 @@ def main(quick: bool = False) -> str:
         "(Wishart), independent keys.",
         "",
         f"Floor on this machine (two cores; measured {gf1:.1f} GFLOP/s dgemm on one thread, "
-        f"{ns:.1f} ns per normal with numpy's ziggurat): explicit noise needs "
-        f"{m * 3 * n:,} normals and a {m} x {q} Gram matrix per trial, at least "
-        f"{floor_explicit * 1e6:.0f} us per trial ({1 / floor_explicit:,.0f} trials/s); the exact "
-        f"Wishart draw needs {q * q + q * (q + 1) // 2:,} normals and O(q^3) flops, at least "
+        f"{ns:.1f} ns per normal with numpy's ziggurat, {eig * 1e6:.0f} us for the 16 "
+        f"eigenvalues with numpy): explicit noise needs {m * k:,} normals, a {m} x {q} Gram "
+        f"matrix and the eigenvalues per trial, at least {floor_explicit * 1e6:.0f} us per "
+        f"trial ({1 / floor_explicit:,.0f} trials/s); the exact Wishart draw needs "
+        f"{q * k + k * (k - 1) // 2:,} normals, O(q^3) flops and the eigenvalues, at least "
         f"{floor_wishart * 1e6:.1f} us per trial ({1 / floor_wishart:,.0f} trials/s).",
+        "",
+        "Two host devices do not help on this CPU: jaxlib 0.10's batched LAPACK kernels "
+        "deadlock when two run at once on a 2-thread pool, so jaxvib runs CPU shards one "
+        "after the other (GPUs and multi-host meshes run them at once).",
         "",
         "| path | share of its floor rate |",
         "| --- | ---: |",

@@ -36,7 +36,13 @@ def test_noise_free_recovery_n_forces(name):
     assert max(errs.values()) <= EIGHT_DIGITS, errs
     assert int(sol.stats["rank"]) == int(sol.stats["unknowns"]) == 3 * model.n
     lam, ref = np.asarray(sol.model.eigenvalues()), np.asarray(model.eigenvalues())
-    assert np.max(np.abs(lam - ref)) <= 1e-8 * np.max(np.abs(ref))
+    # The truss's rigid-body zeros are a defective eigenvalue (Jordan blocks): rounding of
+    # ~1e-16 in A moves them by ~sqrt(1e-16), in the true model as much as in the
+    # identified one, so they are checked to be zero, and the elastic ones to 1e-8.
+    scale = np.max(np.abs(ref))
+    rigid = np.abs(ref) < 1e-6 * scale
+    assert np.all(np.abs(lam[rigid]) < 1e-6 * scale)
+    assert np.max(np.abs(lam - ref)[~rigid]) <= 1e-8 * scale
 
 
 def test_truss_bang_bang_recovery():

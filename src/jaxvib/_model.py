@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Complex, Float
 
+from . import _linalg
 from ._checks import (
     as_float,
     check_finite,
@@ -45,7 +46,7 @@ class AbstractModel(eqx.Module):
         """Damped eigenvalues lambda = -alpha +- j omega_d (rad/s) of the state matrix A,
         sorted by ascending damped frequency, conjugates adjacent."""
         A, _ = self.state_space()
-        return _sort_eigenvalues(jnp.linalg.eigvals(A))
+        return _sort_eigenvalues(_linalg.eigvals(A))
 
     @abc.abstractmethod
     def natural_frequencies(self) -> Float[Array, " n"]:
@@ -130,7 +131,7 @@ class StructuralModel(AbstractModel):
         """$M^{-1} y$ by an LU solve (no explicit inverse). LU rather than Cholesky, so that
         identified models whose noisy or reduced-order M is not positive definite still
         give finite state-space matrices and eigenvalues."""
-        return jnp.linalg.solve(self.M, y)
+        return _linalg.solve(self.M, y)
 
     @eqx.filter_jit
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:

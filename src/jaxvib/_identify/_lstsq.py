@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .. import _linalg
 from .._solution import RESULTS
 
 DEFAULT_RCOND = 1e-10
@@ -51,14 +52,14 @@ def solve(
     Zs = Z / scale[None, :]
     m, p = Zs.shape
     if m > p:
-        R = jnp.linalg.qr(jnp.concatenate([Zs, U], axis=1), mode="r")
+        R = _linalg.qr_r(jnp.concatenate([Zs, U], axis=1))
         R11, R12 = R[:p, :p], R[:p, p:]
     else:
         R11, R12 = Zs, U
     if vectors:
-        Ur, s, Vt = jnp.linalg.svd(R11, full_matrices=False)
+        Ur, s, Vt = _linalg.svd(R11)
     else:
-        s = jnp.linalg.svd(R11, compute_uv=False)
+        s = _linalg.svdvals(R11)
     tol = rcond * s[0]
     if vectors:
         inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
@@ -145,7 +146,5 @@ def force_rank(
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
     norms = jnp.linalg.norm(F, axis=0)
-    s = jnp.linalg.svd(
-        F / jnp.where(norms > 0, norms, 1.0)[None, :], full_matrices=False, compute_uv=False
-    )
+    s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
     return jnp.sum(s > rcond * s[0])

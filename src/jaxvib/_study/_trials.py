@@ -26,6 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
+from .. import _linalg
 from .._identify import ConfigurationSpace, identify
 from .._identify._lstsq import after
 from .._solution import RESULTS
@@ -82,7 +83,7 @@ def gram_root(record) -> jax.Array:
     D = stack(record, layout(record))
     if record.weights is not None:
         D = D * jnp.sqrt(record.weights)[:, None]
-    lam, V = jnp.linalg.eigh(D.T @ D)
+    lam, V = _linalg.eigh(D.T @ D)
     return jnp.sqrt(jnp.clip(lam, 0.0))[:, None] * V.T
 
 
