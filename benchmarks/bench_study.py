@@ -203,10 +203,6 @@ def main(quick: bool = False) -> str:
         f"{q * k + k * (k - 1) // 2:,} normals, O(q^3) flops and the eigenvalues, at least "
         f"{floor_wishart * 1e6:.1f} us per trial ({1 / floor_wishart:,.0f} trials/s).",
         "",
-        "Two host devices do not help on this CPU: jaxlib 0.10's batched LAPACK kernels "
-        "deadlock when two run at once on a 2-thread pool, so jaxvib runs CPU shards one "
-        "after the other (GPUs and multi-host meshes run them at once).",
-        "",
         "| path | share of its floor rate |",
         "| --- | ---: |",
     ]

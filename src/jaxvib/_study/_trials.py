@@ -159,13 +159,12 @@ def run_chunk(point: Point, method: str, key, idx):
     """Trials `idx` (trial i draws from `fold_in(key, i)`), vmapped and jitted.
 
     `idx` may be sharded (a `NamedSharding` over a 1-D mesh of devices): each device then
-    runs the same single-device program on its own shard, and the outputs are assembled
-    into arrays with the same sharding, so every trial's arithmetic is independent of how
-    many devices there are. On CPU host devices the shards run one after the other:
-    jaxlib 0.10's batched LAPACK kernels deadlock when two run at once on a small thread
-    pool (see `_lstsq.after`), and each program already uses every core for its large
-    fused operations. On GPUs and multi-host meshes the shards are dispatched at once.
-    (One `shard_map` program would be the textbook form; it hits the same deadlock.)"""
+    runs the same single-device program on its own shard, all dispatched asynchronously
+    (so the devices work at once), and the outputs are assembled into arrays with the same
+    sharding, so every trial's arithmetic is independent of how many devices there are.
+    (One `shard_map` program would be the textbook form, but lineax's structure checks
+    reject shard_map's varying-axis types, and per-device programs need no partitioning
+    rules for the LAPACK calls inside.)"""
     dynamic, static = eqx.partition(point, eqx.is_array)
     static = _Static(static)
     shards = idx.addressable_shards
@@ -176,8 +175,6 @@ def run_chunk(point: Point, method: str, key, idx):
         out = _local(
             jax.device_put(dynamic, s.device), static, method, jax.device_put(key, s.device), s.data
         )
-        if s.device.platform == "cpu":
-            jax.block_until_ready(out)
         outs.append(out)
     leaves = [jax.tree_util.tree_leaves(o) for o in outs]
     treedef = jax.tree_util.tree_structure(outs[0])
