@@ -243,3 +243,16 @@ def test_reduced_order_harmonic_close_bang_bang_distorted(name):
     err_b = np.max(np.abs(bang[:4] - exact) / exact) if bang.size >= 4 else np.inf
     assert err_h <= 0.05, harm
     assert err_b > 5 * err_h, (harm, bang)
+
+
+def test_long_record_never_forms_an_m_by_m_matrix():
+    # 60,000 samples: an m x m factor (a full SVD of the force channels, say) would need
+    # 29 GB and fail with RESOURCE_EXHAUSTED; the thin QR/SVD path needs a few MB.
+    model = jv.systems.example2()
+    m = 60_000
+    k = jax.random.split(jax.random.key(3), 3)
+    x, v = jax.random.normal(k[0], (m, 2)), jax.random.normal(k[1], (m, 2))
+    f = jax.random.normal(k[2], (m, 2))
+    a = jnp.linalg.solve(model.M, (f - v @ model.C.T - x @ model.K.T).T).T
+    sol = jv.identify(jv.TimeRecord(jnp.arange(m) * 0.01, x, v, a, f), jv.ConfigurationSpace())
+    assert max(matrix_errors(sol.model, model).values()) <= EIGHT_DIGITS

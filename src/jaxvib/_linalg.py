@@ -42,7 +42,7 @@ def _one_at_a_time(fn):
 
 qr_r = _one_at_a_time(lambda a: jnp.linalg.qr(a, mode="r"))
 svd = _one_at_a_time(lambda a: tuple(jnp.linalg.svd(a, full_matrices=False)))
-svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, compute_uv=False))
+svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, compute_uv=False))
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
