@@ -151,6 +151,10 @@ def main(quick: bool = False) -> str:
         "wishart (exact fast path, default)": _run(
             jx, [trials, "wishart", "threefry2x32", 1024], _env(1)
         ),
+        "explicit, two host devices": _run(
+            jx, [ex_trials, "explicit", "threefry2x32", 256], _env(2)
+        ),
+        "gram, two host devices": _run(jx, [ex_trials, "gram", "threefry2x32", 256], _env(2)),
         "wishart, two host devices": _run(jx, [trials, "wishart", "threefry2x32", 1024], _env(2)),
     }
     per_np1 = np1["seconds"] / np1["trials"]
@@ -172,9 +176,9 @@ def main(quick: bool = False) -> str:
         "eight independent bang-bang forces, 2001 samples (dt = 0.1 s), 1% noise on x, v, a; "
         "per trial: noise, M, C, K, 16 eigenvalues, relative errors. numpy: "
         "`numpy.linalg.lstsq` per trial, one BLAS thread, one process and two processes "
-        f"({np_trials} trials, rate extrapolated to 10,000). jaxvib: one CPU device (XLA "
-        "uses both cores for its large fused operations) and, for the fast path, two host "
-        "devices (`use_host_devices(2)`); time after compilation, summary statistics included.",
+        f"({np_trials} trials, rate extrapolated to 10,000). jaxvib: one CPU device and two "
+        "host devices (`use_host_devices(2)`); time after compilation, summary statistics "
+        "included.",
         "",
         "| path | trials | seconds | trials/s | x numpy (1 proc) | x numpy (2 procs) | median rel. error of K |",
         "| --- | ---: | ---: | ---: | ---: | ---: | ---: |",

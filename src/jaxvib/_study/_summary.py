@@ -25,10 +25,10 @@ def describe(x: np.ndarray, levels=QUANTILES) -> dict:
     with np.errstate(divide="ignore", invalid="ignore"):
         std_se = np.where(var > 0, np.sqrt(np.clip(m4 - var**2, 0, None) / (4 * var * N)), 0.0)
     lv = np.asarray(levels)
-    q = np.quantile(x, lv, axis=0)
     half = np.sqrt(lv * (1 - lv) / N)
-    lo = np.quantile(x, np.clip(lv - half, 0, 1), axis=0)
-    hi = np.quantile(x, np.clip(lv + half, 0, 1), axis=0)
+    # One selection pass for the quantiles and the ends of their intervals.
+    both = np.concatenate([lv, np.clip(lv - half, 0, 1), np.clip(lv + half, 0, 1)])
+    q, lo, hi = np.split(np.quantile(x, both, axis=0), 3)
     out.update(
         mean=mean,
         mean_se=std / np.sqrt(N),
