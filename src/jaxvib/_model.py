@@ -137,7 +137,7 @@ class StructuralModel(AbstractModel):
     def state_space(self) -> tuple[Float[Array, "2n 2n"], Float[Array, "2n r"]]:
         """A and B of Eqs. (10)-(12): A = [[0, I], [-M^-1 K, -M^-1 C]], B = [0; M^-1 B]."""
         n = self.n
-        # One LU solve for all three (a single chain of LAPACK calls, see `_lstsq.after`).
+        # One LU factorisation of M for all three.
         MinvK, MinvC, D1 = jnp.split(
             self.mass_solve(jnp.concatenate([self.K, self.C, self.B], axis=1)), [n, 2 * n], axis=1
         )

@@ -2,9 +2,7 @@
 conditioning diagnostics every identifier reports."""
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, Float, Int
 
 from .. import _linalg
@@ -29,7 +27,6 @@ def solve(
     U: Float[Array, "m c"],
     w: Float[Array, " m"] | None = None,
     rcond: float | None = None,
-    vectors: bool = True,
 ) -> LstsqSolution:
     r"""Least-squares solution of $Z P = U$ (Eq. 7) by QR and SVD, never by normal equations.
 
@@ -38,10 +35,7 @@ def solve(
     displacements differ by omega^2). For m > p one Householder QR of $[Z_s\ U]$ gives
     $Z_s = Q R_{11}$ and $Q^T U = R_{12}$, and the p x p triangle $R_{11}$ has the singular
     values of $Z_s$ (the R-SVD: the m x p SVD is never formed). Singular values below
-    `rcond` times the largest count as zero: the minimum-norm solution in those directions
-    (`vectors=True`, the SVD of $R_{11}$), or, with `vectors=False`, a triangular solve
-    that is the same estimate when the regressor has full rank (rank-deficient problems
-    are flagged by the result code; their P is then not meaningful).
+    `rcond` times the largest count as zero (minimum-norm solution in those directions).
     """
     rcond = DEFAULT_RCOND if rcond is None else rcond
     if w is not None:
@@ -56,16 +50,10 @@ def solve(
         R11, R12 = R[:p, :p], R[:p, p:]
     else:
         R11, R12 = Zs, U
-    if vectors:
-        Ur, s, Vt = _linalg.svd(R11)
-    else:
-        s = _linalg.svdvals(R11)
+    Ur, s, Vt = _linalg.svd(R11)
     tol = rcond * s[0]
-    if vectors:
-        inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
-        Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
-    else:
-        Ps = jax.scipy.linalg.solve_triangular(R11, R12, lower=False)
+    inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
+    Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
     P = Ps / scale[:, None]
     rank = jnp.sum(s > tol)
     cond = s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny)
@@ -106,43 +94,9 @@ def stats(sol: LstsqSolution, n_samples) -> dict:
     }
 
 
-def after(dependency, value):
-    """`value` (a pytree), made to wait until `dependency` (a pytree) is computed.
-
-    jaxlib 0.10's batched LAPACK kernels split their batch over XLA's intra-op thread pool
-    and block a pool thread while they wait; two such kernels running at once (independent
-    operations of one program, or programs on two host devices) can take every thread of a
-    small pool and deadlock (seen on 2 cores with batches of 8 or more). The identifiers
-    therefore keep their LAPACK calls in one chain. XLA's CPU runtime orders operations by
-    data only (an optimization barrier does not order them), so the dependency is a data
-    one: `value + 0 * (finite sum of dependency)`, which leaves every value unchanged.
-    """
-    parts = []
-    for x in jax.tree_util.tree_leaves(dependency):
-        if isinstance(x, jax.Array | np.ndarray) and not jnp.issubdtype(x.dtype, jnp.inexact):
-            x = x.astype(jnp.float64)
-        if isinstance(x, jax.Array | np.ndarray):
-            parts.append(jnp.sum(jnp.where(jnp.isfinite(x), x, 0).real))
-    if not parts:
-        return value
-    zero = 0.0 * sum(parts)
-
-    def tie(v):
-        if isinstance(v, jax.Array) and jnp.issubdtype(v.dtype, jnp.inexact):
-            return v + zero.astype(v.dtype)
-        return v
-
-    return jax.tree_util.tree_map(tie, value)
-
-
-def force_rank(
-    F: Float[Array, "m r"], w=None, rcond: float | None = None, after_: object = None
-) -> Int[Array, ""]:
-    """Numerical rank of the force channels (after column scaling), computed after
-    `after_` (see `after`)."""
+def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> Int[Array, ""]:
+    """Numerical rank of the force channels (after column scaling)."""
     rcond = DEFAULT_RCOND if rcond is None else rcond
-    if after_ is not None:
-        F = after(after_, F)
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
     norms = jnp.linalg.norm(F, axis=0)

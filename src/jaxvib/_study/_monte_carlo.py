@@ -301,8 +301,8 @@ def monte_carlo(
       Gaussian noise is noncentral Wishart. It is drawn exactly from the thin QR of the
       noise-free data and Bartlett's decomposition with O(q k) random numbers per trial
       (q raw columns, k of them noisy) instead of O(m k), and the identifier runs on a
-      (q + k)-row square root of G: the same estimator, the same result codes (rank from the singular values of
-      the column-scaled square root, as in the explicit path).
+      (q + k)-row square root of G: the same estimator, the same result codes (rank from
+      the singular values of the column-scaled square root, as in the explicit path).
     - `"explicit"`: the reference: noise added to every sample, identification on the full
       noisy record (any noise model, any identifier).
     - `"gram"`: the explicit noise, compressed to a q x q square root of its Gram matrix

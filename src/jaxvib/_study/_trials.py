@@ -28,7 +28,6 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .. import _linalg
 from .._identify import ConfigurationSpace, identify
-from .._identify._lstsq import after
 from .._solution import RESULTS
 from ._settings import Compressed, Point, estimated_matrices, layout, stack, unstack
 
@@ -90,20 +89,15 @@ def gram_root(record) -> jax.Array:
 def _data(point: Point, method: str, key):
     # One record: its noise is drawn from the trial's key itself (easy to reproduce).
     keys = [key] if len(point.records) == 1 else list(jax.random.split(key, len(point.records)))
-    recs, prev = [], None
-    for i, k in enumerate(keys):
-        if method == "wishart":
-            c = point.compressed[i]
-            root = wishart_root(c, k if prev is None else after(prev, k))
-            rec, prev = unstack(root, c.layout, c.B), root
-        else:
-            rec = point.noise(point.records[i], key=k)
-            if method == "gram":
-                lay = layout(rec)
-                root = gram_root(rec if prev is None else after(prev, rec))
-                rec, prev = unstack(root, lay, rec.B), root
-        recs.append(rec)
-    # (Each record's LAPACK call waits for the previous one's: see `_lstsq.after`.)
+    if method == "wishart":
+        recs = [
+            unstack(wishart_root(c, k), c.layout, c.B)
+            for c, k in zip(point.compressed, keys, strict=True)
+        ]
+    else:
+        recs = [point.noise(r, key=k) for r, k in zip(point.records, keys, strict=True)]
+        if method == "gram":
+            recs = [unstack(gram_root(r), layout(r), r.B) for r in recs]
     return recs[0] if len(recs) == 1 else recs
 
 
@@ -118,15 +112,13 @@ def trial(point: Point, method: str, key) -> dict:
         if isinstance(point.identifier, ConfigurationSpace) and point.identifier.symmetric:
             need = need / point.records[0].n
         result = RESULTS.where(point.n_samples >= need, result, RESULTS.not_enough_samples)
-    # The eigenvalues' LAPACK calls wait for the identifier's (see `_lstsq.after`).
-    model = after(result._value, sol.model)
-    est = estimated_matrices(model, tuple(point.truth))
+    est = estimated_matrices(sol.model, tuple(point.truth))
     errors = {
         nm: jnp.linalg.norm(est[nm] - point.truth[nm]) / jnp.linalg.norm(point.truth[nm])
         for nm in point.truth
     }
     return {
-        "eigenvalues": model.eigenvalues(),
+        "eigenvalues": sol.model.eigenvalues(),
         "estimates": est,
         "errors": errors,
         "result": result._value,
@@ -170,12 +162,12 @@ def run_chunk(point: Point, method: str, key, idx):
     shards = idx.addressable_shards
     if len(shards) == 1:
         return _local(dynamic, static, method, key, idx)
-    outs = []
-    for s in shards:
-        out = _local(
+    outs = [
+        _local(
             jax.device_put(dynamic, s.device), static, method, jax.device_put(key, s.device), s.data
         )
-        outs.append(out)
+        for s in shards
+    ]
     leaves = [jax.tree_util.tree_leaves(o) for o in outs]
     treedef = jax.tree_util.tree_structure(outs[0])
     n = idx.shape[0]
