@@ -1,0 +1,294 @@
+r"""Parameter covariance, standard errors and the Cramér-Rao bound of output-error problems.
+
+For Gaussian output noise of standard deviation $\sigma_c$ on channel c, the Fisher
+information of the parameters $p$ (model parameters and, where estimated, initial states)
+is $F = \sum_{j,c} \sigma_c^{-2}\,\partial_p y_{jc}\,\partial_p y_{jc}^T$, with the output
+sensitivities $\partial_p y$ from JAX (forward mode through the zero-order-hold
+recursion). The covariance of any unbiased estimator is at least $F^{-1}$ (Cramér-Rao);
+maximum likelihood attains it asymptotically. Derived quantities (matrix entries,
+eigenvalues, modal frequencies and damping ratios) get first-order (delta-method) standard
+errors $\sqrt{\mathrm{diag}(G F^{-1} G^T)}$ with $G$ their Jacobian from `jax.jacfwd`.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.stats as jss
+import numpy as np
+from jaxtyping import Array, Complex, Float
+
+from . import _linalg
+from ._checks import as_float, concrete
+from ._excitation import AbstractExcitation
+from ._identify._output_model import (
+    Structure,
+    is_parametrised,
+    make_sensors,
+    make_structure,
+    modal_quantities,
+    predict,
+)
+from ._measure import GaussianNoise
+from ._model import StructuralModel
+
+
+class Uncertainty(eqx.Module):
+    r"""Covariance and standard errors of an output-error problem: the Cramér-Rao bound
+    from [`jaxvib.cramer_rao`][], or the estimated covariance in
+    `Identification.uncertainty` from [`jaxvib.OutputError`][].
+
+    **Fields:**
+
+    - `names`: one label per estimated parameter (model parameters, then the initial
+      states `x0[i]`/`v0[i]` of each record where they are estimated).
+    - `theta`: the parameter values (truth for a bound, the estimate for a fit).
+    - `fisher`, `covariance`: the Fisher information and its inverse (all parameters).
+    - `std`: standard deviations of the parameters, `sqrt(diag(covariance))`.
+    - `matrices`, `matrix_std`: the estimated matrices (e.g. `MinvK`, `MinvC`, `D1` for the
+      state-space structure; `C`, `K` for the structural one) and their standard errors.
+    - `eigenvalues` (2n, sorted as `model.eigenvalues()`), `eigenvalue_std` (complex:
+      std of the real part + 1j std of the imaginary part).
+    - `frequencies`, `frequency_std`: modal frequencies |lambda| (rad/s) of the complex
+      pairs (ascending), `damping_ratios`, `damping_std`: -Re(lambda)/|lambda|.
+    - `noise_std`: per-channel noise standard deviation used.
+    """
+
+    names: tuple[str, ...] = eqx.field(static=True)
+    theta: Float[Array, " P"]
+    fisher: Float[Array, "Q Q"]
+    covariance: Float[Array, "Q Q"]
+    std: Float[Array, " Q"]
+    matrices: dict[str, Array]
+    matrix_std: dict[str, Array]
+    eigenvalues: Complex[Array, " 2n"]
+    eigenvalue_std: Complex[Array, " 2n"]
+    frequencies: Float[Array, " n"]
+    frequency_std: Float[Array, " n"]
+    damping_ratios: Float[Array, " n"]
+    damping_std: Float[Array, " n"]
+    noise_std: Float[Array, " p"]
+
+    def relative_std(self, name: str) -> jax.Array:
+        """RMS relative standard error of a matrix: sqrt(sum std^2) / ||matrix||_F, the
+        expected relative Frobenius error of an efficient estimator."""
+        return jnp.sqrt(jnp.sum(self.matrix_std[name] ** 2)) / jnp.linalg.norm(
+            self.matrices[name]
+        )
+
+    def intervals(self, level: float = 0.95) -> dict[str, tuple[jax.Array, jax.Array]]:
+        """Two-sided normal confidence intervals `(low, high)` at `level` for the
+        frequencies, damping ratios and matrix entries."""
+        z = jss.norm.ppf(0.5 + level / 2)
+        out = {
+            "frequencies": (self.frequencies - z * self.frequency_std,
+                            self.frequencies + z * self.frequency_std),
+            "damping_ratios": (self.damping_ratios - z * self.damping_std,
+                               self.damping_ratios + z * self.damping_std),
+        }
+        for k, v in self.matrices.items():
+            s = self.matrix_std[k]
+            out[k] = (v - z * s, v + z * s)
+        return out
+
+
+def scaled_inverse(F):
+    """Inverse of a symmetric positive (semi)definite matrix after diagonal scaling (the
+    parameters' units differ by many orders), one LAPACK call per matrix under vmap."""
+    d = jnp.sqrt(jnp.clip(jnp.diag(F), jnp.finfo(F.dtype).tiny))
+    Fs = F / d[:, None] / d[None, :]
+    inv = _linalg.solve(Fs, jnp.eye(F.shape[0], dtype=F.dtype))
+    inv = (inv + inv.T) / 2
+    return inv / d[:, None] / d[None, :], Fs
+
+
+def build(structure: Structure, theta, fisher, names, noise_std) -> Uncertainty:
+    """Covariance, standard errors and first-order propagation from a Fisher matrix whose
+    leading `structure.size` rows/columns belong to `theta`."""
+    cov, _ = scaled_inverse(fisher)
+    P = structure.size
+    cov_t = cov[:P, :P]
+
+    def derived(th):
+        lam, w, z = modal_quantities(structure, th)
+        return structure.estimates(th), lam.real, lam.imag, w, z
+
+    vals = derived(theta)
+    jacs = jax.jacfwd(derived)(theta)
+
+    def prop(G):
+        G2 = G.reshape(-1, P)
+        var = jnp.einsum("ip,pq,iq->i", G2, cov_t, G2)
+        return jnp.sqrt(jnp.clip(var, 0.0)).reshape(G.shape[:-1])
+
+    mats, lr, li, w, z = vals
+    Gm, Glr, Gli, Gw, Gz = jacs
+    return Uncertainty(
+        names=tuple(names),
+        theta=theta,
+        fisher=fisher,
+        covariance=cov,
+        std=jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)),
+        matrices=mats,
+        matrix_std={k: prop(Gm[k]) for k in mats},
+        eigenvalues=lr + 1j * li,
+        eigenvalue_std=prop(Glr) + 1j * prop(Gli),
+        frequencies=w,
+        frequency_std=prop(Gw),
+        damping_ratios=z,
+        damping_std=prop(Gz),
+        noise_std=noise_std,
+    )
+
+
+def state_names(n: int, records: int) -> tuple[str, ...]:
+    out = []
+    for k in range(records):
+        tag = "" if records == 1 else f" (record {k + 1})"
+        out += [f"x0[{i + 1}]{tag}" for i in range(n)] + [f"v0[{i + 1}]{tag}" for i in range(n)]
+    return tuple(out)
+
+
+def _held_force(excitation, ts, r: int):
+    if isinstance(excitation, AbstractExcitation):
+        if excitation.r != r:
+            raise ValueError(
+                f"`excitation` has {excitation.r} channels but the model has r = {r} force "
+                "channels (columns of B)."
+            )
+        dt = ts[1] - ts[0]
+        # As ZeroOrderHold: the value at each interval's midpoint is held over it.
+        return excitation.sample(ts + dt / 2)
+    u = as_float(excitation, "excitation")
+    if u.ndim == 1:
+        u = u[:, None]
+    if u.shape != (ts.shape[0], r):
+        raise ValueError(
+            f"A sampled `excitation` must be (m, r) = ({ts.shape[0]}, {r}) held force values "
+            f"(one row per sample time), got shape {u.shape}."
+        )
+    return u
+
+
+def cramer_rao(
+    model,
+    excitation,
+    ts,
+    *,
+    noise,
+    quantities=("a",),
+    dofs=None,
+    structure: str = "state-space",
+    initial_state: str = "estimate",
+    x0=None,
+    v0=None,
+) -> Uncertainty:
+    r"""Cramér-Rao lower bound of a planned experiment, before any data exist.
+
+    $\mathrm{Cov}(\hat p) \succeq F^{-1}$, $F = \sum_{j,c}\sigma_c^{-2}\,\partial_p y_{jc}
+    \partial_p y_{jc}^T$: the best covariance any unbiased estimator (in particular
+    [`jaxvib.OutputError`][] with the same `structure`, sensors and `initial_state`) can
+    reach from a record with Gaussian output noise, propagated to the matrix entries,
+    eigenvalues, modal frequencies and damping ratios. The response is the exact
+    zero-order-hold recursion (the force held at its value at each interval's midpoint,
+    as `ZeroOrderHold()` simulates), so the bound is that of the sampled data.
+
+    Pure JAX: differentiable in the excitation's parameters (e.g.
+    `jax.grad(lambda e: jnp.sum(cramer_rao(model, e, ts, noise=...).frequency_std))`, the
+    objective of optimal input design) and vmap-able over designs (stack excitations with
+    `eqx.filter_vmap`).
+
+    **Arguments:**
+
+    - `model`: the true [`jaxvib.StructuralModel`][], or a parametrised model (an object
+      with `.model(theta) -> StructuralModel` and nominal `.theta`, e.g. from
+      `jaxvib.systems`); then the bound is on its physical parameters and `structure` is
+      ignored.
+    - `excitation`: a jaxvib excitation (sampled at the midpoints of the intervals of `ts`)
+      or an (m, r) array of the held force values.
+    - `ts`: (m,) uniformly spaced sample times.
+    - `noise`: a [`jaxvib.GaussianNoise`][] (`relative=` takes each channel's RMS over the
+      noise-free record, `absolute=` the standard deviation; `on` is not consulted), or an
+      array of per-channel standard deviations, shape (p,) in the channel order below.
+    - `quantities`: the measured quantities, any of `"x"`, `"v"`, `"a"` (default
+      accelerations only); channels are ordered x, v, a, each at every DOF in `dofs`.
+    - `dofs`: the sensed model DOFs (0-based; default all).
+    - `structure`: `"state-space"` (M^-1 K, M^-1 C, D1 all free: 2n^2 + nr parameters) or
+      `"structural"` (symmetric C and K with M and B known: n(n+1) parameters).
+    - `initial_state`: `"estimate"` (the initial x0, v0 are unknown nuisance parameters,
+      as `OutputError` estimates them) or `"known"`.
+    - `x0`, `v0`: the true initial state (default rest).
+
+    **Returns:** an [`jaxvib.Uncertainty`][] with `fisher`, `covariance`, `std`,
+    `matrix_std`, `eigenvalue_std`, `frequency_std`, `damping_std` (the bound's standard
+    deviations) beside the true values.
+
+    **Example:**
+
+    ```python
+    chain = jaxvib.systems.spring_mass_chain(3, B=jnp.eye(3)[:, 2:])
+    ts = jnp.arange(2000) * 0.5
+    crb = jaxvib.cramer_rao(chain, force_samples, ts, noise=jaxvib.GaussianNoise(relative=0.01))
+    crb.frequency_std / crb.frequencies      # best relative standard error per mode
+    ```
+    """
+    if is_parametrised(model):
+        true = model.model(jnp.asarray(model.theta, dtype=jnp.float64))
+        S = make_structure(model, n=true.n, r=true.r)
+    else:
+        if not isinstance(model, StructuralModel):
+            raise TypeError(
+                "`model` must be a StructuralModel or a parametrised model (with `.model(theta)`"
+                f" and `.theta`), got {type(model).__name__}."
+            )
+        true = model
+        S = make_structure(structure, n=true.n, r=true.r, known_mass=true.M, B=true.B)
+    if initial_state not in ("estimate", "known"):
+        raise ValueError(f"`initial_state` must be 'estimate' or 'known', got {initial_state!r}.")
+    n = S.n
+    sensors = make_sensors(quantities, dofs, n)
+    ts = as_float(ts, "ts", ndim=1)
+    if ts.shape[0] < 2:
+        raise ValueError("`ts` needs at least two sample times.")
+    if concrete(ts):
+        d = np.diff(np.asarray(ts))
+        if not np.allclose(d, d[0], rtol=1e-9, atol=0) or d[0] <= 0:
+            raise ValueError("`ts` must be increasing and uniformly spaced (zero-order hold).")
+    dt = ts[1] - ts[0]
+    u = _held_force(excitation, ts, S.r)
+    g0 = jnp.concatenate(
+        [
+            jnp.zeros(n) if x0 is None else as_float(x0, "x0", ndim=1),
+            jnp.zeros(n) if v0 is None else as_float(v0, "v0", ndim=1),
+        ]
+    )
+    if g0.shape != (2 * n,):
+        raise ValueError(f"`x0` and `v0` must have shape ({n},).")
+    theta = S.pack(model if is_parametrised(model) else true)
+    y = predict(S, sensors, theta, g0, u, dt)
+    sigma = _noise_std(noise, y, sensors)
+    estimate_g0 = initial_state == "estimate"
+    params = jnp.concatenate([theta, g0]) if estimate_g0 else theta
+    P = S.size
+
+    def outputs(p):
+        g = p[P:] if estimate_g0 else g0
+        return predict(S, sensors, p[:P], g, u, dt) / sigma[None, :]
+
+    J = jax.jacfwd(outputs)(params)  # (m, p, Q)
+    fisher = jnp.einsum("mcq,mcs->qs", J, J)
+    names = S.names + (state_names(n, 1) if estimate_g0 else ())
+    return build(S, theta, fisher, names, sigma)
+
+
+def _noise_std(noise, y, sensors):
+    p = sensors.p
+    if isinstance(noise, GaussianNoise):
+        return noise.sigma(y)
+    s = as_float(noise, "noise")
+    s = jnp.broadcast_to(s, (p,)) if s.ndim == 0 else s
+    if s.shape != (p,):
+        raise ValueError(
+            f"`noise` as an array must hold one standard deviation per channel ({p}: "
+            f"{', '.join(sensors.labels())}), got shape {s.shape}."
+        )
+    return s
