@@ -29,9 +29,11 @@ from ._identify import (  # noqa: E402
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
     Identifiability as Identifiability,
+    OutputError as OutputError,
     StateSpace as StateSpace,
     identifiability as identifiability,
     identify as identify,
+    levenberg_marquardt as levenberg_marquardt,
 )
 from ._io import (  # noqa: E402
     RecordFileError as RecordFileError,

@@ -53,14 +53,17 @@ class Identification(eqx.Module):
     - `result`: a [`jaxvib.RESULTS`][] code.
     - `stats`: diagnostics: `residual_norm`, `rank`, `unknowns` (columns of the regressor),
       `condition_number`, `n_samples` and identifier-specific entries.
-    - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev),
-      else `None`.
+    - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev,
+      OutputError), else `None`.
+    - `uncertainty`: standard errors and covariances where the identifier provides them
+      (a [`jaxvib.Uncertainty`][] for OutputError), else `None`.
     """
 
     model: Any
     result: RESULTS
     stats: dict[str, Any]
     initial_conditions: Any = None
+    uncertainty: Any = None
 
 
 def is_concrete(*xs) -> bool:

@@ -1,0 +1,489 @@
+r"""Output-error (maximum-likelihood) identification from noisy measured responses."""
+
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import equinox as eqx
+import jax
+import jax.flatten_util as jfu
+import jax.numpy as jnp
+import jax.scipy.special as jsp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from .. import _linalg
+from .._model import StateSpaceModel, StructuralModel
+from .._record import TimeRecord
+from .._solution import RESULTS, Identification
+from .._uncertainty import build, scaled_inverse, state_names
+from ._output_model import QUANTITIES, is_parametrised, make_sensors, make_structure, predict
+from .base import AbstractIdentifier
+
+
+class _LeastSquaresQR(lx.AbstractLinearSolver):
+    """Least squares by Householder QR of [J | b] (R and Q^T b in one factorisation), one
+    LAPACK call per matrix under vmap (jaxvib._linalg), for optimistix's Gauss-Newton and
+    Levenberg-Marquardt steps. Not transposable (the fit is not differentiated through)."""
+
+    def init(self, operator, options):
+        del options
+        zeros = jax.tree_util.tree_map(
+            lambda s: jnp.zeros(s.shape, s.dtype), operator.in_structure()
+        )
+        return operator.as_matrix(), zeros
+
+    def compute(self, state, vector, options):
+        del options
+        J, zeros = state
+        b, _ = jfu.ravel_pytree(vector)
+        P = J.shape[1]
+        R = _linalg.qr_r(jnp.concatenate([J, b[:, None]], axis=1))
+        x = _linalg.solve(R[:P, :P], R[:P, P])
+        _, unravel = jfu.ravel_pytree(zeros)
+        return unravel(x), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        raise NotImplementedError("OutputError's least-squares steps are not transposed.")
+
+    def conj(self, state, options):
+        raise NotImplementedError("OutputError's least-squares steps are real.")
+
+    def assume_full_rank(self):
+        return True
+
+
+def _default_solver():
+    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_LeastSquaresQR())
+
+
+def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
+    """optimistix's Levenberg-Marquardt with the vmap-safe least-squares solve, for
+    `OutputError(solver=...)` from poor starts."""
+    return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LeastSquaresQR())
+
+
+def _as_records(data) -> list[TimeRecord]:
+    if isinstance(data, TimeRecord):
+        return [data]
+    if isinstance(data, Sequence) and not isinstance(data, str) and len(data) > 0:
+        if all(isinstance(d, TimeRecord) for d in data):
+            return list(data)
+    raise TypeError(
+        "OutputError needs a TimeRecord or a non-empty sequence of TimeRecords (several "
+        f"tests of one structure); got {type(data).__name__}."
+    )
+
+
+class _Data(eqx.Module):
+    """The records as OutputError sees them: measured channels, masks, held forces."""
+
+    Y: list  # (m_k, p) measured channels, zero where missing
+    mask: list  # (m_k, p) bool, True where a sample is used
+    u: list  # (m_k, r) held forces
+    dt: list
+    finite: jax.Array  # no inf in the used data or the forces
+
+
+class OutputError(AbstractIdentifier):
+    r"""Maximum-likelihood (output-error) identification under Gaussian output noise.
+
+    Minimises $\sum_{k,j,c} \sigma_c^{-2}\,(y_{kjc} - \hat y_{kjc}(p))^2$ over the model
+    parameters and the unknown initial state of each record k, where $\hat y$ is the
+    model's response to the *measured* forces by the exact zero-order-hold recursion
+    (the force held over each sample interval; see `ZeroOrderHold`) and $y$ the measured
+    x, v and/or a channels. Unlike equation-error least squares (ConfigurationSpace,
+    StateSpace), noise on the responses does not bias the estimate: it is consistent
+    and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
+
+    The Jacobian comes from JAX (forward mode through the recursion); the steps are
+    optimistix Gauss-Newton by default. Channel weights $1/\sigma_c$: the given `noise`
+    standard deviations, or (default) a first pass weighted by each channel's RMS, then a
+    second pass weighted by each channel's residual RMS (the ML estimate of the noise).
+    Samples that are NaN (missing; see `TimeRecord(missing="allow")`) or have zero weight
+    are skipped.
+
+    **Arguments:**
+
+    - `structure`: `"state-space"` (default: $M^{-1}K$, $M^{-1}C$, $D_1 = M^{-1}B$ all
+      free, needs sensors at every DOF), `"structural"` (symmetric C, K with `known_mass`
+      and the record's B), or a parametrised model (an object with `.model(theta) ->
+      StructuralModel`, nominal `.theta` and optionally `.names`): physical parameters,
+      which make fewer sensors than DOFs identifiable.
+    - `known_mass`: the n x n mass matrix for `structure="structural"`.
+    - `dofs`: the model DOFs (0-based) of the record's response channels (default:
+      channel i is DOF i). Fewer channels than DOFs need a parametrised structure.
+    - `initial`: the start: a model (`StructuralModel`, `StateSpaceModel`; for a
+      parametrised structure a parameter vector), or an identifier whose estimate on the
+      same data is the start (e.g. `StateSpace()`). Default: `StateSpace()` /
+      `ConfigurationSpace(known_mass=...)` least squares when x, v, a are all measured,
+      the nominal `theta` of a parametrised structure, else a subspace start.
+    - `initial_state`: `"estimate"` (default; x0, v0 of each record are unknowns) or
+      `"zero"` (records start at rest).
+    - `noise`: per-channel noise standard deviations (p,) in the channel order x, v, a
+      each at every record channel; default estimated from the residuals.
+    - `solver`: an optimistix least-squares solver; default Gauss-Newton,
+      `jaxvib.levenberg_marquardt()` for poor starts.
+    - `max_steps`: per pass (default 100).
+
+    **Returns** (through [`jaxvib.identify`][]): an `Identification` with the model, the
+    `initial_conditions` `(x0, v0)` (stacked over records when several), `uncertainty` (a
+    [`jaxvib.Uncertainty`][]: the inverse Fisher information at the estimate with the
+    estimated noise, standard errors of the matrices, eigenvalues, frequencies, damping
+    ratios) and `stats`: `iterations`, `cost`, `residual_rms` and `noise_std` per
+    channel, `whiteness` (Ljung-Box p-value per channel of the first record's residuals at
+    20 lags; small values mean the model misses dynamics), `condition_number` (of the
+    scaled Fisher information), `rank`, `unknowns`, `n_samples`.
+
+    **Example:**
+
+    ```python
+    sol = jaxvib.identify(record, jaxvib.OutputError())
+    sol.model.eigenvalues(), sol.uncertainty.frequency_std
+    ```
+    """
+
+    cli_name: ClassVar[str] = "output-error"
+    gram_sufficient: ClassVar[bool] = False
+    stats_keys: ClassVar[tuple[str, ...]] = (
+        "iterations",
+        "cost",
+        "residual_rms",
+        "noise_std",
+        "whiteness",
+        "condition_number",
+        "rank",
+        "unknowns",
+        "n_samples",
+    )
+
+    structure: Any = "state-space"
+    known_mass: Any = None
+    dofs: tuple[int, ...] | None = eqx.field(static=True, default=None)
+    initial: Any = None
+    initial_state: str = eqx.field(static=True, default="estimate")
+    noise: Any = None
+    solver: Any = None
+    max_steps: int = eqx.field(static=True, default=100)
+
+    def __check_init__(self):
+        if self.initial_state not in ("estimate", "zero"):
+            raise ValueError(
+                f"`initial_state` must be 'estimate' or 'zero', got {self.initial_state!r}."
+            )
+        if not (is_parametrised(self.structure) or self.structure in ("state-space", "structural")):
+            raise ValueError(
+                "`structure` must be 'state-space', 'structural' or a parametrised model "
+                f"(with `.model(theta)` and `.theta`), got {self.structure!r}."
+            )
+
+    # --- the identifier contract ------------------------------------------------------
+    def truth(self, model: StructuralModel) -> dict[str, jax.Array]:
+        if is_parametrised(self.structure):
+            return {"M": model.M, "C": model.C, "K": model.K}
+        if self.structure == "structural":
+            return {"C": model.C, "K": model.K}
+        ref = StateSpaceModel.from_structural(model)
+        return {"MinvK": ref.MinvK, "MinvC": ref.MinvC, "D1": ref.D1}
+
+    def estimates(self, solution: Identification) -> dict[str, jax.Array]:
+        mdl = solution.model
+        if is_parametrised(self.structure) or self.structure == "structural":
+            keys = ("M", "C", "K") if is_parametrised(self.structure) else ("C", "K")
+            return {k: getattr(mdl, k) for k in keys}
+        return {"MinvK": mdl.MinvK, "MinvC": mdl.MinvC, "D1": mdl.D1}
+
+    def min_samples(self, n: int, r: int) -> int:
+        # Accelerations at every DOF: n equations per sample for 2n^2 + nr + 2n unknowns.
+        return 2 * n + r + 2
+
+    # --- set-up -----------------------------------------------------------------------
+    def _setup(self, records):
+        qs = [tuple(q for q in QUANTITIES if getattr(rec, q) is not None) for rec in records]
+        if len(set(qs)) != 1:
+            raise ValueError(
+                "All records must measure the same quantities (x, v, a); got "
+                f"{sorted(set(qs))}."
+            )
+        quantities = qs[0]
+        channels = {rec.n for rec in records}
+        if len(channels) != 1:
+            raise ValueError(f"All records must have the same response channels, got {channels}.")
+        nch = channels.pop()
+        rs = {0 if rec.f is None else rec.f.shape[1] for rec in records}
+        if len(rs) != 1:
+            raise ValueError(f"All records must have the same force channels, got {sorted(rs)}.")
+        r = rs.pop()
+        if is_parametrised(self.structure):
+            n = self.structure.model(jnp.asarray(self.structure.theta, dtype=jnp.float64)).n
+        elif self.structure == "structural":
+            if self.known_mass is None:
+                raise ValueError(
+                    "OutputError(structure='structural') needs `known_mass=` (n x n): "
+                    "without it M, C, K are fixed only up to a common scale."
+                )
+            n = int(np.shape(self.known_mass)[0])
+        else:
+            n = nch
+        dofs = tuple(range(nch)) if self.dofs is None else self.dofs
+        if len(dofs) != nch:
+            raise ValueError(
+                f"`dofs` names {len(dofs)} model DOFs but the record has {nch} response channels."
+            )
+        sensors = make_sensors(quantities, dofs, n)
+        if not is_parametrised(self.structure) and len(set(dofs)) != n:
+            raise ValueError(
+                f"structure={self.structure!r} needs sensors at all {n} DOFs (the record has "
+                f"{nch}); with fewer sensors use a parametrised structure (physical "
+                "parameters), which can make the problem identifiable."
+            )
+        B = None
+        if self.structure == "structural":
+            rec = records[0]
+            if rec.B is None:
+                raise ValueError("structure='structural' needs the record's force distribution B.")
+            B = jnp.zeros((n, r)).at[np.asarray(dofs)].set(rec.B)
+        S = make_structure(self.structure, n=n, r=r, known_mass=self.known_mass, B=B)
+        if S.r != r:
+            raise ValueError(
+                f"The structure has {S.r} force channels but the records have {r}."
+            )
+        return S, sensors, quantities
+
+    def _data(self, records, quantities, r) -> _Data:
+        Y, mask, u, dt = [], [], [], []
+        finite = jnp.array(True)
+        for rec in records:
+            y = jnp.concatenate([getattr(rec, q) for q in quantities], axis=1)
+            ok = ~jnp.isnan(y)
+            if rec.weights is not None:
+                ok = ok & (rec.weights[:, None] > 0)
+            finite = finite & jnp.all(jnp.where(ok, jnp.isfinite(y), True))
+            f = jnp.zeros((rec.m, r)) if rec.f is None else rec.f
+            finite = finite & jnp.all(jnp.isfinite(f))
+            Y.append(jnp.where(ok, y, 0.0))
+            mask.append(ok)
+            u.append(jnp.where(jnp.isfinite(f), f, 0.0))
+            dt.append(rec.t[1] - rec.t[0])
+        return _Data(Y, mask, u, dt, finite)
+
+    def _start(self, data, records, S, quantities):
+        init = self.initial
+        if init is None:
+            if S.kind == "parametrised":
+                return S.pack(S.pmodel)
+            if set(quantities) == set(QUANTITIES) and records[0].f is not None:
+                from .configuration_space import ConfigurationSpace
+                from .state_space import StateSpace
+
+                if S.kind == "structural":
+                    ls = ConfigurationSpace(known_mass=S.known_mass, symmetric=True)
+                else:
+                    ls = StateSpace()
+                return S.pack(ls.fit(data).model)
+            init = _subspace_start()
+        if isinstance(init, AbstractIdentifier):
+            return S.pack(init.fit(data).model)
+        return S.pack(init)
+
+    # --- the fit ----------------------------------------------------------------------
+    def fit(self, data) -> Identification:
+        records = _as_records(data)
+        for rec in records:
+            if rec.m < 2:
+                raise ValueError("Each record needs at least two samples.")
+        S, sensors, quantities = self._setup(records)
+        d = self._data(records, quantities, S.r)
+        theta0 = self._start(data, records, S, quantities)
+        n, P, K = S.n, S.size, len(records)
+        est_g0 = self.initial_state == "estimate"
+        Q = P + (2 * n * K if est_g0 else 0)
+        count = sum(jnp.sum(mk, axis=0) for mk in d.mask)  # used samples per channel
+        n_used = jnp.maximum(count, 1)
+        sig_signal = jnp.sqrt(sum(jnp.sum(yk**2, axis=0) for yk in d.Y) / n_used)
+        sig_signal = jnp.where(sig_signal > 0, sig_signal, 1.0)
+
+        # Scale the unknowns to O(1) (the convergence test is on their steps).
+        scale_t = _block_scale(S, theta0)
+        g_scale = _state_scale(S, sensors, theta0, d)
+        scale = jnp.concatenate([scale_t] + ([jnp.tile(g_scale, K)] if est_g0 else []))
+
+        def residuals(params, sig):
+            theta = params[:P]
+            out = []
+            for k in range(K):
+                g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if est_g0 else jnp.zeros(2 * n)
+                yk = predict(S, sensors, theta, g0, d.u[k], d.dt[k])
+                out.append(jnp.where(d.mask[k], (yk - d.Y[k]) / sig[None, :], 0.0).ravel())
+            return jnp.concatenate(out)
+
+        def scaled(z, sig):
+            return residuals(z * scale, sig)
+
+        solver = _default_solver() if self.solver is None else self.solver
+        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
+
+        def run(z, sig):
+            return optx.least_squares(
+                scaled, solver, z, args=sig, max_steps=self.max_steps, throw=False
+            )
+
+        def channel_rms(params):
+            r = residuals(params, jnp.ones_like(sig_signal))
+            ssr, start = 0.0, 0
+            for k in range(K):
+                size = d.Y[k].size
+                ssr = ssr + jnp.sum(r[start : start + size].reshape(d.Y[k].shape) ** 2, axis=0)
+                start += size
+            return jnp.sqrt(ssr / n_used)
+
+        if self.noise is not None:
+            sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
+            sol = run(z0, sig)
+            steps = sol.stats["num_steps"]
+            result = RESULTS.promote(sol.result)
+        else:
+            sol1 = run(z0, sig_signal)
+            rms1 = channel_rms(sol1.value * scale)
+            # Weights 1/sigma_c from each channel's residual RMS (the ML noise estimate),
+            # normalised to the first pass's overall level: the estimate depends only on
+            # the relative weights, and the convergence test (on residual and parameter
+            # steps) then sees residuals of the same size as in the first pass, also at
+            # round-off level (exact data). Ratios are floored at 1e-3 of the typical one.
+            ratio = rms1 / sig_signal
+            typical = jnp.exp(jnp.mean(jnp.log(jnp.maximum(ratio, 1e-300))))
+            sig = sig_signal * jnp.maximum(ratio / jnp.maximum(typical, 1e-300), 1e-3)
+            sol = run(sol1.value, sig)
+            steps = sol1.stats["num_steps"] + sol.stats["num_steps"]
+            first = RESULTS.promote(sol1.result)
+            result = RESULTS.where(
+                first == RESULTS.successful, RESULTS.promote(sol.result), first
+            )
+        params = sol.value * scale
+        theta = params[:P]
+        rms = channel_rms(params)
+        total = jnp.sum(count)
+        # Noise std: residual RMS with the degrees of freedom of the fit removed.
+        noise_std = (
+            sig
+            if self.noise is not None
+            else rms * jnp.sqrt(total / jnp.maximum(total - Q, 1.0))
+        )
+        J = jax.jacfwd(residuals)(params, noise_std)
+        fisher = J.T @ J
+        _, Fs = scaled_inverse(fisher)
+        w = _linalg.eigh(Fs)[0]
+        cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
+        rank = jnp.sum(w > 1e-14 * w[-1])
+        result = RESULTS.where(rank < Q, RESULTS.rank_deficient, result)
+        result = RESULTS.where(total < Q, RESULTS.not_enough_samples, result)
+        result = RESULTS.where(
+            d.finite & jnp.all(jnp.isfinite(params)), result, RESULTS.nonfinite_data
+        )
+        names = S.names + (state_names(n, K) if est_g0 else ())
+        unc = build(S, theta, fisher, names, noise_std)
+        r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
+        stats = {
+            "iterations": steps,
+            "cost": 0.5 * jnp.sum(residuals(params, noise_std) ** 2),
+            "residual_rms": rms,
+            "noise_std": noise_std,
+            "whiteness": _ljung_box(r0, d.mask[0], lags=20),
+            "condition_number": cond,
+            "rank": rank,
+            "unknowns": jnp.asarray(Q),
+            "n_samples": total,
+        }
+        if est_g0:
+            G = params[P:].reshape(K, 2 * n)
+            x0, v0 = G[:, :n], G[:, n:]
+            ic = (x0[0], v0[0]) if K == 1 else (x0, v0)
+        else:
+            ic = None
+        return Identification(
+            model=S.model(theta), result=result, stats=stats, initial_conditions=ic,
+            uncertainty=unc,
+        )
+
+    def explain(self, data, solution) -> str:
+        st = {k: np.asarray(v) for k, v in solution.stats.items()}
+        code = int(np.max(np.asarray(solution.result._value)))
+        lines = [f"OutputError: {RESULTS._index_to_message[code]}"]
+        unc = solution.uncertainty
+        if unc is not None and "rank" in st and int(st["rank"]) < int(st["unknowns"]):
+            F = np.asarray(unc.fisher)
+            dd = np.sqrt(np.clip(np.diag(F), 1e-300, None))
+            w, V = np.linalg.eigh(F / np.outer(dd, dd))
+            v = V[:, 0]
+            top = np.argsort(-np.abs(v))[:4]
+            lines.append(
+                f"The output sensitivities have rank {int(st['rank'])} < {int(st['unknowns'])} "
+                "unknowns; the data do not determine the combination of "
+                + ", ".join(unc.names[i] for i in top)
+                + ". Add sensors or excitations, or use a structure with fewer parameters "
+                "(known mass, parametrised model)."
+            )
+        if "iterations" in st:
+            lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
+        return " ".join(lines)
+
+
+def _subspace_start():
+    raise ValueError(
+        "OutputError has no default start for records without all of x, v and a yet: pass "
+        "`initial=` (a model or an identifier)."
+    )
+
+
+def _block_scale(S, theta0):
+    # One scale per matrix block (entries of one matrix share units), so exact zeros in the
+    # start (e.g. uncoupled DOFs) still move freely.
+    n, r = S.n, S.r
+    if S.kind == "state-space":
+        sizes = [n * n, n * n, n * r]
+    elif S.kind == "structural":
+        sizes = [n * (n + 1) // 2] * 2
+    else:
+        a = jnp.abs(theta0)
+        return jnp.where(a > 0, a, 1.0)
+    out, start = [], 0
+    for s in sizes:
+        blk = theta0[start : start + s]
+        rms = jnp.sqrt(jnp.mean(blk**2)) if s else jnp.array(1.0)
+        out.append(jnp.full((s,), jnp.where(rms > 0, rms, 1.0)))
+        start += s
+    return jnp.concatenate(out)
+
+
+def _state_scale(S, sensors, theta0, d):
+    # RMS of each state (x_i, v_i) of the start model's forced response to the first
+    # record: the size an initial state can have.
+    from ._output_model import discretise
+
+    MinvK, MinvC, D1 = S.matrices(theta0)
+    Phi, Gam = discretise(MinvK, MinvC, D1, d.dt[0])
+
+    def step(g, uj):
+        return Phi @ g + Gam @ uj, g
+
+    _, G = jax.lax.scan(step, jnp.zeros(2 * S.n), d.u[0])
+    s = jnp.sqrt(jnp.mean(G**2, axis=0))
+    top = jnp.max(s)
+    return jnp.where(s > 1e-6 * top, s, jnp.where(top > 0, top, 1.0))
+
+
+def _ljung_box(res, mask, lags: int):
+    """Ljung-Box portmanteau p-value per channel (chi-square with `lags` degrees of freedom
+    under white residuals)."""
+    m = res.shape[0]
+    L = max(1, min(lags, m // 4))
+    x = jnp.where(mask, res, 0.0)
+    x = x - jnp.sum(x, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1)
+    x = jnp.where(mask, x, 0.0)
+    c0 = jnp.sum(x * x, axis=0)
+    rho = jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)]) / jnp.where(
+        c0 > 0, c0, 1.0
+    )
+    ks = jnp.arange(1, L + 1, dtype=res.dtype)[:, None]
+    Qlb = m * (m + 2) * jnp.sum(rho**2 / (m - ks), axis=0)
+    return jsp.gammaincc(L / 2, Qlb / 2)
