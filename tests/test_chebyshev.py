@@ -8,7 +8,7 @@ from numpy.polynomial import chebyshev as npcheb
 
 import jaxvib as jv
 from helpers import rel_err
-from jaxvib import _chebyshev as cheb
+from jaxvib._identify import _chebyshev as cheb
 
 # Noise-free identification through the series: the "<= 1e-7 relative" (the
 # series and its integrals carry round-off of ~1e-14 relative into a regression with

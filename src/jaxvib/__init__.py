@@ -28,6 +28,7 @@ from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
+    FreeForced as FreeForced,
     Identifiability as Identifiability,
     StateSpace as StateSpace,
     identifiability as identifiability,
@@ -70,7 +71,6 @@ from ._study import (  # noqa: E402
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402
     DampedModes as DampedModes,
-    FreeForced as FreeForced,
     ModalFit as ModalFit,
     berman_update as berman_update,
     era as era,

@@ -28,36 +28,41 @@ def _cmd_reproduce(args) -> int:
     return 0
 
 
-# `jaxvib identify --method NAME`: one row per method, (identifier factory, matrices to
-# print). Add a method by adding a row.
-def _configuration_space(args):
-    from . import ConfigurationSpace
+def _methods() -> dict:
+    """`jaxvib identify --method NAME`: every identifier class with a `cli_name` (the
+    identifier contract; adding an identifier adds its method here)."""
+    from ._identify import registry
 
-    return ConfigurationSpace(symmetric=args.symmetric)
+    return registry()
 
 
-def _state_space(args):
-    from . import StateSpace
+def _jsonable(k, v):
+    import numpy as np
 
+    v = np.asarray(v)
+    if np.iscomplexobj(v):
+        return {"real": v.real.tolist(), "imag": v.imag.tolist()}
+    if v.ndim:
+        return v.tolist()
+    return int(v) if k == "rank" or np.issubdtype(v.dtype, np.integer) else float(v)
+
+
+def _make_identifier(cls, args):
+    import dataclasses
+
+    options = {}
     if args.symmetric:
-        raise ValueError("--symmetric applies only to --method configuration-space.")
-    return StateSpace()
-
-
-def _chebyshev(args):
-    from . import Chebyshev
-
-    if args.symmetric:
-        raise ValueError("--symmetric applies only to --method configuration-space.")
-    return Chebyshev()
-
-
-# (identifier factory, matrices to print, quantities the file must hold)
-IDENTIFY_METHODS = {
-    "configuration-space": (_configuration_space, ("M", "C", "K"), ("x", "v", "a", "f")),
-    "state-space": (_state_space, ("MinvK", "MinvC", "D1"), ("x", "v", "a", "f")),
-    "chebyshev": (_chebyshev, ("MinvK", "MinvC", "D1"), ("a", "f")),
-}
+        if "symmetric" not in {f.name for f in dataclasses.fields(cls)}:
+            which = [
+                name
+                for name, c in _methods().items()
+                if "symmetric" in {f.name for f in dataclasses.fields(c)}
+            ]
+            raise ValueError(
+                "--symmetric applies only to --method " + " / --method ".join(which) + "."
+            )
+        options["symmetric"] = True
+    return cls(**options)
 
 
 def _cmd_identify(args) -> int:
@@ -68,36 +73,44 @@ def _cmd_identify(args) -> int:
     from . import IdentificationError, identify, load_record
 
     try:
-        make, names, required = IDENTIFY_METHODS[args.method]
-        identifier = make(args)
-        record = load_record(args.file, require=required)
+        methods = _methods()
+        if args.method not in methods:
+            raise ValueError(f"unknown --method {args.method!r}; choose from {list(methods)}.")
+        cls = methods[args.method]
+        identifier = _make_identifier(cls, args)
+        files = [args.file] + ([args.forced] if args.forced else [])
+        records = [load_record(f, require=cls.cli_requires) for f in files]
     except ValueError as e:
         print(f"jaxvib identify: error: {e}", file=sys.stderr)
         return 2
+    data = records[0] if len(records) == 1 else tuple(records)
     try:
-        sol = identify(record, identifier)
-    except ValueError as e:  # IdentificationError (numerical) or a structural problem
+        sol = identify(data, identifier)
+    except (ValueError, TypeError) as e:  # IdentificationError (numerical) or a structural problem
         kind = "not identifiable" if isinstance(e, IdentificationError) else "error"
         print(f"jaxvib identify: {kind}: {e}", file=sys.stderr)
         return 1 if isinstance(e, IdentificationError) else 2
     model = sol.model
     lam = np.asarray(model.eigenvalues())
-    stats = {
-        k: (np.asarray(v).tolist() if np.ndim(v) else float(v) if k != "rank" else int(v))
-        for k, v in sol.stats.items()
-    }
+    stats = {k: _jsonable(k, v) for k, v in sol.stats.items()}
     print(
         f"jaxvib identify {args.file} --method {args.method}"
+        + (f" --forced {args.forced}" if args.forced else "")
         + (" --symmetric" if args.symmetric else "")
     )
-    print(
-        f"result: successful; rank {stats['rank']} of "
-        f"{int(stats['unknowns'])} unknowns; condition number {stats['condition_number']:.4g}; "
-        f"relative residual {stats['residual_norm']:.3g}; {int(stats['n_samples'])} samples"
-    )
-    for nm in names:
-        mat = np.array2string(np.asarray(getattr(model, nm)), precision=6, max_line_width=120)
-        print(f"{nm} =\n{mat}")
+    parts = ["result: successful"]
+    if "rank" in stats and "unknowns" in stats:
+        parts.append(f"rank {stats['rank']} of {int(stats['unknowns'])} unknowns")
+    if "condition_number" in stats:
+        parts.append(f"condition number {stats['condition_number']:.4g}")
+    if "residual_norm" in stats:
+        parts.append(f"relative residual {stats['residual_norm']:.3g}")
+    if "n_samples" in stats:
+        parts.append(f"{int(stats['n_samples'])} samples")
+    print("; ".join(parts))
+    matrices = {nm: np.asarray(v) for nm, v in identifier.estimates(sol).items()}
+    for nm, mat in matrices.items():
+        print(f"{nm} =\n{np.array2string(mat, precision=6, max_line_width=120)}")
     print("eigenvalues (rad/s):")
     for z in lam:
         print(f"  {z.real:+.8e} {z.imag:+.8e}j")
@@ -115,11 +128,13 @@ def _cmd_identify(args) -> int:
             "symmetric": bool(args.symmetric),
             "result": "successful",
             "stats": stats,
-            "matrices": {nm: np.asarray(getattr(model, nm)).tolist() for nm in names},
+            "matrices": {nm: m.tolist() for nm, m in matrices.items()},
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
         }
+        if args.forced:
+            out["forced"] = str(args.forced)
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
         print(f"wrote {args.json}")
@@ -151,7 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
         "file, 1 when the data do not identify the model.",
     )
     p.add_argument("file", help="record file (.npz or .csv)")
-    p.add_argument("--method", required=True, choices=list(IDENTIFY_METHODS))
+    p.add_argument("--method", required=True, choices=list(_methods()))
+    p.add_argument(
+        "--forced",
+        metavar="FILE",
+        help="the forced-response record (for --method free-forced: FILE is the free response)",
+    )
     p.add_argument(
         "--symmetric", action="store_true", help="constrain M, C, K symmetric (configuration space)"
     )

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from . import _lstsq
 from ._checks import as_float, concrete
-from ._identify import _lstsq
-from ._identify._regression import finite
+from ._lstsq import finite
 from ._model import AbstractModel
 from ._record import SteadyStateRecord, TimeRecord
 from ._solution import RESULTS

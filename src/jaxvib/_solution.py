@@ -55,12 +55,15 @@ class Identification(eqx.Module):
       `condition_number`, `n_samples` and identifier-specific entries.
     - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev),
       else `None`.
+    - `uncertainty`: standard errors or covariances of the estimates where the identifier
+      provides them, else `None`.
     """
 
     model: Any
     result: RESULTS
     stats: dict[str, Any]
     initial_conditions: Any = None
+    uncertainty: Any = None
 
 
 def is_concrete(*xs) -> bool:

@@ -8,7 +8,6 @@ import tomllib
 from pathlib import Path
 
 _EXCITATIONS = ("Harmonic", "BangBang", "Multisine")
-_IDENTIFIERS = ("ConfigurationSpace", "StateSpace")
 
 
 def _excitation(jv, model, spec: dict):
@@ -57,9 +56,13 @@ def build(config: dict):
     noise = jv.GaussianNoise(on=on, **nspec)
     ispec = dict(config.get("identifier", {}))
     kind = ispec.pop("kind", "ConfigurationSpace")
-    if kind not in _IDENTIFIERS:
-        raise SystemExit(f"[identifier] kind must be one of {_IDENTIFIERS}, got {kind!r}")
-    identifier = getattr(jv, kind)(**ispec)
+    from ._identify import registry
+
+    # Every identifier with a cli_name, by class name or by cli_name.
+    known = {c.__name__: c for c in registry().values()} | registry()
+    if kind not in known:
+        raise SystemExit(f"[identifier] kind must be one of {sorted(known)}, got {kind!r}")
+    identifier = known[kind](**ispec)
     excs = config.get("excitation", {})
     excitation = _excitation(jv, model, excs)
     study = jv.Study(

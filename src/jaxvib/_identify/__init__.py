@@ -2,7 +2,12 @@ from ._identifiability import (
     Identifiability as Identifiability,
     identifiability as identifiability,
 )
-from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
+from .base import (
+    AbstractIdentifier as AbstractIdentifier,
+    identify as identify,
+    registry as registry,
+)
 from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
+from .free_forced import FreeForced as FreeForced
 from .state_space import StateSpace as StateSpace

@@ -31,11 +31,3 @@ def symmetric_design(blocks, n: int):
     D = jnp.concatenate(cols, axis=2)
     m = blocks[0].shape[0]
     return D.reshape(m * n, -1)
-
-
-def finite(*xs):
-    ok = jnp.array(True)
-    for x in xs:
-        if x is not None:
-            ok = ok & jnp.all(jnp.isfinite(x))
-    return ok

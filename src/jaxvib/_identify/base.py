@@ -1,26 +1,93 @@
 import abc
+import inspect
+from typing import TYPE_CHECKING, ClassVar
 
 import equinox as eqx
 import numpy as np
+from jaxtyping import Array
 
 from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, is_concrete
+
+if TYPE_CHECKING:
+    from .._model import StructuralModel
 
 
 class AbstractIdentifier(eqx.Module):
     """An identification method: holds settings only; the data go to [`jaxvib.identify`][].
 
-    Subclasses implement `fit(data) -> Identification` (pure JAX, jit- and vmap-able, no
-    raising on numerical failure: a result code instead) and may refine `explain` to say,
-    on concrete data, why a failed problem failed and what to change.
+    **The identifier contract.** Everything the rest of the package (`Study`,
+    `monte_carlo`, the CLI, the tests) needs to know about an identifier lives on its
+    class, so a new identifier is one file in `_identify/` plus one re-export line:
+
+    - `fit(data) -> Identification` (required): pure JAX, jit- and vmap-able, no raising
+      on numerical failure (a result code instead). Structural problems of the input
+      (missing channels, wrong shapes) raise at trace time with a message naming the
+      argument.
+    - `explain(data, solution) -> str`: on concrete data, why a failed problem failed
+      (naming DOFs, channels or modes) and what to change.
+    - `min_samples(n, r) -> int` (required): time samples needed (at least) for n DOFs
+      and r force channels.
+    - `truth(model) -> dict[str, Array]`: the quantities this identifier estimates,
+      computed from a true `StructuralModel` (e.g. `{"M", "C", "K"}`); `{}` when only
+      eigenvalues are comparable (the default).
+    - `estimates(solution) -> dict[str, Array]`: the same keys from an identified
+      solution (default `{}`, matching the default `truth`).
+    - `cli_name`: the name of `jaxvib identify --method NAME` ("" = not offered).
+    - `cli_requires`: the quantities a record file must hold for the CLI.
+    - `gram_sufficient`: the estimate depends on the data only through the Gram matrix of
+      the raw columns `[a v x f]` (then `monte_carlo` may use the exact Wishart path).
+    - `stats_keys`: keys guaranteed in `Identification.stats`.
     """
+
+    cli_name: ClassVar[str] = ""
+    cli_requires: ClassVar[tuple[str, ...]] = ()
+    gram_sufficient: ClassVar[bool] = False
+    stats_keys: ClassVar[tuple[str, ...]] = ()
 
     @abc.abstractmethod
     def fit(self, data) -> Identification:
         """Identify from `data`; numerical failure is reported in `result`."""
 
+    @abc.abstractmethod
+    def min_samples(self, n: int, r: int) -> int:
+        """Time samples needed (at least) to identify n DOFs driven by r force channels."""
+
+    def truth(self, model: "StructuralModel") -> dict[str, Array]:
+        """The quantities this identifier estimates, from a true model ({} = eigenvalues
+        only)."""
+        return {}
+
+    def estimates(self, solution: Identification) -> dict[str, Array]:
+        """The quantities of `truth`, from an identified solution."""
+        return {}
+
     def explain(self, data, solution: Identification) -> str:
         """Human-readable reason for a failed `solution` (called outside transforms)."""
         return describe_failure(solution, labels=None, who=type(self).__name__)
+
+
+def registry() -> dict[str, type[AbstractIdentifier]]:
+    """Every concrete identifier class that declares its own non-empty `cli_name`, by that
+    name (built from the class hierarchy: defining and importing a class registers it)."""
+    found: dict[str, type[AbstractIdentifier]] = {}
+    stack = list(AbstractIdentifier.__subclasses__())
+    seen = set()
+    while stack:
+        cls = stack.pop()
+        if cls in seen:
+            continue
+        seen.add(cls)
+        stack.extend(cls.__subclasses__())
+        name = cls.__dict__.get("cli_name", "")
+        if not name or inspect.isabstract(cls):
+            continue
+        if name in found and found[name] is not cls:
+            raise RuntimeError(
+                f"Two identifiers claim cli_name {name!r}: {found[name].__qualname__} and "
+                f"{cls.__qualname__}; give each a distinct `cli_name`."
+            )
+        found[name] = cls
+    return dict(sorted(found.items()))
 
 
 def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Identification:

@@ -1,14 +1,16 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _chebyshev as cheb
+from .. import _lstsq
+from .._lstsq import finite
 from .._model import StateSpaceModel
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
-from . import _lstsq
+from . import _chebyshev as cheb
 from ._diagnose import explain_regression
-from ._regression import finite
 from ._rows import Rows
 from .base import AbstractIdentifier
 
@@ -115,6 +117,36 @@ class Chebyshev(AbstractIdentifier):
     rcond: float | None = eqx.field(static=True, default=None)
     ic_rcond: float = eqx.field(static=True, default=DEFAULT_IC_RCOND)
     edge: float = eqx.field(static=True, default=0.025)
+
+    cli_name: ClassVar[str] = "chebyshev"
+    cli_requires: ClassVar[tuple[str, ...]] = ("a", "f")
+    # Not Gram-sufficient: the series fit needs the samples in time order.
+    gram_sufficient: ClassVar[bool] = False
+    stats_keys: ClassVar[tuple[str, ...]] = _lstsq.STATS_KEYS + (
+        "expansion_residual",
+        "expansion_residuals",
+        "degree",
+        "max_degree",
+        "residual_by_degree",
+        "x0_undetermined",
+        "v0_undetermined",
+    )
+
+    def truth(self, model):
+        ss = StateSpaceModel.from_structural(model)
+        return {"MinvK": ss.MinvK, "MinvC": ss.MinvC, "D1": ss.D1}
+
+    def estimates(self, solution):
+        m = solution.model
+        return {"MinvK": m.MinvK, "MinvC": m.MinvC, "D1": m.D1}
+
+    def min_samples(self, n: int, r: int) -> int:
+        # Columns of Eq. (19): y, y1, f and the integration constants (two for
+        # accelerations, the default assumption when `quantity` is inferred).
+        constants = {"acceleration": 2, "velocity": 1, "displacement": 0}[
+            self.quantity or "acceleration"
+        ]
+        return 2 * n + r + constants
 
     def __check_init__(self):
         for name in ("degree", "max_degree"):
@@ -294,9 +326,3 @@ class Chebyshev(AbstractIdentifier):
         rows = Rows(x=st.y, v=st.y1, a=st.a, f=rec.f, B=rec.B, w=st.w)
         Zw = np.asarray(st.Z) * np.sqrt(np.asarray(st.w))[:, None]
         return explain_regression(solution, rows, Zw, self._labels(rec, q), "Chebyshev")
-
-
-# What `jaxvib identify FILE --method NAME` builds (the CLI composes the public API only):
-# Chebyshev() reads acceleration-only records (t, a, f, B); velocity- or displacement-only
-# records work too (the quantity is inferred from the record).
-CLI_METHODS = {"chebyshev": Chebyshev}

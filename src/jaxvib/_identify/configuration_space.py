@@ -1,13 +1,17 @@
+import math
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _lstsq
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
+from .._lstsq import finite
 from .._model import StructuralModel
 from .._solution import Identification
-from . import _lstsq
 from ._diagnose import explain_regression
-from ._regression import finite, symmetric_design, symmetric_unpack
+from ._regression import symmetric_design, symmetric_unpack
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
 
@@ -36,6 +40,24 @@ class ConfigurationSpace(AbstractIdentifier):
     symmetric: bool = eqx.field(static=True, default=False)
     known_mass: jnp.ndarray | None = None
     rcond: float | None = eqx.field(static=True, default=None)
+
+    cli_name: ClassVar[str] = "configuration-space"
+    cli_requires: ClassVar[tuple[str, ...]] = ("x", "v", "a", "f")
+    gram_sufficient: ClassVar[bool] = True
+    stats_keys: ClassVar[tuple[str, ...]] = _lstsq.STATS_KEYS
+
+    def truth(self, model):
+        return {"M": model.M, "C": model.C, "K": model.K}
+
+    def estimates(self, solution):
+        m = solution.model
+        return {"M": m.M, "C": m.C, "K": m.K}
+
+    def min_samples(self, n: int, r: int) -> int:
+        blocks = 2 if self.known_mass is not None else 3
+        if self.symmetric:  # n equations per sample, n(n+1)/2 unknowns per matrix
+            return math.ceil(blocks * (n * (n + 1) // 2) / n)
+        return blocks * n
 
     def __check_init__(self):
         if self.known_mass is not None:

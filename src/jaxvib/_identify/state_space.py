@@ -1,12 +1,14 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _lstsq
+from .._lstsq import finite
 from .._model import StateSpaceModel
 from .._solution import Identification
-from . import _lstsq
 from ._diagnose import explain_regression
-from ._regression import finite
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
 
@@ -33,6 +35,22 @@ class StateSpace(AbstractIdentifier):
     """
 
     rcond: float | None = eqx.field(static=True, default=None)
+
+    cli_name: ClassVar[str] = "state-space"
+    cli_requires: ClassVar[tuple[str, ...]] = ("x", "v", "a", "f")
+    gram_sufficient: ClassVar[bool] = True
+    stats_keys: ClassVar[tuple[str, ...]] = _lstsq.STATS_KEYS
+
+    def truth(self, model):
+        ss = StateSpaceModel.from_structural(model)
+        return {"MinvK": ss.MinvK, "MinvC": ss.MinvC, "D1": ss.D1}
+
+    def estimates(self, solution):
+        m = solution.model
+        return {"MinvK": m.MinvK, "MinvC": m.MinvC, "D1": m.D1}
+
+    def min_samples(self, n: int, r: int) -> int:
+        return 2 * n + r
 
     def _regression(self, rows: Rows):
         for q in ("x", "v", "a"):

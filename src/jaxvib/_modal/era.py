@@ -9,9 +9,9 @@ import numpy as np
 
 from .._record import TimeRecord
 from .._solution import RESULTS
+from ._basis import amplitudes, basis
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
-from .fit import amplitudes, basis
 
 # Two poles at consecutive model orders are "the same mode" within these tolerances.
 _STABLE_FREQ = 1e-2

@@ -3,54 +3,25 @@ projection on optimistix."""
 
 import equinox as eqx
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import lineax as lx
 import optimistix as optx
-from jaxtyping import Array, Float
 
-from .._solution import RESULTS, error_if_failed, is_concrete
+from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
+from ._basis import amplitudes, project
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
+from .era import era
+from .spectral import spectral_peaks
 
 # Columns of the (column-normalised) modal basis whose QR pivot falls below this fraction
 # of the largest are numerically dependent: two fitted modes have merged.
 _BASIS_RCOND = 1e-11
 
 
-def basis(tau: Float[Array, " m"], alpha, omega) -> Float[Array, "m 2k"]:
-    """The columns of Eq. (58): 2 e^{-alpha tau} cos(omega tau), -2 e^{-alpha tau} sin(omega tau)."""
-    env = 2 * jnp.exp(-tau[:, None] * alpha[None, :])
-    ph = tau[:, None] * omega[None, :]
-    return jnp.concatenate([env * jnp.cos(ph), -env * jnp.sin(ph)], axis=1)
-
-
-def _project(tau, X, sw, alpha, omega):
-    # Variable projection: for fixed (alpha, omega) the amplitudes C, S are a linear
-    # least-squares problem, solved by Householder QR of the column-normalised basis.
-    Phi = basis(tau, alpha, omega) * sw[:, None]
-    norms = jnp.linalg.norm(Phi, axis=0)
-    norms = jnp.where(norms > 0, norms, 1.0)
-    Q, R = jnp.linalg.qr(Phi / norms[None, :])
-    Xw = X * sw[:, None]
-    QtX = Q.T @ Xw
-    return Q, R, norms, QtX, Xw
-
-
-def amplitudes(tau, X, w, alpha, omega):
-    """Least-squares C, S (each p x k) of Eq. (58) for given alpha, omega, and the basis
-    pivot ratio (smallest / largest |diag R| of the column-normalised QR)."""
-    sw = jnp.sqrt(w)
-    Q, R, norms, QtX, Xw = _project(tau, X, sw, alpha, omega)
-    coef = jsl.solve_triangular(R, QtX, lower=False) / norms[:, None]
-    k = omega.shape[0]
-    d = jnp.abs(jnp.diag(R))
-    return coef[:k].T, coef[k:].T, jnp.min(d) / jnp.max(d)
-
-
 def _residual(y, args):
     tau, X, sw, scale, damped, xnorm = args
     alpha, omega = _unpack(y, scale, damped)
-    Q, _, _, QtX, Xw = _project(tau, X, sw, alpha, omega)
+    Q, _, _, QtX, Xw = project(tau, X, sw, alpha, omega)
     return ((Xw - Q @ QtX) / xnorm).reshape(-1)
 
 
@@ -62,9 +33,6 @@ def _unpack(y, scale, damped):
 
 
 def _initial(record, initial, n_modes, damped, quantity):
-    from .era import era
-    from .spectral import spectral_peaks
-
     if initial is None or (isinstance(initial, str) and initial == "era"):
         sol = era(record, order=None if n_modes is None else 2 * n_modes, quantity=quantity)
         return sol.value.alpha, sol.value.omega
@@ -171,8 +139,6 @@ def fit_damped_modes(
 
 
 def optx_error(sol):
-    from .._solution import IdentificationError
-
     st = sol.stats
     return IdentificationError(
         f"fit_damped_modes: {RESULTS._index_to_message[int(sol.result._value)]} "

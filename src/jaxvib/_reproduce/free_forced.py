@@ -7,8 +7,8 @@ import numpy as np
 
 from .. import systems
 from .._excitation import BangBang, Impulse
-from .._identify import identify
-from .._modal import FreeForced, berman_update
+from .._identify import FreeForced, identify
+from .._modal import berman_update
 from .._simulate import ZeroOrderHold, simulate
 from ._report import Check, Report
 

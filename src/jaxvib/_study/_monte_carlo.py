@@ -13,9 +13,8 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._solution import RESULTS
-from ._settings import (
+from ._prepare import (
     Point,
-    Study,
     layout,
     prepare,
     simulate_all,
@@ -23,6 +22,7 @@ from ._settings import (
     wishart_supported,
     with_level,
 )
+from ._settings import Study
 from ._store import ChunkStore, settings_hash
 from ._summary import summarise
 from ._trials import METHODS, run_chunk

@@ -27,9 +27,9 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from .. import _linalg
-from .._identify import ConfigurationSpace, identify
+from .._identify import identify
 from .._solution import RESULTS
-from ._settings import Compressed, Point, estimated_matrices, layout, stack, unstack
+from ._prepare import Compressed, Point, layout, stack, unstack
 
 METHODS = ("explicit", "gram", "wishart")
 
@@ -108,11 +108,15 @@ def trial(point: Point, method: str, key) -> dict:
     result = sol.result
     if method != "explicit":
         # Compressed records have few rows; the sample count that matters is the original.
-        need = sol.stats["unknowns"]
-        if isinstance(point.identifier, ConfigurationSpace) and point.identifier.symmetric:
-            need = need / point.records[0].n
-        result = RESULTS.where(point.n_samples >= need, result, RESULTS.not_enough_samples)
-    est = estimated_matrices(sol.model, tuple(point.truth))
+        result = RESULTS.where(
+            point.n_samples >= point.min_samples, result, RESULTS.not_enough_samples
+        )
+    est = point.identifier.estimates(sol)
+    if set(est) != set(point.truth):
+        raise TypeError(
+            f"{type(point.identifier).__name__}.estimates gives {sorted(est)} but .truth gives "
+            f"{sorted(point.truth)}: they must name the same quantities."
+        )
     errors = {
         nm: jnp.linalg.norm(est[nm] - point.truth[nm]) / jnp.linalg.norm(point.truth[nm])
         for nm in point.truth
@@ -122,8 +126,8 @@ def trial(point: Point, method: str, key) -> dict:
         "estimates": est,
         "errors": errors,
         "result": result._value,
-        "rank": sol.stats["rank"],
-        "condition_number": sol.stats["condition_number"],
+        "rank": sol.stats.get("rank", jnp.asarray(-1)),
+        "condition_number": sol.stats.get("condition_number", jnp.asarray(jnp.nan)),
     }
 
 

@@ -5,10 +5,19 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-from .. import _linalg
-from .._solution import RESULTS
+from . import _linalg
+from ._solution import RESULTS
 
 DEFAULT_RCOND = 1e-10
+# The keys of `stats(...)`: every identifier built on this core guarantees them.
+STATS_KEYS = (
+    "residual_norm",
+    "rank",
+    "unknowns",
+    "condition_number",
+    "n_samples",
+    "singular_values",
+)
 
 
 class LstsqSolution(eqx.Module):
@@ -81,6 +90,15 @@ def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> R
     res = RESULTS.where(sol.rank < p, deficient, RESULTS.successful)
     res = RESULTS.where(n_samples >= p, res, RESULTS.not_enough_samples)
     return RESULTS.where(data_finite, res, RESULTS.nonfinite_data)
+
+
+def finite(*xs):
+    """True (a JAX bool) when every given array (None skipped) is finite."""
+    ok = jnp.array(True)
+    for x in xs:
+        if x is not None:
+            ok = ok & jnp.all(jnp.isfinite(x))
+    return ok
 
 
 def stats(sol: LstsqSolution, n_samples) -> dict:

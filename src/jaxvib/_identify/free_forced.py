@@ -1,5 +1,7 @@
 """Identification from free plus forced response, Eqs. (39)-(61)."""
 
+from typing import ClassVar
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -7,13 +9,13 @@ import numpy as np
 import optimistix as optx
 
 from .._checks import as_float
-from .._identify._rows import as_rows
-from .._identify.base import AbstractIdentifier
+from .._modal.fit import fit_damped_modes
+from .._modal.spectral import spectral_peaks
 from .._model import StructuralModel
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
-from .fit import fit_damped_modes
-from .spectral import spectral_peaks
+from ._rows import as_rows
+from .base import AbstractIdentifier
 
 # Measured modal matrices with a larger condition number do not span the DOFs.
 _MODES_MAX_CONDITION = 1e12
@@ -98,6 +100,32 @@ class FreeForced(AbstractIdentifier):
     estimate: str = eqx.field(static=True, default="gauss_newton")
     solver: optx.AbstractLeastSquaresSolver | None = None
     max_steps: int = eqx.field(static=True, default=100)
+
+    cli_name: ClassVar[str] = "free-forced"
+    cli_requires: ClassVar[tuple[str, ...]] = ("x",)
+    gram_sufficient: ClassVar[bool] = False
+    stats_keys: ClassVar[tuple[str, ...]] = (
+        "fit_iterations",
+        "modal_masses",
+        "eigenvalues",
+        "modes_condition_number",
+    )
+
+    def truth(self, model):
+        if not self.damped:  # the undamped method returns C = 0: nothing to compare
+            return {"M": model.M, "K": model.K}
+        return {"M": model.M, "C": model.C, "K": model.K}
+
+    def estimates(self, solution):
+        m = solution.model
+        if not self.damped:
+            return {"M": m.M, "K": m.K}
+        return {"M": m.M, "C": m.C, "K": m.K}
+
+    def min_samples(self, n: int, r: int) -> int:
+        # The free-response fit has 2n decay rates and frequencies and 2n amplitudes per
+        # channel: a necessary (not sufficient) count.
+        return 4 * n
 
     def __check_init__(self):
         if self.estimate not in ("gauss_newton", "fft"):
