@@ -180,3 +180,43 @@ def exact_piecewise_constant(model, excitation, ts, x0, v0, jumps):
         states[b] = g
     G = np.stack([states[t] for t in ts])
     return G[:, : n2 // 2], G[:, n2 // 2 :]
+
+
+# --- the identifier registry (issue 11) ----------------------------------------------
+# One line per identifier: name -> (identifier factory, exact-data factory). The data
+# factory returns (true StructuralModel, data the identifier identifies exactly); tests
+# parametrised over IDENTIFIERS (tests/test_contract.py) run every entry. Add a line
+# when you add an identifier.
+_CHAIN2 = jv.systems.spring_mass_chain(2)
+_TS_CONTRACT = jnp.linspace(0.0, 60.0, 601)
+
+
+def _swept_record():
+    exc = jv.SweptSine(jnp.ones(2), jnp.array([0.05, 0.1]), jnp.array([2.5, 3.0]), 60.0)
+    return simulate_zoh(_CHAIN2, exc, _TS_CONTRACT)
+
+
+def exact_full_record():
+    """(model, record with x, v, a, f): a 2-DOF chain under two swept sines."""
+    return _CHAIN2, _swept_record()
+
+
+def exact_acceleration_record():
+    """(model, record with a and f only)."""
+    rec = _swept_record()
+    return _CHAIN2, jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B)
+
+
+def exact_free_forced_records():
+    """(model, (free record after an impulse at DOF 2, record forced at DOF 1))."""
+    free = simulate_zoh(_CHAIN2, jv.Impulse(jnp.array([0.0, 1.0])), _TS_CONTRACT)
+    forced = simulate_zoh(_CHAIN2, jv.BangBang(jnp.array([0.1, 0.0]), 0.2), _TS_CONTRACT)
+    return _CHAIN2, (free, forced)
+
+
+IDENTIFIERS = {
+    "configuration-space": (jv.ConfigurationSpace, exact_full_record),
+    "state-space": (jv.StateSpace, exact_full_record),
+    "chebyshev": (jv.Chebyshev, exact_acceleration_record),
+    "free-forced": (jv.FreeForced, exact_free_forced_records),
+}
