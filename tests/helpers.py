@@ -201,9 +201,17 @@ def exact_full_record():
     return _CHAIN2, _swept_record()
 
 
+# A smooth (Diffrax-simulated) response for the Chebyshev series: zero-order-hold forcing
+# is discontinuous at every sample, which no polynomial series resolves.
+SMOOTH_EXCITATION = jv.SweptSine(
+    jnp.ones(2), jnp.array([0.05, 0.1]), jnp.array([1.5, 2.0]), 30.0, jnp.array([0.0, 1.0])
+)
+SMOOTH_TS = jnp.linspace(0.0, 30.0, 601)
+
+
 def exact_acceleration_record():
-    """(model, record with a and f only)."""
-    rec = _swept_record()
+    """(model, record with a and f only): smooth swept sines, Diffrax-simulated."""
+    rec = jv.simulate(_CHAIN2, SMOOTH_EXCITATION, SMOOTH_TS)
     return _CHAIN2, jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B)
 
 

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 
 import jaxvib as jv
-from helpers import IDENTIFIERS
+from helpers import IDENTIFIERS, SMOOTH_EXCITATION, SMOOTH_TS
 from jaxvib._identify import registry
 
 MODEL = jv.systems.spring_mass_chain(2)
-TS = jnp.linspace(0.0, 60.0, 601)
 
 
 def test_registry_lists_every_builtin_identifier_by_cli_name():
@@ -65,14 +64,12 @@ def test_min_samples_counts_unknowns_per_sample():
 
 def test_chebyshev_study_runs_and_compares_state_space_quantities():
     # Was: AttributeError 'StateSpaceModel' has no 'C' (the study assumed M, C, K).
-    exc = jv.SweptSine(jnp.ones(2), jnp.array([0.05, 0.1]), jnp.array([2.5, 3.0]), 60.0)
     study = jv.Study(
         model=MODEL,
-        excitation=exc,
-        ts=TS,
+        excitation=SMOOTH_EXCITATION,
+        ts=SMOOTH_TS,
         noise=jv.GaussianNoise(relative=1e-6, on=("a",)),
         identifier=jv.Chebyshev(),
-        simulator=jv.ZeroOrderHold(),
     )
     res = jv.monte_carlo(study, trials=4, key=jax.random.key(0), progress=False)
     assert res.method == "explicit"
