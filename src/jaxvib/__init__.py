@@ -29,7 +29,9 @@ from ._identify import (  # noqa: E402
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
     Identifiability as Identifiability,
+    RealisationModel as RealisationModel,
     StateSpace as StateSpace,
+    Subspace as Subspace,
     identifiability as identifiability,
     identify as identify,
 )

@@ -46,3 +46,4 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+eig = _one_at_a_time(lambda a: tuple(jnp.linalg.eig(a)))

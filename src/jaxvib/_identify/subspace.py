@@ -1,0 +1,466 @@
+r"""Input-output subspace identification (PO-MOESP) and its physical second-order form.
+
+A sampled linear structure driven through a zero-order hold is exactly the discrete-time
+system $g_{k+1} = A g_k + B u_k$, $y_k = C g_k + D u_k$ (state $g = [x; \dot x]$ in some
+basis, $A = e^{A_c \Delta t}$); $D \ne 0$ only for acceleration outputs
+($\ddot x_k = -M^{-1}K x_k - M^{-1}C \dot x_k + D_1 f_k$). `Subspace` realises
+$(A, B, C, D)$ from the measured inputs and outputs, converts it to continuous time, and,
+where every DOF is sensed, to $M^{-1}K$, $M^{-1}C$, $D_1$ (Eq. 13).
+"""
+
+import math
+from typing import ClassVar
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Complex, Float
+
+from .. import _linalg
+from .._checks import concrete
+from .._model import AbstractModel, StateSpaceModel, StructuralModel, _sort_eigenvalues
+from .._record import TimeRecord
+from .._solution import RESULTS, Identification
+from . import _lstsq
+from .base import AbstractIdentifier
+
+_QUANTITIES = ("x", "v", "a")
+# Derivative order of each measured quantity: its output row of mode j is psi_j lambda_j^k.
+_DERIVATIVE = {"x": 0, "v": 1, "a": 2}
+
+
+def _sort_order(lam):
+    return jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
+
+
+def _modal(A, B, C, dt):
+    """Eigen-decomposition of the discrete realisation: continuous eigenvalues (ZOH:
+    lambda = log(mu) / dt, principal branch), output and continuous input matrices in
+    modal coordinates, all sorted as `AbstractModel.eigenvalues()`."""
+    mu, V = _linalg.eig(A)
+    lam = jnp.log(mu) / dt
+    order = _sort_order(lam)
+    mu, lam, V = mu[order], lam[order], V[:, order]
+    Cm = C.astype(V.dtype) @ V
+    Bm = _linalg.solve(V, B.astype(V.dtype))
+    # B_d = A_c^-1 (A_d - I) B_c per mode: b_d = (mu - 1) / lambda b_c; the limit is dt at
+    # lambda = 0 (rigid-body modes).
+    small = jnp.abs(mu - 1) < 1e-300
+    factor = jnp.where(small, 1 / dt, lam / jnp.where(small, 1.0, mu - 1))
+    return lam, V, Cm, factor[:, None] * Bm
+
+
+class RealisationModel(AbstractModel):
+    r"""A discrete-time realisation $g_{k+1} = A g_k + B u_k$, $y_k = C g_k + D u_k$ with
+    sample interval `dt`, seen as a continuous-time model under the zero-order-hold
+    assumption (inputs constant between samples): $A_c = \log(A)/\Delta t$ through the
+    eigen-decomposition, $B_c = A_c (A - I)^{-1} B$.
+
+    **Fields:** `A` (N x N), `B` (N x r), `C` (p x N), `D` (p x r), `dt` (s).
+
+    With force inputs the eigenvalues are the structure's; with base (support)
+    accelerations as inputs they are the modes of the structure with its supports fixed
+    (the relative-motion system), and `B`, `D` map the support motion to the outputs.
+    """
+
+    A: Float[Array, "N N"]
+    B: Float[Array, "N r"]
+    C: Float[Array, "p N"]
+    D: Float[Array, "p r"]
+    dt: Float[Array, ""]
+
+    @eqx.filter_jit
+    def continuous(self):
+        """Continuous eigenvalues (sorted as `eigenvalues()`), the eigenvector matrix V of A,
+        and the output and continuous input matrices in those modal coordinates."""
+        return _modal(self.A, self.B, self.C, self.dt)
+
+    @eqx.filter_jit
+    def state_space(self) -> tuple[Float[Array, "N N"], Float[Array, "N r"]]:
+        """Continuous A_c and B_c in the realisation's state basis."""
+        lam, V, _, Bcm = self.continuous()
+        Ac = _linalg.solve(V.T, (V * lam[None, :]).T).T
+        return Ac.real, (V @ Bcm).real
+
+    @eqx.filter_jit
+    def natural_frequencies(self) -> Float[Array, " n"]:
+        """|lambda| of each conjugate pair (rad/s), in the order of `eigenvalues()`."""
+        return jnp.abs(self.eigenvalues())[::2]
+
+    @eqx.filter_jit
+    def damping_ratios(self) -> Float[Array, " N"]:
+        """zeta = -Re(lambda)/|lambda| for each eigenvalue, in the order of `eigenvalues()`."""
+        lam = self.eigenvalues()
+        return -lam.real / jnp.abs(lam)
+
+    @eqx.filter_jit
+    def frequency_response(self, omega: Float[Array, " K"]) -> Complex[Array, "K p r"]:
+        r"""$H(j\omega) = C (e^{j\omega\Delta t} I - A)^{-1} B + D$, the discrete
+        transfer function on the unit circle (rad/s)."""
+        z = jnp.exp(1j * omega * self.dt)
+        lamd, V = _linalg.eig(self.A)
+        Cm = self.C @ V
+        Bm = _linalg.solve(V, self.B.astype(V.dtype))
+        H = jnp.einsum("pn,kn,nr->kpr", Cm, 1 / (z[:, None] - lamd[None, :]), Bm)
+        return H + self.D[None]
+
+
+def _block_rows(w, start: int, rows: int, cols: int):
+    # The transposed block Hankel matrix: row j holds w[start + j], ..., w[start + j + rows - 1].
+    idx = start + jnp.arange(cols)[:, None] + jnp.arange(rows)[None, :]
+    return w[idx].reshape(cols, rows * w.shape[1])
+
+
+def _po_moesp(u, y, horizon: int, order: int):
+    """Extended observability matrix by PO-MOESP (Verhaegen 1994): LQ of the stacked
+    block Hankel matrices [U_f; U_p; Y_p; Y_f], SVD of the block L32 (future outputs
+    projected on past inputs and outputs, future inputs removed)."""
+    m, r = u.shape
+    p = y.shape[1]
+    i = horizon
+    cols = m - 2 * i + 1
+    H = jnp.concatenate(
+        [
+            _block_rows(u, i, i, cols),
+            _block_rows(u, 0, i, cols),
+            _block_rows(y, 0, i, cols),
+            _block_rows(y, i, i, cols),
+        ],
+        axis=1,
+    )
+    L = _linalg.qr_r(H).T
+    a, b = i * r, i * (r + p)
+    L32 = L[a + b :, a : a + b]
+    U, s, _ = _linalg.svd(L32)
+    Gamma = U[:, :order] * jnp.sqrt(s[:order])[None, :]
+    C = Gamma[:p]
+    A = _lstsq_min_norm(Gamma[:-p], Gamma[p:])
+    return A, C, s
+
+
+def _lstsq_min_norm(X, Y):
+    U, s, Vt = _linalg.svd(X)
+    tol = 1e-13 * s[0]
+    inv = jnp.where(s > tol, 1 / jnp.where(s > tol, s, 1.0), 0.0)
+    return Vt.T @ (inv[:, None] * (U.T @ Y))
+
+
+def _input_regression(A, C, u, y, feedthrough: bool):
+    r"""Rows of $y_k = C A^k g_0 + C F_k \mathrm{vec}(B) + (u_k^T \otimes I) \mathrm{vec}(D)$,
+    $F_{k+1} = A F_k + u_k^T \otimes I$: the output is linear in $(g_0, B, D)$ once A, C
+    are known, so they follow from one least-squares solve on the whole record."""
+    N = A.shape[0]
+    m, r = u.shape
+    p = C.shape[0]
+
+    def step(carry, uk):
+        G, F = carry
+        row = [C @ G, C @ F]
+        if feedthrough:
+            row.append(jnp.kron(uk[None, :], jnp.eye(p)))
+        return (A @ G, A @ F + jnp.kron(uk[None, :], jnp.eye(N))), jnp.concatenate(row, axis=1)
+
+    init = (jnp.eye(N), jnp.zeros((N, N * r)))
+    _, rows = jax.lax.scan(step, init, u)
+    return rows.reshape(m * p, -1), y.reshape(m * p, 1)
+
+
+class Subspace(AbstractIdentifier):
+    r"""Input-output subspace identification (PO-MOESP) of a sampled structure, with its
+    physical second-order form when every DOF is sensed.
+
+    **Method.** The future outputs are projected on the past inputs and outputs with the
+    future inputs removed (PO-MOESP, Verhaegen 1994: one QR of the stacked block Hankel
+    matrices $[U_f; U_p; Y_p; Y_f]$, then an SVD of the small block $L_{32}$); $C$ and $A$
+    follow from the extended observability matrix (first block row; shift invariance by
+    least squares), then $B$, $D$ and the initial state from one linear least-squares fit of
+    the simulated output to the whole record. Why this member of the family: the past
+    inputs and outputs are instrumental variables, so the estimate is consistent under
+    output noise of any colour (N4SID's oblique projection needs the same QR; plain MOESP
+    and OKID-ERA are biased by coloured noise, OKID also needs a long ARX fit first), and
+    the final output-error fit of $(B, D, g_0)$ makes the input matrices the least-squares
+    ones for the identified poles. Cost: one Householder QR of an
+    $(m - 2i + 1) \times 2i(r + p)$ matrix, an SVD of $ip \times i(r + p)$, and a regression
+    with $(N + Nr + pr)$ unknowns; no iteration.
+
+    **Continuous time.** Zero-order hold assumed (inputs constant between samples, as a
+    DAC or `ZeroOrderHold()` gives; then the realisation is exact):
+    $\lambda = \log(\mu)/\Delta t$ for each discrete eigenvalue $\mu$ (principal branch:
+    modes below the Nyquist frequency). With accelerations measured, $D \ne 0$ is estimated.
+
+    **Physical form.** When the outputs include one quantity (x, v or a) at every DOF and
+    the order is 2n, the complex modes $\Phi = [\psi; \psi\Lambda]$ follow from the output
+    matrix in modal coordinates ($\psi = C_m \Lambda^{-k}$ for the k-th derivative), and
+    $\Phi \Lambda \Phi^{-1}$ is the state matrix in physical coordinates
+    $[[0, I], [-M^{-1}K, -M^{-1}C]]$; $\Phi B_{c,m}$ gives $[0; D_1]$. With `known_mass`
+    this becomes $M$, $C = M (M^{-1}C)$, $K = M (M^{-1}K)$, $B = M D_1$.
+
+    **Inputs.** Any measured input channels in the record's `f`: forces, or support (base)
+    accelerations for an earthquake record (then the model maps support motion to the
+    outputs; the physical form is not offered there since `B` is not a force distribution).
+
+    **Arguments:**
+
+    - `order`: the state dimension N (2 per mode). Default 2 x (number of sensed DOFs),
+      the complete model when every DOF is sensed; read `stats["singular_values"]` or a
+      stabilisation diagram to choose it otherwise.
+    - `horizon`: block rows i of the Hankel matrices (default: enough rows for the order,
+      at least ceil(N / p) + 1, and 2 ceil(N / p) + 2).
+    - `physical`: `None` (default) gives the physical `StateSpaceModel` when possible and
+      the `RealisationModel` otherwise; `True` requires it (error if impossible);
+      `False` always gives the `RealisationModel`.
+    - `known_mass`: n x n mass matrix: the physical form as a `StructuralModel`.
+    - `outputs`: which measured quantities to use (default all of x, v, a present).
+
+    **stats:** `singular_values` (of L32: the order shows as a gap), `residual_norm`
+    (relative output error of the identified model simulated from the measured inputs),
+    `n_samples`, `order`, `frequencies` (rad/s, one per mode) and `damping_ratios`,
+    `mode_shapes` (p x N complex, displacement shapes at the sensors, largest entry 1),
+    `participation` (N x r modal participation of the inputs, matching the shapes),
+    `physical_residual` (how far $\Phi\Lambda\Phi^{-1}$ is from the second-order
+    structure; NaN when not physical).
+
+    **Example:**
+
+    ```python
+    sol = jaxvib.identify(record, jaxvib.Subspace())   # a-and-f record at every DOF
+    sol.model.MinvK, sol.model.eigenvalues()
+    ```
+    """
+
+    order: int | None = eqx.field(static=True, default=None)
+    horizon: int | None = eqx.field(static=True, default=None)
+    physical: bool | None = eqx.field(static=True, default=None)
+    known_mass: Float[Array, "n n"] | None = None
+    outputs: tuple[str, ...] | None = eqx.field(static=True, default=None)
+
+    cli_name: ClassVar[str] = "subspace"
+    gram_sufficient: ClassVar[bool] = False
+    stats_keys: ClassVar[tuple[str, ...]] = (
+        "singular_values",
+        "residual_norm",
+        "n_samples",
+        "order",
+        "frequencies",
+        "damping_ratios",
+        "mode_shapes",
+        "participation",
+        "physical_residual",
+    )
+
+    def __check_init__(self):
+        if self.order is not None and (self.order < 1 or self.order % 1):
+            raise ValueError(
+                f"`order` must be a positive integer state dimension, got {self.order!r}."
+            )
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(
+                f"`horizon` must be a positive number of block rows, got {self.horizon!r}."
+            )
+        if self.outputs is not None:
+            bad = [q for q in self.outputs if q not in _QUANTITIES]
+            if bad or not self.outputs:
+                raise ValueError(
+                    f"`outputs` must name some of 'x', 'v', 'a', got {self.outputs!r}."
+                )
+
+    # --- contract ------------------------------------------------------------------
+    def truth(self, model: StructuralModel) -> dict[str, Array]:
+        if self.physical is False:
+            return {}
+        if self.known_mass is not None:
+            return {"M": model.M, "C": model.C, "K": model.K}
+        ss = StateSpaceModel.from_structural(model)
+        return {"MinvK": ss.MinvK, "MinvC": ss.MinvC, "D1": ss.D1}
+
+    def estimates(self, solution: Identification) -> dict[str, Array]:
+        mdl = solution.model
+        if isinstance(mdl, StructuralModel):
+            return {"M": mdl.M, "C": mdl.C, "K": mdl.K}
+        if isinstance(mdl, StateSpaceModel):
+            return {"MinvK": mdl.MinvK, "MinvC": mdl.MinvC, "D1": mdl.D1}
+        return {}
+
+    def min_samples(self, n: int, r: int) -> int:
+        order = 2 * n if self.order is None else self.order
+        i = self._horizon(order, n)
+        return 2 * i * (r + n) + 2 * i - 1
+
+    # --- settings resolved against a record ----------------------------------------
+    def _outputs(self, record: TimeRecord) -> tuple[str, ...]:
+        present = tuple(q for q in _QUANTITIES if getattr(record, q) is not None)
+        if self.outputs is None:
+            return present
+        missing = [q for q in self.outputs if getattr(record, q) is None]
+        if missing:
+            raise ValueError(
+                f"Subspace(outputs={self.outputs!r}) but the record has no "
+                f"{', '.join(missing)}; measured: {', '.join(present)}."
+            )
+        return tuple(q for q in _QUANTITIES if q in self.outputs)
+
+    def _horizon(self, order: int, p: int) -> int:
+        if self.horizon is not None:
+            return self.horizon
+        k = math.ceil(order / p)
+        return max(k + 1, 2 * k + 2)
+
+    def _check(self, data) -> TimeRecord:
+        if not isinstance(data, TimeRecord):
+            raise TypeError(
+                "Subspace identifies from one TimeRecord (uniformly sampled inputs and "
+                f"outputs), got {type(data).__name__}."
+            )
+        if data.f is None:
+            raise ValueError(
+                "Subspace needs the measured inputs in the record's `f` (forces, or support "
+                "accelerations); this record has none. For free responses use jaxvib.era."
+            )
+        if data.weights is not None:
+            raise ValueError(
+                "Subspace needs contiguous samples and does not use `weights`; pass the "
+                "record without weights (cut padded records to their length)."
+            )
+        if concrete(data.t):
+            d = np.diff(np.asarray(data.t))
+            if not np.allclose(d, d[0], rtol=1e-9, atol=0):
+                raise ValueError("`t` must be uniformly spaced for Subspace; resample the record.")
+        return data
+
+    def _physical_possible(self, record: TimeRecord, order: int) -> bool:
+        return order == 2 * record.n
+
+    # --- the fit -------------------------------------------------------------------
+    def fit(self, data) -> Identification:
+        rec = self._check(data)
+        quantities = self._outputs(rec)
+        y = jnp.concatenate([getattr(rec, q) for q in quantities], axis=1)
+        u = rec.f
+        m, r = u.shape
+        p = y.shape[1]
+        n = rec.n
+        order = 2 * n if self.order is None else self.order
+        i = self._horizon(order, p)
+        if i * p < order + p:
+            raise ValueError(
+                f"`horizon` = {i} block rows of {p} outputs cannot hold order {order}: "
+                f"use horizon >= {math.ceil(order / p) + 1}."
+            )
+        cols = m - 2 * i + 1
+        if cols < 2 * i * (r + p):
+            raise ValueError(
+                f"The record has {m} samples; Subspace(order={order}, horizon={i}) needs at "
+                f"least {2 * i * (r + p) + 2 * i - 1}. Lengthen the record or lower the order."
+            )
+        physical = self.physical
+        possible = self._physical_possible(rec, order)
+        if physical is None:
+            physical = possible or self.known_mass is not None
+        if physical and not possible:
+            raise ValueError(
+                f"The physical form needs one quantity at every DOF and order = 2n = {2 * n}, "
+                f"got order {order}; pass physical=False for the realisation."
+            )
+        dt = rec.t[1] - rec.t[0]
+        feedthrough = "a" in quantities
+
+        # Channel scaling: the Hankel matrices mix N and m/s^2; unit RMS per channel keeps
+        # the QR and the SVD rank decision independent of units.
+        su = jnp.sqrt(jnp.mean(u**2, axis=0))
+        sy = jnp.sqrt(jnp.mean(y**2, axis=0))
+        su = jnp.where(su > 0, su, 1.0)
+        sy = jnp.where(sy > 0, sy, 1.0)
+        us, ys = u / su[None, :], y / sy[None, :]
+
+        A, Cs, s = _po_moesp(us, ys, i, order)
+        Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
+        ls = _lstsq.solve(Z, Yv)
+        theta = ls.P[:, 0]
+        N = order
+        Bs = theta[N : N + N * r].reshape(r, N).T
+        Ds = theta[N + N * r :].reshape(r, p).T if feedthrough else jnp.zeros((p, r))
+        C = Cs * sy[:, None]
+        B = Bs / su[None, :]
+        D = Ds * sy[:, None] / su[None, :]
+        real = RealisationModel(A=A, B=B, C=C, D=D, dt=dt)
+
+        lam, V, Cm, Bcm = _modal(A, B, C, dt)
+        # Displacement shapes at the sensors from the highest derivative measured.
+        q0 = quantities[-1]  # a, else v, else x
+        k = _DERIVATIVE[q0]
+        start = quantities.index(q0) * n
+        psi = Cm[start : start + n] / lam[None, :] ** k
+
+        if physical:
+            Phi = jnp.concatenate([psi, psi * lam[None, :]])
+            Ap = _linalg.solve(Phi.T, (Phi * lam[None, :]).T).T
+            Bp = Phi @ (Bcm * 1.0)
+            # psi from C_m already carries the modal scaling of B_cm: Phi B_cm = [0; D1].
+            Ar, Br = Ap.real, Bp.real
+            MinvK, MinvC, D1 = -Ar[n:, :n], -Ar[n:, n:], Br[n:]
+            ideal = jnp.concatenate([jnp.zeros((n, n)), jnp.eye(n)], axis=1)
+            phys_res = (
+                jnp.linalg.norm(Ar[:n] - ideal) + jnp.linalg.norm(Br[:n]) + jnp.linalg.norm(Ap.imag)
+            ) / jnp.linalg.norm(Ar)
+            if self.known_mass is not None:
+                M = jnp.asarray(self.known_mass, dtype=float)
+                if M.shape != (n, n):
+                    raise ValueError(f"`known_mass` must be n x n = {n} x {n}, got {M.shape}.")
+                model = StructuralModel(
+                    M=M, C=M @ MinvC, K=M @ MinvK, B=M @ D1, symmetric=False, check=False
+                )
+            else:
+                model = StateSpaceModel(MinvK=MinvK, MinvC=MinvC, D1=D1)
+        else:
+            model = real
+            phys_res = jnp.asarray(jnp.nan)
+
+        # Shapes scaled to a unit largest entry; participations scaled inversely so that
+        # psi_j L_j (the residue) is unchanged.
+        big = jnp.take_along_axis(psi, jnp.argmax(jnp.abs(psi), axis=0)[None, :], axis=0)[0]
+        big = jnp.where(jnp.abs(big) > 0, big, 1.0)
+        shapes = psi / big[None, :]
+        participation = Bcm * big[:, None] * lam[:, None] ** k
+
+        n_samples = jnp.asarray(m)
+        finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(y))
+        ok_poles = jnp.all(jnp.isfinite(lam))
+        supported = s[order - 1] > 1e-12 * s[0]
+        result = RESULTS.where(
+            finite,
+            RESULTS.where(
+                ok_poles & supported & (ls.rank == Z.shape[1]),
+                RESULTS.successful,
+                RESULTS.rank_deficient,
+            ),
+            RESULTS.nonfinite_data,
+        )
+        stats = {
+            "singular_values": s,
+            "residual_norm": ls.residual_norm,
+            "n_samples": n_samples,
+            "order": jnp.asarray(order),
+            "frequencies": jnp.abs(lam)[::2],
+            "damping_ratios": (-lam.real / jnp.abs(lam))[::2],
+            "mode_shapes": shapes,
+            "participation": participation,
+            "physical_residual": phys_res,
+            "realisation": real,
+        }
+        return Identification(model=model, result=result, stats=stats)
+
+    def explain(self, data, solution) -> str:
+        code = int(np.max(np.asarray(solution.result._value)))
+        base = RESULTS._index_to_message[code]
+        s = np.asarray(solution.stats["singular_values"])
+        order = int(np.asarray(solution.stats["order"]).ravel()[0])
+        lines = [f"Subspace: {base}"]
+        if s.ndim == 1 and order <= s.shape[0]:
+            lines.append(
+                f"Singular values of the projected Hankel block: s[{order}]/s[1] = "
+                f"{s[order - 1] / s[0]:.3g}; if this is below about 1e-12 the data support "
+                f"an order below {order} (modes not excited or not observed): lower `order` "
+                "or excite and sense every mode."
+            )
+        return " ".join(lines)

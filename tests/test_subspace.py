@@ -1,0 +1,156 @@
+"""Subspace (PO-MOESP) identification: exact ZOH data, physical form, transforms, errors."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import EIGHT_DIGITS, rel_err, simulate_zoh, state_space_errors
+
+import jaxvib as jv
+
+
+def random_force_record(model, m=1500, seed=0, quantities=("a",), dofs=None):
+    """Exact ZOH record of a white random force (held between samples), sampled at four
+    samples per period of the highest mode."""
+    w = np.asarray(model.natural_frequencies())
+    dt = 0.25 * np.pi / float(w[-1])
+    ts = jnp.arange(m) * dt
+    rng = np.random.default_rng(seed)
+    exc = jv.Sampled(ts, rng.normal(size=(m, model.r)), interpolation="zoh")
+    rec = simulate_zoh(model, exc, ts)
+    if dofs is not None:
+        rec = rec.select(dofs)
+    return jv.TimeRecord(t=rec.t, f=rec.f, B=rec.B, **{q: getattr(rec, q) for q in quantities})
+
+
+def tip_chain(c=45.0):
+    B = np.zeros((8, 1))
+    B[-1] = 1.0
+    return jv.systems.spring_mass_chain(c=c, B=B)
+
+
+CHAINS = {
+    "proportional": lambda: tip_chain(),
+    "non_proportional": lambda: tip_chain(c=np.linspace(1.0, 12.0, 8)),
+}
+
+
+def eig_err(est, truth):
+    est, truth = np.asarray(est), np.asarray(truth)
+    return float(np.max(np.abs(est - truth) / np.abs(truth)))
+
+
+@pytest.mark.parametrize("name", list(CHAINS))
+def test_chain_all_modes_and_physical_form(name):
+    model = CHAINS[name]()
+    sol = jv.identify(random_force_record(model), jv.Subspace())
+    assert isinstance(sol.model, jv.StateSpaceModel)
+    assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
+    errs = state_space_errors(sol.model, model)
+    assert max(errs.values()) <= EIGHT_DIGITS, errs
+    assert float(sol.stats["physical_residual"]) < 1e-9
+    assert float(sol.stats["residual_norm"]) < 1e-9
+    # Frequencies and damping ratios in stats, one per mode, match the truth.
+    lam = np.asarray(model.eigenvalues())[::2]
+    np.testing.assert_allclose(sol.stats["frequencies"], np.abs(lam), rtol=1e-8)
+    np.testing.assert_allclose(sol.stats["damping_ratios"], -lam.real / np.abs(lam), rtol=1e-7)
+
+
+def test_realisation_eigenvalues_match():
+    model = CHAINS["non_proportional"]()
+    sol = jv.identify(random_force_record(model), jv.Subspace(physical=False))
+    assert isinstance(sol.model, jv.RealisationModel)
+    assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
+    np.testing.assert_allclose(
+        sol.model.natural_frequencies(), np.abs(np.asarray(model.eigenvalues()))[::2], rtol=1e-8
+    )
+    # The continuous-time view reproduces the structure's frequency response at the sensors
+    # (acceleration per unit force, continuous A_c, B_c; D is the feedthrough).
+    Ac, Bc = sol.model.state_space()
+    assert eig_err(_sorted_eigs(Ac), model.eigenvalues()) <= EIGHT_DIGITS
+
+
+def _sorted_eigs(A):
+    from jaxvib._model import _sort_eigenvalues
+
+    return _sort_eigenvalues(jnp.linalg.eigvals(A))
+
+
+def test_truss_elastic_modes():
+    model = jv.systems.plane_truss()
+    n = model.n
+    rec = random_force_record(model, m=1200)
+    # Rigid-body modes do not show in accelerations (K, C annihilate them): order 2(n - 3).
+    sol = jv.identify(rec, jv.Subspace(order=2 * (n - 3)))
+    assert isinstance(sol.model, jv.RealisationModel)
+    lt = np.asarray(model.eigenvalues())
+    elastic = lt[np.abs(lt) > 1e-6]
+    assert eig_err(sol.model.eigenvalues(), elastic) <= EIGHT_DIGITS
+
+
+def test_known_mass_gives_mck():
+    model = CHAINS["non_proportional"]()
+    sol = jv.identify(random_force_record(model), jv.Subspace(known_mass=model.M))
+    assert isinstance(sol.model, jv.StructuralModel)
+    for nm in ("C", "K", "B"):
+        assert rel_err(getattr(sol.model, nm), getattr(model, nm)) <= EIGHT_DIGITS
+
+
+def test_displacement_and_velocity_outputs_subset_sensors():
+    model = CHAINS["proportional"]()
+    # Displacement and velocity at DOFs 1, 4, 8 only: no feedthrough, realisation only.
+    rec = random_force_record(model, quantities=("x", "v"), dofs=[0, 3, 7])
+    sol = jv.identify(rec, jv.Subspace(order=16))
+    assert isinstance(sol.model, jv.RealisationModel)
+    assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
+    assert np.allclose(sol.model.D, 0.0)
+
+
+def test_mode_shapes_at_sensors():
+    model = CHAINS["proportional"]()
+    sol = jv.identify(random_force_record(model), jv.Subspace())
+    omega, E = model.modes()  # proportional damping: real normal modes, |lambda| = omega
+    shapes = np.asarray(sol.stats["mode_shapes"])[:, ::2]
+    freqs = np.asarray(sol.stats["frequencies"])
+    for j in range(8):
+        e = np.asarray(E[:, np.argmin(np.abs(np.asarray(omega) - freqs[j]))])
+        e = e / e[np.argmax(np.abs(e))]
+        assert np.max(np.abs(shapes[:, j] - e)) < 1e-8
+
+
+def test_jit_and_vmap_over_records():
+    model = CHAINS["proportional"]()
+    recs = [random_force_record(model, m=800, seed=s) for s in range(2)]
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *recs)
+    ident = jv.Subspace()
+    sols = jax.jit(jax.vmap(lambda r: jv.identify(r, ident, throw=False)))(stacked)
+    eigs = jax.vmap(lambda mdl: mdl.eigenvalues())(sols.model)
+    for s in range(2):
+        assert eig_err(eigs[s], model.eigenvalues()) <= EIGHT_DIGITS
+    assert np.all(np.asarray(sols.result._value) == jv.RESULTS.successful._value)
+
+
+def test_bad_input_messages():
+    model = CHAINS["proportional"]()
+    rec = random_force_record(model, m=800)
+    free = jv.TimeRecord(t=rec.t, a=rec.a)
+    with pytest.raises(ValueError, match="inputs in the record's `f`"):
+        jv.identify(free, jv.Subspace())
+    with pytest.raises(ValueError, match="samples"):
+        jv.identify(jv.TimeRecord(t=rec.t[:40], a=rec.a[:40], f=rec.f[:40], B=rec.B), jv.Subspace())
+    with pytest.raises(ValueError, match="physical form needs"):
+        jv.identify(rec, jv.Subspace(order=10, physical=True))
+    with pytest.raises(ValueError, match="`outputs`"):
+        jv.Subspace(outputs=("y",))
+    with pytest.raises(ValueError, match="no x"):
+        jv.identify(rec, jv.Subspace(outputs=("x",)))
+
+
+def test_unsupported_order_is_a_result_code():
+    model = CHAINS["proportional"]()
+    rec = random_force_record(model, m=800)
+    # Order 20 > 16 states: the extra singular values are round-off.
+    sol = jv.identify(rec, jv.Subspace(order=20, physical=False), throw=False)
+    assert sol.result == jv.RESULTS.rank_deficient
+    with pytest.raises(jv.IdentificationError, match="order below 20"):
+        jv.identify(rec, jv.Subspace(order=20, physical=False))
