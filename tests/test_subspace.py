@@ -4,9 +4,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import EIGHT_DIGITS, rel_err, simulate_zoh, state_space_errors
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, rel_err, simulate_zoh, state_space_errors
 
 
 def random_force_record(model, m=1500, seed=0, quantities=("a",), dofs=None):

@@ -19,7 +19,7 @@ from jaxtyping import Array, Complex, Float
 
 from .. import _linalg
 from .._checks import concrete
-from .._model import AbstractModel, StateSpaceModel, StructuralModel, _sort_eigenvalues
+from .._model import AbstractModel, StateSpaceModel, StructuralModel
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
 from . import _lstsq
