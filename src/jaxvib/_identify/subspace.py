@@ -113,9 +113,24 @@ def _block_rows(w, start: int, rows: int, cols: int):
 
 
 def _po_moesp(u, y, horizon: int, order: int):
-    """Extended observability matrix by PO-MOESP (Verhaegen 1994): LQ of the stacked
-    block Hankel matrices [U_f; U_p; Y_p; Y_f], SVD of the block L32 (future outputs
-    projected on past inputs and outputs, future inputs removed)."""
+    """A, C (and the singular values) of the given order by PO-MOESP."""
+    U, s = _observability_svd(u, y, horizon)
+    A, C = _realise_ac(U, s, order, y.shape[1])
+    return A, C, s
+
+
+def _realise_ac(U, s, order: int, p: int):
+    """C (first block row) and A (shift invariance, least squares) from the extended
+    observability matrix of the given order; one SVD serves every order."""
+    Gamma = U[:, :order] * jnp.sqrt(s[:order])[None, :]
+    return _lstsq_min_norm(Gamma[:-p], Gamma[p:]), Gamma[:p]
+
+
+def _observability_svd(u, y, horizon: int):
+    """Left singular vectors and singular values of the PO-MOESP block (Verhaegen 1994):
+    LQ of the stacked block Hankel matrices [U_f; U_p; Y_p; Y_f], SVD of the block L32
+    (future outputs projected on past inputs and outputs, future inputs removed); its
+    column space is that of the extended observability matrix."""
     m, r = u.shape
     p = y.shape[1]
     i = horizon
@@ -133,10 +148,15 @@ def _po_moesp(u, y, horizon: int, order: int):
     a, b = i * r, i * (r + p)
     L32 = L[a + b :, a : a + b]
     U, s, _ = _linalg.svd(L32)
-    Gamma = U[:, :order] * jnp.sqrt(s[:order])[None, :]
-    C = Gamma[:p]
-    A = _lstsq_min_norm(Gamma[:-p], Gamma[p:])
-    return A, C, s
+    return U, s
+
+
+def _unit_rms(u, y):
+    su = jnp.sqrt(jnp.mean(u**2, axis=0))
+    sy = jnp.sqrt(jnp.mean(y**2, axis=0))
+    su = jnp.where(su > 0, su, 1.0)
+    sy = jnp.where(sy > 0, sy, 1.0)
+    return u / su[None, :], y / sy[None, :], su, sy
 
 
 def _lstsq_min_norm(X, Y):
@@ -367,11 +387,7 @@ class Subspace(AbstractIdentifier):
 
         # Channel scaling: the Hankel matrices mix N and m/s^2; unit RMS per channel keeps
         # the QR and the SVD rank decision independent of units.
-        su = jnp.sqrt(jnp.mean(u**2, axis=0))
-        sy = jnp.sqrt(jnp.mean(y**2, axis=0))
-        su = jnp.where(su > 0, su, 1.0)
-        sy = jnp.where(sy > 0, sy, 1.0)
-        us, ys = u / su[None, :], y / sy[None, :]
+        us, ys, su, sy = _unit_rms(u, y)
 
         A, Cs, s = _po_moesp(us, ys, i, order)
         Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
