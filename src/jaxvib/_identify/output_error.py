@@ -281,7 +281,11 @@ class OutputError(AbstractIdentifier):
                 else:
                     ls = StateSpace()
                 return S.pack(ls.fit(data).model)
-            init = _subspace_start()
+            # Accelerations (or any other incomplete set) and forces: the input-output
+            # subspace realisation in physical form is consistent under output noise.
+            from .subspace import Subspace
+
+            init = Subspace(physical=True)
         if isinstance(init, AbstractIdentifier):
             return S.pack(init.fit(data).model)
         return S.pack(init)
@@ -426,13 +430,6 @@ class OutputError(AbstractIdentifier):
         if "iterations" in st:
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
-
-
-def _subspace_start():
-    raise ValueError(
-        "OutputError has no default start for records without all of x, v and a yet: pass "
-        "`initial=` (a model or an identifier)."
-    )
 
 
 def _block_scale(S, theta0):
