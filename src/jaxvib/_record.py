@@ -21,6 +21,10 @@ class TimeRecord(eqx.Module):
       when r = n.
     - `weights`: optional (m,) non-negative per-sample weights for the regression (0/1
       weights let records of different lengths share one shape, so sweeps can vmap).
+    - `missing`: `"reject"` (default: NaN anywhere is an error) or `"allow"`: NaN in `x`,
+      `v`, `a` marks a missing sample (sensor dropout) of that channel. Only identifiers
+      that skip missing samples ([`jaxvib.OutputError`][]) accept such records; the
+      least-squares identifiers report `nonfinite_data`. Forces must always be complete.
 
     All arrays are converted to float64; shapes are checked when the record is built.
     """
@@ -32,8 +36,14 @@ class TimeRecord(eqx.Module):
     f: Float[Array, "m r"] | None
     B: Float[Array, "n r"] | None
     weights: Float[Array, " m"] | None
+    missing: str = eqx.field(static=True)
 
-    def __init__(self, t, x=None, v=None, a=None, f=None, B=None, weights=None):
+    def __init__(
+        self, t, x=None, v=None, a=None, f=None, B=None, weights=None, missing: str = "reject"
+    ):
+        if missing not in ("reject", "allow"):
+            raise ValueError(f"`missing` must be 'reject' or 'allow', got {missing!r}.")
+        self.missing = missing
         t = as_float(t, "t", ndim=1)
         check_times(t)
         m = t.shape[0]
@@ -51,7 +61,16 @@ class TimeRecord(eqx.Module):
                     f"`{name}` must have shape (m, channels) with m = len(t) = {m}, got "
                     f"shape {arr.shape}."
                 )
-            check_finite(arr, name)
+            if missing == "allow" and name != "f":
+                _check_no_inf(arr, name)
+            else:
+                if name != "f" and concrete(arr) and np.any(np.isnan(np.asarray(arr))):
+                    raise ValueError(
+                        f"`{name}` contains NaN. If these are missing samples (sensor "
+                        "dropouts), build the record with missing='allow' and identify with "
+                        "OutputError(), which skips them; otherwise repair those samples."
+                    )
+                check_finite(arr, name)
             if name != "f":
                 if n is not None and arr.shape[1] != n:
                     raise ValueError(
@@ -139,6 +158,14 @@ class TimeRecord(eqx.Module):
             f=self.f,
             B=None if self.B is None else self.B[idx],
             weights=self.weights,
+            missing=self.missing,
+        )
+
+
+def _check_no_inf(arr, name: str) -> None:
+    if concrete(arr) and np.any(np.isinf(np.asarray(arr))):
+        raise ValueError(
+            f"`{name}` contains inf; only NaN marks a missing sample (missing='allow')."
         )
 
 

@@ -475,12 +475,12 @@ def _ljung_box(res, mask, lags: int):
     m = res.shape[0]
     L = max(1, min(lags, m // 4))
     x = jnp.where(mask, res, 0.0)
-    x = x - jnp.sum(x, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1)
+    x = x - (jnp.sum(x, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1))[None, :]
     x = jnp.where(mask, x, 0.0)
     c0 = jnp.sum(x * x, axis=0)
     rho = jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)]) / jnp.where(
         c0 > 0, c0, 1.0
-    )
+    )[None, :]
     ks = jnp.arange(1, L + 1, dtype=res.dtype)[:, None]
     Qlb = m * (m + 2) * jnp.sum(rho**2 / (m - ks), axis=0)
     return jsp.gammaincc(L / 2, Qlb / 2)
