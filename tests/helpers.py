@@ -227,4 +227,6 @@ IDENTIFIERS = {
     "state-space": (jv.StateSpace, exact_full_record),
     "chebyshev": (jv.Chebyshev, exact_acceleration_record),
     "free-forced": (jv.FreeForced, exact_free_forced_records),
+    "output-error": (jv.OutputError, exact_full_record),
+    "subspace": (jv.Subspace, exact_full_record),
 }

@@ -19,7 +19,9 @@ def test_registry_lists_every_builtin_identifier_by_cli_name():
         "chebyshev": jv.Chebyshev,
         "configuration-space": jv.ConfigurationSpace,
         "free-forced": jv.FreeForced,
+        "output-error": jv.OutputError,
         "state-space": jv.StateSpace,
+        "subspace": jv.Subspace,
     }
     for name, cls in reg.items():
         assert cls.cli_name == name

@@ -191,3 +191,23 @@ def test_monte_carlo_unbiased_where_least_squares_is_not_and_bound_is_reported()
     crb_std = np.asarray(crb.matrix_std["MinvK"])[idx]
     np.testing.assert_allclose(np.asarray(std_oe)[:, idx[0], idx[1]].mean(axis=0), crb_std,
                                rtol=0.1)
+
+
+def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
+    import json
+
+    from jaxvib._cli import main
+
+    model = _chain(B=np.eye(3)[:, 2:])
+    rec = _white_record(model, m=300, key=9)
+    path = tmp_path / "acc.npz"
+    np.savez(path, t=rec.t, a=rec.a, f=rec.f, B=rec.B)
+    out_json = tmp_path / "out.json"
+    assert main(["identify", str(path), "--method", "output-error", "--json", str(out_json)]) == 0
+    assert "+-" in capsys.readouterr().out
+    data = json.loads(out_json.read_text())
+    ref = jv.StateSpaceModel.from_structural(model)
+    assert rel_err(np.asarray(data["matrices"]["MinvK"]), ref.MinvK) < EIGHT_DIGITS
+    se = data["standard_errors"]
+    assert set(se["matrices"]) == {"MinvK", "MinvC", "D1"}
+    assert len(se["modal_frequency_std"]) == 3 and all(s >= 0 for s in se["modal_frequency_std"])

@@ -121,6 +121,27 @@ def _cmd_identify(args) -> int:
         ics = [np.asarray(q).tolist() for q in sol.initial_conditions]
         print("estimated initial displacement x0: " + " ".join(f"{q:.6g}" for q in ics[0]))
         print("estimated initial velocity v0:     " + " ".join(f"{q:.6g}" for q in ics[1]))
+    errors = None
+    unc = getattr(sol, "uncertainty", None)
+    if unc is not None:
+        errors = {
+            "matrices": {nm: np.asarray(v).tolist() for nm, v in unc.matrix_std.items()},
+            "eigenvalues": {
+                "real": np.asarray(unc.eigenvalue_std).real.tolist(),
+                "imag": np.asarray(unc.eigenvalue_std).imag.tolist(),
+            },
+            "modal_frequencies": np.asarray(unc.frequencies).tolist(),
+            "modal_frequency_std": np.asarray(unc.frequency_std).tolist(),
+            "damping_ratios": np.asarray(unc.damping_ratios).tolist(),
+            "damping_ratio_std": np.asarray(unc.damping_std).tolist(),
+            "noise_std": np.asarray(unc.noise_std).tolist(),
+        }
+        print("modal frequency |lambda| (rad/s) +- standard error, damping ratio +- s.e.:")
+        for wq, sw, zq, sz in zip(
+            errors["modal_frequencies"], errors["modal_frequency_std"],
+            errors["damping_ratios"], errors["damping_ratio_std"], strict=True,
+        ):
+            print(f"  {wq:.8f} +- {sw:.2e}   {zq:.6f} +- {sz:.2e}")
     if args.json:
         out = {
             "file": str(args.file),
@@ -132,6 +153,7 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "standard_errors": errors,
         }
         if args.forced:
             out["forced"] = str(args.forced)

@@ -53,8 +53,48 @@ class _LeastSquaresQR(lx.AbstractLinearSolver):
         return True
 
 
+class _NormalEquations(lx.AbstractLinearSolver):
+    """Least squares by column-scaled normal equations with one step of iterative
+    refinement (corrected semi-normal equations), one LAPACK call per matrix under vmap.
+
+    About 25x cheaper than Householder QR for the tall Jacobians of output error (38400 x
+    152 in the 8-DOF benchmark: 0.07 s against 1.9 s of CPU). The step is then accurate
+    to about cond(J)^2 * eps relative rather than cond(J) * eps, which only changes how
+    fast Gauss-Newton converges, not where: the fixed point is where the exactly
+    evaluated gradient J^T r vanishes. `_LeastSquaresQR` is the robust alternative."""
+
+    def init(self, operator, options):
+        del options
+        zeros = jax.tree_util.tree_map(
+            lambda s: jnp.zeros(s.shape, s.dtype), operator.in_structure()
+        )
+        J = operator.as_matrix()
+        d = jnp.sqrt(jnp.sum(J**2, axis=0))
+        d = jnp.where(d > 0, d, 1.0)
+        Js = J / d[None, :]
+        return Js, d, Js.T @ Js, zeros
+
+    def compute(self, state, vector, options):
+        del options
+        Js, d, N, zeros = state
+        b, _ = jfu.ravel_pytree(vector)
+        x = _linalg.solve(N, Js.T @ b)
+        x = x + _linalg.solve(N, Js.T @ (b - Js @ x))
+        _, unravel = jfu.ravel_pytree(zeros)
+        return unravel(x / d), lx.RESULTS.successful, {}
+
+    def transpose(self, state, options):
+        raise NotImplementedError("OutputError's least-squares steps are not transposed.")
+
+    def conj(self, state, options):
+        raise NotImplementedError("OutputError's least-squares steps are real.")
+
+    def assume_full_rank(self):
+        return True
+
+
 def _default_solver():
-    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_LeastSquaresQR())
+    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_NormalEquations())
 
 
 def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
@@ -144,6 +184,7 @@ class OutputError(AbstractIdentifier):
     """
 
     cli_name: ClassVar[str] = "output-error"
+    cli_requires: ClassVar[tuple[str, ...]] = ("f",)
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = (
         "iterations",
