@@ -1,0 +1,249 @@
+"""OutputError (maximum likelihood) against the Cramér-Rao bound, mdof SRIM and OKID-ERA.
+
+The issue-12 experiment: an 8-DOF chain (m = 100 kg, k = 36 N/m; modal damping 2-7 %
+plus a grounded dashpot at DOF 1, so the damping is non-proportional), one white random
+force held over each sample at the tip, accelerations at all 8 DOFs, 4800 samples at
+dt = 0.5 s, output noise 1 % and 5 % of each channel's RMS, independent noise seeds on
+one force record. For every fit: the worst relative error of the modal frequencies
+|lambda| over the 8 modes, the worst absolute error of the damping ratios, and the
+relative Frobenius errors of M^-1 K and M^-1 C (SRIM and ERA give no physical matrices).
+The bound's row: the median of the worst errors of Gaussian draws with the Cramér-Rao
+standard deviations (modes treated as independent), and the bound's rms relative error
+of M^-1 K and M^-1 C.
+
+Calibration (second table): a 3-DOF chain, 600 samples, 1 % noise, many trials under one
+vmapped, jitted OutputError: the Monte Carlo standard deviation of each modal frequency
+against the bound, and how often the reported 95 % interval covers the truth.
+
+Times: wall-clock per fit after compilation, median over the seeds, on a shared CPU
+(load from other jobs inflates them; the ratio between tools measured in one run is the
+figure to read).
+"""
+
+import os
+import time
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import scipy.linalg as sla  # noqa: E402
+
+import jaxvib as jv  # noqa: E402
+
+DT = 0.5
+M_SAMPLES = 4800
+ORDER = 16
+
+
+def chain8():
+    base = jv.systems.spring_mass_chain(8, m=100.0, k=36.0, c=0.0, B=np.eye(8)[:, 7:])
+    M, K = np.asarray(base.M), np.asarray(base.K)
+    w2, E = sla.eigh(K, M)
+    C = M @ E @ np.diag(2 * np.linspace(0.02, 0.07, 8) * np.sqrt(w2)) @ E.T @ M
+    C[0, 0] += 3.0  # grounded dashpot at DOF 1: non-proportional damping
+    return jv.StructuralModel(M, (C + C.T) / 2, K, base.B)
+
+
+def _record(model, m, key):
+    ts = jnp.arange(m) * DT
+    u = jax.random.normal(jax.random.key(key), (m, model.r))
+    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, method=jv.ZeroOrderHold())
+    return jv.measure(rec, quantities=("a", "f"))
+
+
+def _modal(lam):
+    lam = np.asarray(lam)
+    up = lam[lam.imag > 0]
+    up = up[np.argsort(np.abs(up))]
+    return np.abs(up), -up.real / np.abs(up)
+
+
+def _errors(w, z, w0, z0):
+    if w.shape != w0.shape:
+        return np.inf, np.inf
+    return float(np.max(np.abs(w - w0) / w0)), float(np.max(np.abs(z - z0)))
+
+
+def _discrete_to_continuous(A):
+    mu = np.linalg.eigvals(A).astype(complex)
+    return np.log(mu) / DT
+
+
+def _srim(rec, horizon):
+    from mdof import realize
+
+    A, _, _, _ = realize.srim(
+        np.asarray(rec.f).T, np.asarray(rec.a).T, horizon=horizon, order=ORDER, threads=1
+    )
+    return _discrete_to_continuous(A)
+
+
+def _okid_era(rec, horizon):
+    import mdof
+
+    A, _, _, _ = mdof.sysid(
+        np.asarray(rec.f).T, np.asarray(rec.a).T, method="okid-era", order=ORDER,
+        horizon=horizon,
+    )
+    return _discrete_to_continuous(A)
+
+
+def _median_row(rows):
+    a = np.asarray(rows, dtype=float)
+    return [float(np.median(a[:, k])) for k in range(a.shape[1])]
+
+
+def _fmt(x):
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
+
+
+def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
+    model = chain8()
+    ref = jv.StateSpaceModel.from_structural(model)
+    w0, z0 = _modal(model.eigenvalues())
+    clean = _record(model, M_SAMPLES, key=0)
+    fit = jax.jit(lambda r: jv.identify(r, jv.OutputError(), throw=False))
+    lines = [
+        "| noise | method | median worst rel. freq. error | median worst damping error | "
+        "median M^-1K rel. error | median M^-1C rel. error | time per fit (s) | fits |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for level in levels:
+        noise = jv.GaussianNoise(relative=level, on=("a",))
+        crb = jv.cramer_rao(model, clean.f, clean.t, noise=noise)
+        rng = np.random.default_rng(0)
+        draws_w = rng.normal(size=(4000, 8)) * np.asarray(crb.frequency_std) / w0
+        draws_z = rng.normal(size=(4000, 8)) * np.asarray(crb.damping_std)
+        crb_row = [
+            float(np.median(np.max(np.abs(draws_w), axis=1))),
+            float(np.median(np.max(np.abs(draws_z), axis=1))),
+            float(crb.relative_std("MinvK")),
+            float(crb.relative_std("MinvC")),
+        ]
+        recs = [noise(clean, key=jax.random.key(100 + s)) for s in range(seeds)]
+        jax.block_until_ready(fit(recs[0]).model.MinvK)  # compile
+        oe, oe_t, ok = [], [], 0
+        for rec in recs:
+            t0 = time.perf_counter()
+            sol = fit(rec)
+            jax.block_until_ready(sol.model.MinvK)
+            oe_t.append(time.perf_counter() - t0)
+            ok += int(sol.result._value == jv.RESULTS.successful._value)
+            w, z = _modal(sol.model.eigenvalues())
+            ew, ez = _errors(w, z, w0, z0)
+            eK = float(np.linalg.norm(sol.model.MinvK - ref.MinvK) / np.linalg.norm(ref.MinvK))
+            eC = float(np.linalg.norm(sol.model.MinvC - ref.MinvC) / np.linalg.norm(ref.MinvC))
+            oe.append([ew, ez, eK, eC])
+        peers = {}
+        tools = [("mdof SRIM", _srim, (40,) if quick else (20, 40, 80))]
+        if not quick:  # OKID-ERA took over 5 minutes per fit on the shared 2-core machine
+            tools.append(("mdof OKID-ERA", _okid_era, (40, 80)))
+        for name, fn, grid in tools:
+            # "Tuned": the horizon with the smallest median frequency error on the seeds.
+            best = None
+            for h in grid:
+                errs, times = [], []
+                for rec in recs:
+                    try:
+                        t0 = time.perf_counter()
+                        lam = fn(rec, h)
+                        times.append(time.perf_counter() - t0)
+                        w, z = _modal(lam)
+                        errs.append(list(_errors(w, z, w0, z0)))
+                    except Exception:  # noqa: BLE001 - a failing setting is skipped
+                        errs.append([np.inf, np.inf])
+                med = _median_row(errs)
+                if best is None or med[0] < best[0][0]:
+                    best = (med, float(np.median(times)) if times else np.nan, h)
+            peers[name] = best
+        lines.append(
+            f"| {level:.0%} | Cramér-Rao bound | {_fmt(crb_row[0])} | {_fmt(crb_row[1])} | "
+            f"{_fmt(crb_row[2])} | {_fmt(crb_row[3])} | | |"
+        )
+        med = _median_row(oe)
+        lines.append(
+            f"| {level:.0%} | jaxvib OutputError (default start) | {_fmt(med[0])} | "
+            f"{_fmt(med[1])} | {_fmt(med[2])} | {_fmt(med[3])} | {np.median(oe_t):.3g} | "
+            f"{ok}/{seeds} successful |"
+        )
+        lines.append(
+            f"| {level:.0%} | OutputError / bound | {med[0] / crb_row[0]:.2f}x | "
+            f"{med[1] / crb_row[1]:.2f}x | {med[2] / crb_row[2]:.2f}x | "
+            f"{med[3] / crb_row[3]:.2f}x | | |"
+        )
+        for name, (pm, pt, h) in peers.items():
+            lines.append(
+                f"| {level:.0%} | {name} (order {ORDER}, horizon {h}) | {_fmt(pm[0])} | "
+                f"{_fmt(pm[1])} | n/a | n/a | {pt:.3g} | {seeds} |"
+            )
+    return "\n".join(lines)
+
+
+def calibration(trials: int) -> str:
+    model = jv.systems.spring_mass_chain(
+        3, m=[1.0, 1.5, 0.8], k=[40.0, 30.0, 25.0], c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:]
+    )
+    ts = jnp.arange(600) * 0.05
+    u = jax.random.normal(jax.random.key(3), (600, 1))
+    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, method=jv.ZeroOrderHold())
+    clean = jv.measure(rec, quantities=("a", "f"))
+    noise = jv.GaussianNoise(relative=0.01, on=("a",))
+    crb = jv.cramer_rao(model, clean.f, ts, noise=noise)
+    w0 = np.asarray(crb.frequencies)
+
+    @jax.jit
+    def run(keys):
+        def one(key):
+            sol = jv.identify(noise(clean, key=key), jv.OutputError(), throw=False)
+            return sol.result._value, sol.uncertainty.frequencies, sol.uncertainty.frequency_std
+
+        return jax.lax.map(one, keys)
+
+    keys = jax.random.split(jax.random.key(11), trials)
+    t0 = time.perf_counter()
+    codes, w, sw = (np.asarray(q) for q in run(keys))
+    elapsed = time.perf_counter() - t0
+    good = codes == jv.RESULTS.successful._value
+    w, sw = w[good], sw[good]
+    spread = w.std(axis=0, ddof=1)
+    cover = np.mean(np.abs(w - w0) <= 1.959964 * sw, axis=0)
+    lines = [
+        f"{int(good.sum())}/{trials} trials successful (compile + run {elapsed:.0f} s).",
+        "",
+        "| mode | frequency (rad/s) | Monte Carlo std / bound | mean reported std / bound | "
+        "95 % CI coverage |",
+        "|---|---|---|---|---|",
+    ]
+    for i in range(3):
+        b = float(crb.frequency_std[i])
+        lines.append(
+            f"| {i + 1} | {w0[i]:.4f} | {spread[i] / b:.3f} | {sw[:, i].mean() / b:.3f} | "
+            f"{cover[i]:.1%} |"
+        )
+    return "\n".join(lines)
+
+
+def main(quick: bool = False) -> str:
+    seeds = 4 if quick else 20
+    trials = 100 if quick else 500
+    out = [
+        "## Output error (issue 12): OutputError vs the Cramér-Rao bound, mdof SRIM, OKID-ERA",
+        "",
+        f"8-DOF chain, 1 white ZOH force at the tip, accelerations at all DOFs, {M_SAMPLES} "
+        f"samples, {seeds} noise seeds per level.",
+        "",
+        comparison(seeds, quick=quick),
+        "",
+        f"Calibration: 3-DOF chain, accelerations, 600 samples, 1 % noise, {trials} trials.",
+        "",
+        calibration(trials),
+    ]
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    import sys
+
+    print(main(quick="--quick" in sys.argv))
