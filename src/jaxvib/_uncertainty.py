@@ -48,8 +48,9 @@ class Uncertainty(eqx.Module):
       state-space structure; `C`, `K` for the structural one) and their standard errors.
     - `eigenvalues` (2n, sorted as `model.eigenvalues()`), `eigenvalue_std` (complex:
       std of the real part + 1j std of the imaginary part).
-    - `frequencies`, `frequency_std`: modal frequencies |lambda| (rad/s) of the complex
-      pairs (ascending), `damping_ratios`, `damping_std`: -Re(lambda)/|lambda|.
+    - `frequencies`, `frequency_std`: modal frequencies |lambda| (rad/s), one per complex
+      pair in the order of `eigenvalues` (ascending damped frequency); `damping_ratios`,
+      `damping_std`: -Re(lambda)/|lambda| of the same pairs.
     - `noise_std`: per-channel noise standard deviation used.
     """
 
