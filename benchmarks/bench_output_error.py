@@ -15,9 +15,9 @@ Calibration (second table): a 3-DOF chain, 600 samples, 1 % noise, many trials u
 vmapped, jitted OutputError: the Monte Carlo standard deviation of each modal frequency
 against the bound, and how often the reported 95 % interval covers the truth.
 
-Times: wall-clock per fit after compilation, median over the seeds, on a shared CPU
-(load from other jobs inflates them; the ratio between tools measured in one run is the
-figure to read).
+Times: wall-clock and process CPU seconds per fit after compilation, medians over the
+seeds, on a shared 2-core CPU (other jobs' load inflates wall time several-fold; the CPU
+seconds, and the ratio between tools measured in one run, are the figures to read).
 """
 
 import os
@@ -107,7 +107,7 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
     fit = jax.jit(lambda r: jv.identify(r, jv.OutputError(), throw=False))
     lines = [
         "| noise | method | median worst rel. freq. error | median worst damping error | "
-        "median M^-1K rel. error | median M^-1C rel. error | time per fit (s) | fits |",
+        "median M^-1K rel. error | median M^-1C rel. error | wall / CPU s per fit | fits |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for level in levels:
@@ -124,12 +124,13 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
         ]
         recs = [noise(clean, key=jax.random.key(100 + s)) for s in range(seeds)]
         jax.block_until_ready(fit(recs[0]).model.MinvK)  # compile
-        oe, oe_t, ok = [], [], 0
+        oe, oe_t, oe_c, ok = [], [], [], 0
         for rec in recs:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sol = fit(rec)
             jax.block_until_ready(sol.model.MinvK)
             oe_t.append(time.perf_counter() - t0)
+            oe_c.append(time.process_time() - c0)
             ok += int(sol.result._value == jv.RESULTS.successful._value)
             w, z = _modal(sol.model.eigenvalues())
             ew, ez = _errors(w, z, w0, z0)
@@ -144,19 +145,21 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
             # "Tuned": the horizon with the smallest median frequency error on the seeds.
             best = None
             for h in grid:
-                errs, times = [], []
+                errs, times, cpus = [], [], []
                 for rec in recs:
                     try:
-                        t0 = time.perf_counter()
+                        t0, c0 = time.perf_counter(), time.process_time()
                         lam = fn(rec, h)
                         times.append(time.perf_counter() - t0)
+                        cpus.append(time.process_time() - c0)
                         w, z = _modal(lam)
                         errs.append(list(_errors(w, z, w0, z0)))
                     except Exception:  # noqa: BLE001 - a failing setting is skipped
                         errs.append([np.inf, np.inf])
                 med = _median_row(errs)
                 if best is None or med[0] < best[0][0]:
-                    best = (med, float(np.median(times)) if times else np.nan, h)
+                    tm = (float(np.median(times)), float(np.median(cpus))) if times else (np.nan,) * 2
+                    best = (med, tm, h)
             peers[name] = best
         lines.append(
             f"| {level:.0%} | Cramér-Rao bound | {_fmt(crb_row[0])} | {_fmt(crb_row[1])} | "
@@ -165,7 +168,8 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
         med = _median_row(oe)
         lines.append(
             f"| {level:.0%} | jaxvib OutputError (default start) | {_fmt(med[0])} | "
-            f"{_fmt(med[1])} | {_fmt(med[2])} | {_fmt(med[3])} | {np.median(oe_t):.3g} | "
+            f"{_fmt(med[1])} | {_fmt(med[2])} | {_fmt(med[3])} | "
+            f"{np.median(oe_t):.3g} / {np.median(oe_c):.3g} | "
             f"{ok}/{seeds} successful |"
         )
         lines.append(
@@ -176,7 +180,7 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
         for name, (pm, pt, h) in peers.items():
             lines.append(
                 f"| {level:.0%} | {name} (order {ORDER}, horizon {h}) | {_fmt(pm[0])} | "
-                f"{_fmt(pm[1])} | n/a | n/a | {pt:.3g} | {seeds} |"
+                f"{_fmt(pm[1])} | n/a | n/a | {pt[0]:.3g} / {pt[1]:.3g} | {seeds} |"
             )
     return "\n".join(lines)
 
