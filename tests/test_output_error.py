@@ -211,3 +211,22 @@ def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
     se = data["standard_errors"]
     assert set(se["matrices"]) == {"MinvK", "MinvC", "D1"}
     assert len(se["modal_frequency_std"]) == 3 and all(s >= 0 for s in se["modal_frequency_std"])
+
+
+def test_study_runs_output_error_vmapped():
+    # Study(identifier=OutputError()) runs its vmapped explicit Monte Carlo path.
+    model = jv.systems.spring_mass_chain(2, B=np.eye(2)[:, 1:])
+    ts = jnp.arange(200) * 1.0
+    study = jv.Study(
+        model=model,
+        excitation=jv.Sampled(ts, jax.random.normal(jax.random.key(3), (200, 1)), "zoh"),
+        ts=ts,
+        noise=jv.GaussianNoise(relative=1e-3, on=("a",)),
+        identifier=jv.OutputError(),
+        simulator=jv.ZeroOrderHold(),
+    )
+    res = jv.monte_carlo(study, trials=3, key=jax.random.key(0), progress=False)
+    assert res.method == "explicit"
+    assert set(res.errors) == {"MinvK", "MinvC", "D1"}
+    assert np.all(res.result == jv.RESULTS.successful._value)
+    assert np.all(res.errors["MinvK"] < 1e-2)

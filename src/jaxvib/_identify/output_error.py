@@ -94,7 +94,9 @@ class _NormalEquations(lx.AbstractLinearSolver):
 
 
 def _default_solver():
-    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_NormalEquations())
+    # Steps below 1e-8 of the (scaled, O(1)) unknowns: far below any statistical error, and
+    # on exact data the quadratic convergence makes the last step's error ~1e-16.
+    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=_NormalEquations())
 
 
 def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
@@ -387,6 +389,7 @@ class OutputError(AbstractIdentifier):
             sol = run(z0, sig)
             steps = sol.stats["num_steps"]
             result = RESULTS.promote(sol.result)
+            zfinal = sol.value
         else:
             sol1 = run(z0, sig_signal)
             rms1 = channel_rms(sol1.value * scale)
@@ -398,13 +401,26 @@ class OutputError(AbstractIdentifier):
             ratio = rms1 / sig_signal
             typical = jnp.exp(jnp.mean(jnp.log(jnp.maximum(ratio, 1e-300))))
             sig = sig_signal * jnp.maximum(ratio / jnp.maximum(typical, 1e-300), 1e-3)
-            sol = run(sol1.value, sig)
-            steps = sol1.stats["num_steps"] + sol.stats["num_steps"]
+            # A second pass only where the weights change by more than 25 % (noise not
+            # proportional to each channel's RMS): re-weighting by less changes the
+            # estimate's variance only at second order.
+            rel = sig / sig_signal
+            need = jnp.max(jnp.abs(jnp.log(rel / jnp.exp(jnp.mean(jnp.log(rel)))))) > np.log(1.25)
             first = RESULTS.promote(sol1.result)
-            result = RESULTS.where(
-                first == RESULTS.successful, RESULTS.promote(sol.result), first
-            )
-        params = sol.value * scale
+
+            def second():
+                s2 = run(sol1.value, sig)
+                return s2.value, RESULTS.promote(s2.result), s2.stats["num_steps"]
+
+            def skip():
+                return sol1.value, first, jnp.zeros_like(sol1.stats["num_steps"])
+
+            value, res2, steps2 = jax.lax.cond(need, second, skip)
+            sig = jnp.where(need, sig, sig_signal)
+            steps = sol1.stats["num_steps"] + steps2
+            result = RESULTS.where(first == RESULTS.successful, res2, first)
+            zfinal = value
+        params = zfinal * scale
         theta = params[:P]
         rms = channel_rms(params)
         total = jnp.sum(count)
