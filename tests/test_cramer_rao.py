@@ -99,6 +99,7 @@ def test_fisher_matches_finite_differences():
     P = 2 * n * n + n * r
     std_w = np.sqrt(np.einsum("ip,pq,iq->i", _np_frequency_gradient(p0, n, P), cov[:P, :P],
                               _np_frequency_gradient(p0, n, P)))
+    np.testing.assert_allclose(np.asarray(crb.frequency_std), std_w, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(crb.frequencies), _np_modal(p0[:P], n)[0], rtol=1e-12)
 
 
@@ -146,7 +147,6 @@ def test_structural_and_parametrised_structures():
 
 
 def _tri(e):
-    n = e.shape[0]
     D = jnp.diag(e) + jnp.diag(jnp.concatenate([e[1:], jnp.zeros(1)]))
     off = -jnp.diag(e[1:], 1)
     return D + off + off.T

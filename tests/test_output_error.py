@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import EIGHT_DIGITS, rel_err, state_space_errors
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, rel_err, state_space_errors
 from jaxvib._identify._output_model import make_sensors, make_structure, predict
 
 DT = 0.05
@@ -132,7 +132,7 @@ def test_jacobian_matches_finite_differences():
         h = 1e-5 * max(abs(p0n[k]), 1e-2)
         e = np.zeros_like(p0n)
         e[k] = h
-        F = lambda s: np.asarray(f(p0n + s * e))
+        F = lambda s, e=e: np.asarray(f(p0n + s * e))
         fd = (8 * (F(1) - F(-1)) - (F(2) - F(-2))) / (12 * h)  # fourth-order central
         assert np.max(np.abs(J[:, k] - fd)) <= 1e-6 * np.max(np.abs(J[:, k])) + 1e-12
 
@@ -153,6 +153,7 @@ def test_bad_structures_are_clear_errors():
         jv.TimeRecord(t=rec.t, a=rec.a.at[3, 0].set(np.nan), f=rec.f, B=rec.B)
 
 
+@pytest.mark.slow
 def test_monte_carlo_unbiased_where_least_squares_is_not_and_bound_is_reported():
     # x, v, a with 2 % output noise: equation-error least squares is biased (noise in its
     # regressors), output error is not, and its reported standard errors match the spread.
@@ -213,6 +214,7 @@ def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
     assert len(se["modal_frequency_std"]) == 3 and all(s >= 0 for s in se["modal_frequency_std"])
 
 
+@pytest.mark.slow
 def test_study_runs_output_error_vmapped():
     # Study(identifier=OutputError()) runs its vmapped explicit Monte Carlo path.
     model = jv.systems.spring_mass_chain(2, B=np.eye(2)[:, 1:])
