@@ -56,7 +56,7 @@ def _records(B: int, seed: int = 0):
     sim = jax.jit(
         jax.vmap(
             lambda A, P: jv.simulate(
-                model, jv.Multisine(A, omegas, P), ts, method=jv.ZeroOrderHold()
+                model, jv.Multisine(A, omegas, P), ts, simulator=jv.ZeroOrderHold()
             )
         )
     )

@@ -129,7 +129,7 @@ def main(quick: bool = False) -> str:
     true_w, true_z = lam.imag, -lam.real / np.abs(lam)
     ts = jnp.arange(M_SAMPLES) * DT
     J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
-    clean = jv.simulate(model, jv.Impulse(J), ts, method=jv.ZeroOrderHold())
+    clean = jv.simulate(model, jv.Impulse(J), ts, simulator=jv.ZeroOrderHold())
     t = np.asarray(ts)
 
     @eqx.filter_jit
@@ -163,7 +163,7 @@ def main(quick: bool = False) -> str:
             res["era"].append(_match(w0, a0 / np.hypot(a0, w0), true_w, true_z))
             sol = fit_one(jnp.asarray(X), jnp.asarray(a0), jnp.asarray(w0))
             v = sol.value
-            res["fit"].append(_match(v.omega, v.zeta, true_w, true_z))
+            res["fit"].append(_match(v.omega, v.damping_ratios()[1::2], true_w, true_z))
             res["ok"] += int(sol.result == jv.RESULTS.successful)
             res["iters"].append(int(sol.stats["iterations"]))
         # Timings (warm). One at a time: all trials in sequence, per fit; batched: one vmap

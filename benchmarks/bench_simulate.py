@@ -62,14 +62,16 @@ def main(quick: bool = False) -> str:
     # An explicit max_steps: the default bound is computed from concrete values and fails
     # when the model is a constant inside jit (reported upstream of this benchmark).
     dfx = jv.Diffrax(max_steps=200_000)
-    sim = jax.jit(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=dfx).x)
+    sim = jax.jit(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, simulator=dfx).x)
     zoh = jax.jit(
-        lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=jv.ZeroOrderHold()).x
+        lambda ph: (
+            jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, simulator=jv.ZeroOrderHold()).x
+        )
     )
     B = 16 if quick else 64
     phases = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (B, n))).at[0].set(phase)
     vsim = jax.jit(
-        jax.vmap(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, method=dfx).x)
+        jax.vmap(lambda ph: jv.simulate(model, jv.Harmonic(amp, omega, ph), tsj, simulator=dfx).x)
     )
     ph0 = jnp.asarray(phase)
     t_single = _best(lambda: sim(ph0).block_until_ready())

@@ -79,7 +79,7 @@ import time, json, sys, jax
 {setup}
 trials, method, impl = int(sys.argv[1]), sys.argv[2], sys.argv[3]
 key = jax.random.key(0, impl=impl)
-kw = dict(method=method, progress=False, chunk_size=int(sys.argv[4]))
+kw = dict(sampler=method, progress=False, chunk_size=int(sys.argv[4]))
 jv.monte_carlo(study, trials=int(sys.argv[4]) * 2, key=key, **kw)  # compile + warm-up
 t = time.perf_counter()
 r = jv.monte_carlo(study, trials=trials, key=key, **kw)
@@ -123,7 +123,7 @@ def _run(code: str, args, env) -> dict:
 def _record(path: Path) -> None:
     code = SETUP + textwrap.dedent(f"""
         import numpy as np
-        r = jv.simulate(model, EXC, TS, method=jv.ZeroOrderHold())
+        r = jv.simulate(model, EXC, TS, simulator=jv.ZeroOrderHold())
         np.savez({str(path)!r}, a=r.a, v=r.v, x=r.x, U=r.forces, M=model.M, C=model.C, K=model.K)
     """)
     subprocess.run([sys.executable, "-c", code], env=_env(), check=True, timeout=600)

@@ -1,9 +1,14 @@
 """Shared registries and tolerances: add one line here to grow a test matrix."""
 
+import functools
+from typing import Any, NamedTuple
+
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 import jaxvib as jv
+from _toy_identifier import RidgeConfigurationSpace
 
 # The paper's "identified exactly (eight digits)".
 EIGHT_DIGITS = 1e-8
@@ -69,15 +74,14 @@ def rich_excitations(model, kind: str, seed: int = 0):
 EXCITATION_KINDS = ("harmonic", "bang_bang", "swept_sine", "multisine")
 
 
-# --- transient identification (issue 3) -------------------------------------------------
-import equinox as _eqx  # noqa: E402
+# --- transient identification ------------------------------------------------------
 
 
-@_eqx.filter_jit
+@eqx.filter_jit
 def simulate_zoh(model, excitation, ts):
     """Noise-free record by the exact zero-order-hold simulator, compiled once per shape
     and excitation type (so a test matrix over models of one size compiles once)."""
-    return jv.simulate(model, excitation, ts, method=jv.ZeroOrderHold())
+    return jv.simulate(model, excitation, ts, simulator=jv.ZeroOrderHold())
 
 
 def with_forces(model, dofs):
@@ -108,13 +112,13 @@ def drive_only(model, excitation, ts, dofs):
             excitation.amplitudes * mask[:, None], excitation.omegas, excitation.phases
         )
     else:
-        silenced = _eqx.tree_at(lambda e: e.amplitudes, excitation, excitation.amplitudes * mask)
+        silenced = eqx.tree_at(lambda e: e.amplitudes, excitation, excitation.amplitudes * mask)
     rec = simulate_zoh(model, silenced, ts)
     idx = np.asarray(list(dofs))
     return jv.TimeRecord(rec.t, rec.x, rec.v, rec.a, rec.f[:, idx], np.asarray(rec.B)[:, idx])
 
 
-# --- exact solutions for simulate (foundation) ---------------------------------------
+# --- exact solutions for simulate ---------------------------------------
 
 
 def _state_matrices(model):
@@ -182,25 +186,44 @@ def exact_piecewise_constant(model, excitation, ts, x0, v0, jumps):
     return G[:, : n2 // 2], G[:, n2 // 2 :]
 
 
-# --- the identifier registry (issue 11) ----------------------------------------------
-# One line per identifier: name -> (identifier factory, exact-data factory). The data
-# factory returns (true StructuralModel, data the identifier identifies exactly); tests
-# parametrised over IDENTIFIERS (tests/test_contract.py) run every entry. Add a line
-# when you add an identifier.
+# --- the identifier registry --------------------------------------------------------
+# One line per identifier: name -> (identifier factory, exact-case factory). The case is a
+# noise-free experiment the identifier identifies exactly (model, excitation(s), grid,
+# simulator, channels kept); tests/test_contract.py runs every entry through identify,
+# jit, vmap with a failing member, grad, throw= and Study/monte_carlo. Add one line when
+# you add an identifier.
+
+
+class ExactCase(NamedTuple):
+    model: jv.StructuralModel
+    excitation: Any  # one excitation, or a tuple of them (one record each)
+    ts: Any
+    simulator: Any = jv.ZeroOrderHold()
+    quantities: tuple[str, ...] | None = None  # channels kept in the records (None: all)
+    noise_on: tuple[str, ...] = ("x", "v", "a")  # channels a Study corrupts
+
+    @property
+    def excitations(self) -> tuple:
+        e = self.excitation
+        return e if isinstance(e, tuple) else (e,)
+
+    def data(self):
+        recs = []
+        for e in self.excitations:
+            if isinstance(self.simulator, jv.ZeroOrderHold):
+                rec = simulate_zoh(self.model, e, self.ts)
+            else:
+                rec = jv.simulate(self.model, e, self.ts, simulator=self.simulator)
+            if self.quantities is not None:
+                rec = jv.TimeRecord(
+                    t=rec.t, B=rec.B, **{q: getattr(rec, q) for q in self.quantities}
+                )
+            recs.append(rec)
+        return recs[0] if len(recs) == 1 else tuple(recs)
+
+
 _CHAIN2 = jv.systems.spring_mass_chain(2)
 _TS_CONTRACT = jnp.linspace(0.0, 60.0, 601)
-
-
-def _swept_record():
-    exc = jv.SweptSine(jnp.ones(2), jnp.array([0.05, 0.1]), jnp.array([2.5, 3.0]), 60.0)
-    return simulate_zoh(_CHAIN2, exc, _TS_CONTRACT)
-
-
-def exact_full_record():
-    """(model, record with x, v, a, f): a 2-DOF chain under two swept sines."""
-    return _CHAIN2, _swept_record()
-
-
 # A smooth (Diffrax-simulated) response for the Chebyshev series: zero-order-hold forcing
 # is discontinuous at every sample, which no polynomial series resolves.
 SMOOTH_EXCITATION = jv.SweptSine(
@@ -209,22 +232,38 @@ SMOOTH_EXCITATION = jv.SweptSine(
 SMOOTH_TS = jnp.linspace(0.0, 30.0, 601)
 
 
-def exact_acceleration_record():
-    """(model, record with a and f only): smooth swept sines, Diffrax-simulated."""
-    rec = jv.simulate(_CHAIN2, SMOOTH_EXCITATION, SMOOTH_TS)
-    return _CHAIN2, jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B)
+@functools.cache
+def exact_full_case() -> ExactCase:
+    """A 2-DOF chain under two swept sines, x, v, a and f measured."""
+    exc = jv.SweptSine(jnp.ones(2), jnp.array([0.05, 0.1]), jnp.array([2.5, 3.0]), 60.0)
+    return ExactCase(_CHAIN2, exc, _TS_CONTRACT)
 
 
-def exact_free_forced_records():
-    """(model, (free record after an impulse at DOF 2, record forced at DOF 1))."""
-    free = simulate_zoh(_CHAIN2, jv.Impulse(jnp.array([0.0, 1.0])), _TS_CONTRACT)
-    forced = simulate_zoh(_CHAIN2, jv.BangBang(jnp.array([0.1, 0.0]), 0.2), _TS_CONTRACT)
-    return _CHAIN2, (free, forced)
+@functools.cache
+def exact_acceleration_case() -> ExactCase:
+    """Smooth swept sines, Diffrax-simulated; a and f measured."""
+    return ExactCase(
+        _CHAIN2, SMOOTH_EXCITATION, SMOOTH_TS, jv.Diffrax(), ("a", "f"), noise_on=("a",)
+    )
+
+
+@functools.cache
+def exact_free_forced_case() -> ExactCase:
+    """A free response after an impulse at DOF 2 and a response forced at DOF 1."""
+    excs = (jv.Impulse(jnp.array([0.0, 1.0])), jv.BangBang(jnp.array([0.1, 0.0]), 0.2))
+    return ExactCase(_CHAIN2, excs, _TS_CONTRACT)
+
+
+@functools.cache
+def exact_data(name: str):
+    """The noise-free data of IDENTIFIERS[name]'s case (simulated once per session)."""
+    return IDENTIFIERS[name][1]().data()
 
 
 IDENTIFIERS = {
-    "configuration-space": (jv.ConfigurationSpace, exact_full_record),
-    "state-space": (jv.StateSpace, exact_full_record),
-    "chebyshev": (jv.Chebyshev, exact_acceleration_record),
-    "free-forced": (jv.FreeForced, exact_free_forced_records),
+    "configuration-space": (jv.ConfigurationSpace, exact_full_case),
+    "state-space": (jv.StateSpace, exact_full_case),
+    "chebyshev": (jv.Chebyshev, exact_acceleration_case),
+    "free-forced": (jv.FreeForced, exact_free_forced_case),
+    "toy-ridge": (RidgeConfigurationSpace, exact_full_case),  # tests/_toy_identifier.py
 }

@@ -169,7 +169,7 @@ def test_structural_errors(chain):
     with pytest.raises(ValueError, match="quantity"):
         jv.Chebyshev(quantity="jerk")
     with pytest.raises(ValueError, match="needs `v`"):
-        jv.identify(acc, jv.Chebyshev(quantity="velocity"))
+        jv.identify(acc, jv.Chebyshev(quantity="v"))
     with pytest.raises(ValueError, match="fewer terms than samples"):
         jv.identify(acc, jv.Chebyshev(degree=5000))
     with pytest.raises(TypeError, match="one TimeRecord"):

@@ -38,12 +38,12 @@ def _check_both(model, record, tol=EIGHT_DIGITS):
     return cs, ss
 
 
-@pytest.mark.parametrize("kind", ["displacement", "acceleration"])
-def test_paper_truss_thirty_frequencies(kind):
+@pytest.mark.parametrize("quantity", ["x", "a"])
+def test_paper_truss_thirty_frequencies(quantity):
     truss = jv.systems.plane_truss()
     S, C = jv.harmonic_forces(K, truss.r)
-    record = jv.steady_state(truss, PAPER_OMEGA, S, C, kind=kind)
-    assert record.kind == kind
+    record = jv.steady_state(truss, PAPER_OMEGA, S, C, quantity=quantity)
+    assert record.quantity == quantity
     _check_both(truss, record)
 
 
@@ -59,7 +59,7 @@ def test_bands_outside_the_natural_frequencies(case):
     else:
         assert omega.min() > flexible.max()
     S, C = jv.harmonic_forces(K, model.r)
-    _check_both(model, jv.steady_state(model, omega, S, C, kind="acceleration"))
+    _check_both(model, jv.steady_state(model, omega, S, C, quantity="a"))
 
 
 def test_rows_follow_eqs_25_to_31():
@@ -77,8 +77,8 @@ def test_rows_follow_eqs_25_to_31():
         return ((1j * omega[:, None]) ** power * X * np.exp(1j * omega * t)[:, None]).real
 
     quarter = np.pi / (2 * omega)
-    for kind in ("displacement", "acceleration"):
-        rows = as_rows(jv.steady_state(model, omega, S, C, kind=kind))
+    for quantity in ("x", "a"):
+        rows = as_rows(jv.steady_state(model, omega, S, C, quantity=quantity))
         assert rows.steady
         for q, power in (("x", 0), ("v", 1), ("a", 2)):
             got = np.asarray(getattr(rows, q))
@@ -223,13 +223,13 @@ def truss_records():
     return truss, omega, S, C, records
 
 
-@pytest.mark.parametrize("kind", ["displacement", "acceleration"])
-def test_amplitudes_from_time_histories(truss_records, kind):
+@pytest.mark.parametrize("quantity", ["x", "a"])
+def test_amplitudes_from_time_histories(truss_records, quantity):
     truss, omega, S, C, records = truss_records
-    amps = jv.harmonic_amplitudes(records, omega, kind=kind, model=truss)
+    amps = jv.harmonic_amplitudes(records, omega, quantity=quantity, model=truss)
     assert bool(jnp.all(amps.result == SUCCESS))
     # Amplitudes against the frequency-response oracle.
-    ref = jv.steady_state(truss, omega, S, C, kind=kind)
+    ref = jv.steady_state(truss, omega, S, C, quantity=quantity)
     assert rel_err(amps.force_sin, S) <= 1e-12 and rel_err(amps.force_cos, C) <= 1e-12
     assert rel_err(amps.response_sin, ref.response_sin) <= 1e-8
     assert rel_err(amps.response_cos, ref.response_cos) <= 1e-8
@@ -247,10 +247,15 @@ def test_residual_tells_how_steady(truss_records):
     nodrift = jv.harmonic_amplitudes(records, omega, model=truss, detrend=None)
     assert float(jnp.min(nodrift.stats["residual"])) > 1e-3
     # Settling past the end of the record leaves nothing to fit: reported, not garbage.
-    gone = jv.harmonic_amplitudes(records, omega, settle=1e6)
+    gone = jv.harmonic_amplitudes(records, omega, settle=1e6, throw=False)
     assert bool(jnp.all(gone.result == jv.RESULTS.not_enough_samples))
-    with pytest.raises(ValueError, match="amplitude fit failed"):
-        _ = gone.record
+    assert gone.record.omega.shape == omega.shape  # no raising here: the code is in result
+    with pytest.raises(jv.IdentificationError, match="amplitude fit failed for record"):
+        jv.harmonic_amplitudes(records, omega, settle=1e6)
+    with pytest.raises(Exception, match="Fewer samples"):  # inside jit: equinox's error
+        jax.block_until_ready(
+            eqx.filter_jit(lambda r: jv.harmonic_amplitudes(r, omega, settle=1e6).omega)(records)
+        )
 
 
 def test_single_record_and_errors(truss_records):
@@ -267,8 +272,8 @@ def test_single_record_and_errors(truss_records):
         jv.harmonic_amplitudes(one, 40.0, model=truss)
     with pytest.raises(ValueError, match="scalar"):
         jv.harmonic_amplitudes(one, omega[:2])
-    with pytest.raises(ValueError, match="kind"):
-        jv.harmonic_amplitudes(one, omega[3], kind="velocity")
+    with pytest.raises(ValueError, match="quantity"):
+        jv.harmonic_amplitudes(one, omega[3], quantity="v")
     no_x = jv.TimeRecord(t=one.t, a=one.a, f=one.f, B=one.B)
     with pytest.raises(ValueError, match="lacks"):
         jv.harmonic_amplitudes(no_x, omega[3])

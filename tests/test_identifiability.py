@@ -19,7 +19,7 @@ def test_truss_planning():
     # The planner's condition number is that of the column-scaled regressor [x v f] of the
     # noise-free response, recomputed here independently with numpy.
     model5 = jv.StructuralModel(M=truss.M, C=truss.C, K=truss.K, B=five)
-    rec = jv.simulate(model5, bang, TS, method=jv.ZeroOrderHold())  # the planner's default
+    rec = jv.simulate(model5, bang, TS, simulator=jv.ZeroOrderHold())  # the planner's default
     Z = np.hstack([np.asarray(rec.x), np.asarray(rec.v), np.asarray(rec.f)])
     s = np.linalg.svd(Z / np.linalg.norm(Z, axis=0), compute_uv=False)
     np.testing.assert_allclose(plan.condition_number, s[0] / s[-1], rtol=1e-6)

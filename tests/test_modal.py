@@ -23,7 +23,7 @@ def _true_eigs(model):
 
 def _freq_err(modes, model):
     lam = _true_eigs(model)
-    got = np.asarray(modes.eigenvalues())
+    got = np.asarray(modes.eigenvalues())[1::2]  # one per conjugate pair
     assert got.shape == lam.shape
     return float(np.max(np.abs(got.imag - lam.imag) / lam.imag)), float(
         np.max(np.abs(got.real - lam.real) / np.abs(lam.real))
@@ -38,9 +38,9 @@ TS_2DOF = jnp.arange(401) * (np.pi / 20)
 @pytest.fixture(scope="module")
 def example2_records():
     model = jv.systems.example2()
-    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
+    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), TS_2DOF, simulator=ZOH)
     # f1 = 0.1 sign(sin 0.2 t) on mass 1 only (B = I, amplitude [0.1, 0]).
-    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
+    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, simulator=ZOH)
     return model, free, forced
 
 
@@ -94,14 +94,14 @@ def test_berman_fewer_modes_needs_prior_stiffness():
 
 def test_free_forced_example1_undamped_eight_digits():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
-    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
-    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
-    sol = jv.identify((free, forced), jv.FreeForced(damped=False, prior_mass=prior.M))
+    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), TS_2DOF, simulator=ZOH)
+    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, simulator=ZOH)
+    sol = jv.identify((free, forced), jv.FreeForced(damped=False, known_mass=prior.M))
     assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
     assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
     assert np.all(np.asarray(sol.model.C) == 0)
     # The undamped special case, Eq. (46): alpha = 0, omega the natural frequencies.
-    lam = np.asarray(sol.stats["eigenvalues"])
+    lam = np.asarray(sol.stats["eigenvalues"])[1::2]
     assert np.all(lam.real == 0)
     np.testing.assert_allclose(lam.imag, truth.natural_frequencies(), rtol=EIGHT_DIGITS)
 
@@ -110,7 +110,7 @@ def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
     model, free, forced = example2_records
     sol = jv.identify((free, forced), jv.FreeForced())
     assert sol.result == jv.RESULTS.successful
-    lam = np.asarray(sol.stats["eigenvalues"])
+    lam = np.asarray(sol.stats["eigenvalues"])[1::2]
     printed = np.array([-0.027406 + 0.545796j, -0.222593 + 2.578255j])
     assert np.max(np.abs(lam - printed)) < 1e-5
     np.testing.assert_allclose(lam, _true_eigs(model), rtol=EIGHT_DIGITS)
@@ -124,9 +124,9 @@ def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
 
 def test_free_forced_unforced_record_is_a_result_code(example2_records):
     model, free, _ = example2_records
-    still = jv.simulate(model, jv.BangBang([0.0, 0.0], 0.2), TS_2DOF, method=ZOH)
+    still = jv.simulate(model, jv.BangBang([0.0, 0.0], 0.2), TS_2DOF, simulator=ZOH)
     sol = jv.identify((free, still), jv.FreeForced(), throw=False)
-    assert sol.result == jv.RESULTS.rank_deficient
+    assert sol.result == jv.RESULTS.mode_not_forced
     with pytest.raises(jv.IdentificationError, match="do not respond"):
         jv.identify((free, still), jv.FreeForced())
 
@@ -154,7 +154,7 @@ CHAIN_J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
 )
 def test_fit_chain_all_eight_modes_from_era(c):
     model = jv.systems.spring_mass_chain(c=c)
-    rec = jv.simulate(model, jv.Impulse(CHAIN_J), CHAIN_TS, method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(CHAIN_J), CHAIN_TS, simulator=ZOH)
     start = jv.era(rec)
     assert int(start.stats["order"]) == 16 and bool(jnp.all(start.stats["stable"]))
     sol = jv.fit_damped_modes(rec, start.value)
@@ -162,13 +162,13 @@ def test_fit_chain_all_eight_modes_from_era(c):
     w_err, a_err = _freq_err(sol.value, model)
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
     if c == 45.0:
-        assert float(jnp.max(sol.value.zeta)) > 0.7  # the heavily damped top mode
+        assert float(jnp.max(sol.value.damping_ratios())) > 0.7  # the heavily damped top mode
 
 
 def test_fit_membrane_close_modes_from_era():
     model = jv.systems.membrane()
     J = np.array([1.0, -0.7, 0.4, 1.3, -1.1, 0.8])
-    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(600) * 0.02, method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(600) * 0.02, simulator=ZOH)
     sol = jv.fit_damped_modes(rec)  # its own ERA start, order from the singular values
     w_err, a_err = _freq_err(sol.value, model)
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS

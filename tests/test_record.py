@@ -85,7 +85,7 @@ BAD_STEADY = [
     (dict(omega=[0.5, -1.0]), "positive excitation frequencies"),
     (dict(omega=[[0.5, 1.0]]), "`omega` must be 1-dimensional"),
     (dict(omega=[0.5, np.nan]), "`omega` contains NaN"),
-    (dict(kind="velocity"), "`kind` must be 'displacement' or 'acceleration'"),
+    (dict(quantity="v"), "`quantity` must be one of"),
     (
         dict(force_sin=np.ones((3, 3))),
         r"`force_sin` must be \(K, channels\) with K = len\(omega\) = 2",

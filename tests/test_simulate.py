@@ -52,7 +52,7 @@ def test_harmonic_matches_closed_form(name):
     omega = 0.63  # between natural frequencies of both structures
     x0, v0 = initial_state(n, 2)
     rec = jv.simulate(
-        model, jv.Harmonic(amps, omega, phases), TS, x0=x0, v0=v0, method=HARMONIC_SIM
+        model, jv.Harmonic(amps, omega, phases), TS, x0=x0, v0=v0, simulator=HARMONIC_SIM
     )
     x_ref, v_ref = harmonic_closed_form(model, amps, omega, phases, TS, x0, v0)
     f_ref = amps[None, :] * np.sin(omega * TS[:, None] + phases[None, :])
@@ -85,7 +85,7 @@ def test_bang_bang_on_samples_matches_zero_order_hold(name):
     exc = _bang_on_samples(model.n, rng)
     x0, v0 = initial_state(model.n, 4)
     rec = jv.simulate(model, exc, TS, x0=x0, v0=v0)
-    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, method=jv.ZeroOrderHold())
+    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, simulator=jv.ZeroOrderHold())
     assert max_rel(rec.x, zoh.x) <= SIM_EXACT
     assert max_rel(rec.v, zoh.v) <= SIM_EXACT
     # The held force is the value after the switch: the sampled force away from switches.
@@ -108,7 +108,7 @@ def test_bang_bang_off_samples_matches_exact_piecewise(name):
     assert max_rel(rec.v, v_ref) <= SIM_EXACT
     # Stepping over the switches without telling the solver would be far less accurate:
     # the zero-order hold (force frozen per sample interval) misses them by O(dt).
-    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, method=jv.ZeroOrderHold())
+    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, simulator=jv.ZeroOrderHold())
     assert max_rel(zoh.x, x_ref) > 1e-4
 
 
@@ -153,18 +153,18 @@ def test_steady_state_matches_decayed_transient():
     n = model.n
     rng = np.random.default_rng(9)
     amps, phases, omega = rng.uniform(0.5, 1.5, n), rng.uniform(0, 2 * np.pi, n), 0.7
-    rec = jv.simulate(model, jv.Harmonic(amps, omega, phases), TS, method=HARMONIC_SIM)
+    rec = jv.simulate(model, jv.Harmonic(amps, omega, phases), TS, simulator=HARMONIC_SIM)
     # a sin(wt + phi) = (a cos phi) sin wt + (a sin phi) cos wt.
     S, Cc = (amps * np.cos(phases))[None, :], (amps * np.sin(phases))[None, :]
     tail = TS >= 170.0
     basis = np.stack([np.sin(omega * TS[tail]), np.cos(omega * TS[tail])], axis=1)
-    for kind, data in (("displacement", rec.x), ("acceleration", rec.a)):
-        ss = jv.steady_state(model, jnp.array([omega]), S, Cc, kind=kind)
+    for quantity, data in (("x", rec.x), ("a", rec.a)):
+        ss = jv.steady_state(model, jnp.array([omega]), S, Cc, quantity=quantity)
         coef, *_ = np.linalg.lstsq(basis, np.asarray(data)[tail], rcond=None)
         ref = np.concatenate([coef[0], coef[1]])
         got = np.concatenate([ss.response_sin[0], ss.response_cos[0]])
-        assert np.max(np.abs(got - ref)) / np.max(np.abs(ref)) <= 1e-6, kind
-        assert ss.kind == kind
+        assert np.max(np.abs(got - ref)) / np.max(np.abs(ref)) <= 1e-6, quantity
+        assert ss.quantity == quantity
         np.testing.assert_array_equal(ss.force_sin, S)
 
 
@@ -195,7 +195,7 @@ def test_impulse_is_an_initial_velocity():
     model = jv.systems.spring_mass_chain()
     J = np.zeros(8)
     J[1] = 1.0
-    rec = jv.simulate(model, jv.Impulse(J), TS, method=jv.ZeroOrderHold())
+    rec = jv.simulate(model, jv.Impulse(J), TS, simulator=jv.ZeroOrderHold())
     np.testing.assert_array_equal(rec.f, np.zeros((2001, 8)))
     x_ref, v_ref = exact_piecewise_constant(
         model, jv.Impulse(J), TS, np.zeros(8), J / 100.0, np.array([])
@@ -210,7 +210,7 @@ def test_zero_order_hold_is_exact_for_held_samples():
     u = np.random.default_rng(10).normal(size=(2001, 8))
     exc = jv.Sampled(TS, u, interpolation="zoh")
     x0, v0 = initial_state(8, 11)
-    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, method=jv.ZeroOrderHold())
+    zoh = jv.simulate(model, exc, TS, x0=x0, v0=v0, simulator=jv.ZeroOrderHold())
     x_ref, v_ref = exact_piecewise_constant(model, exc, TS, x0, v0, TS)
     assert max_rel(zoh.x, x_ref) <= 1e-11
     assert max_rel(zoh.v, v_ref) <= 1e-11
@@ -242,8 +242,8 @@ def test_simulate_rejects_bad_input():
     with pytest.raises(ValueError, match="`v0`"):
         jv.simulate(model, exc, ts, v0=np.zeros((2, 1)))
     with pytest.raises(ValueError, match="uniformly spaced"):
-        jv.simulate(model, exc, ts**2, method=jv.ZeroOrderHold())
+        jv.simulate(model, exc, ts**2, simulator=jv.ZeroOrderHold())
     with pytest.raises(ValueError, match="force_sin"):
         jv.steady_state(model, jnp.array([0.5]), jnp.ones((2, 2)))
-    with pytest.raises(ValueError, match="kind"):
-        jv.steady_state(model, jnp.array([0.5]), jnp.ones((1, 2)), kind="velocity")
+    with pytest.raises(ValueError, match="quantity"):
+        jv.steady_state(model, jnp.array([0.5]), jnp.ones((1, 2)), quantity="v")

@@ -59,8 +59,8 @@ def _same(a, b):
 
 @pytest.mark.parametrize("method", ["explicit", "wishart"])
 def test_same_results_across_chunk_sizes(method):
-    a = _run(study(), trials=64, method=method)
-    b = _run(study(), trials=64, chunk_size=24, method=method)
+    a = _run(study(), trials=64, sampler=method)
+    b = _run(study(), trials=64, chunk_size=24, sampler=method)
     _same(a, b)  # bitwise
     assert a.method == method and a.summary["successful"] == 64
 
@@ -75,14 +75,14 @@ def test_same_results_on_one_and_two_host_devices(tmp_path):
         assert len(jax.devices()) == 2, jax.devices()
         for m in ("wishart",):
             r = jv.monte_carlo(study(), trials=64, key=jax.random.key(7), chunk_size=64,
-                               method=m, progress=False)
+                               sampler=m, progress=False)
             np.savez({str(out)!r}.replace(".npz", "_" + m + ".npz"), lam=r.eigenvalues,
                      K=r.estimates["K"], result=r.result)
     """)
     env = dict(os.environ, PYTHONPATH=SRC, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=300)
     for m in ("wishart",):  # the sharding does not depend on the method
-        one = _run(study(), trials=64, method=m)
+        one = _run(study(), trials=64, sampler=m)
         with np.load(str(out).replace(".npz", f"_{m}.npz")) as two:
             np.testing.assert_array_equal(two["result"], one.result)
             # Equal to rounding: XLA's CPU kernels may split work differently when the cores
@@ -123,10 +123,10 @@ def test_wishart_and_explicit_paths_agree_in_distribution():
     # mean and standard deviation must agree within 4.5 combined Monte Carlo standard errors.
     s = study(noise=jv.GaussianNoise(relative=0.05))
     fast = jv.monte_carlo(
-        s, trials=1024, key=jax.random.key(1), method="wishart", progress=False, chunk_size=CHUNK
+        s, trials=1024, key=jax.random.key(1), sampler="wishart", progress=False, chunk_size=CHUNK
     )
     ref = jv.monte_carlo(
-        s, trials=1024, key=jax.random.key(2), method="explicit", progress=False, chunk_size=CHUNK
+        s, trials=1024, key=jax.random.key(2), sampler="explicit", progress=False, chunk_size=CHUNK
     )
     assert fast.summary["successful"] == ref.summary["successful"] == 1024
     worst_mean = worst_std = 0.0
@@ -142,8 +142,8 @@ def test_wishart_and_explicit_paths_agree_in_distribution():
 
 
 def test_gram_path_matches_explicit_trial_by_trial():
-    a = _run(study(), trials=32, method="explicit")
-    b = _run(study(), trials=32, method="gram")
+    a = _run(study(), trials=32, sampler="explicit")
+    b = _run(study(), trials=32, sampler="gram")
     for nm in a.estimates:
         np.testing.assert_allclose(b.estimates[nm], a.estimates[nm], rtol=1e-7, atol=1e-9)
 
@@ -175,12 +175,12 @@ class SensorDropout(eqx.Module):
 def test_failed_trials_are_codes_and_the_rest_of_the_batch_is_intact():
     noise = SensorDropout(jv.GaussianNoise(relative=0.01))
     s = study(noise=noise)
-    res = _run(s, trials=32, method="auto")
+    res = _run(s, trials=32, sampler="auto")
     assert res.method == "explicit"  # a custom noise model has no exact fast path
     names = res.result_names()
     assert set(names) == {"successful", "rank_deficient"}
     assert res.summary["successful"] == names.count("successful")
-    record = jv.simulate(MODEL, EXC, TS, method=jv.ZeroOrderHold())
+    record = jv.simulate(MODEL, EXC, TS, simulator=jv.ZeroOrderHold())
     ok = [i for i, nm in enumerate(names) if nm == "successful"][:2]
     bad = [i for i, nm in enumerate(names) if nm == "rank_deficient"][:1]
     for i in ok + bad:
@@ -191,14 +191,14 @@ def test_failed_trials_are_codes_and_the_rest_of_the_batch_is_intact():
             np.testing.assert_allclose(res.estimates["K"][i], sol.model.K, rtol=1e-10)
     assert np.all(np.isfinite(res.summary["matrix_relative_error"]["K"]["quantiles"]))
     with pytest.raises(ValueError, match="not exact"):
-        _run(s, trials=8, method="wishart")
+        _run(s, trials=8, sampler="wishart")
 
 
 def test_too_few_samples_is_a_code_in_the_fast_path():
     # 4 kept samples < 9 unknowns: not_enough_samples from the fast (Wishart) path too, which
     # itself falls back to explicit noise here (fewer samples than raw columns).
     sw = jv.sweep(
-        study(), trials=16, key=KEY, record_lengths=[1.5], progress=False, method="explicit"
+        study(), trials=16, key=KEY, record_lengths=[1.5], progress=False, sampler="explicit"
     )
     assert set(sw.results[0].result_names()) == {"not_enough_samples"}
 

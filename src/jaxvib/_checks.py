@@ -1,15 +1,41 @@
 """Structural (trace-time) checks with error messages that name the argument and the fix."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+class _Unset:
+    def __repr__(self):
+        return "<unset>"
+
+
+# Default of a deprecated keyword: tells "not given" from any value, None included.
+UNSET = _Unset()
+
+
+def renamed(new_value, old_value, *, new: str, old: str, where: str, default=None):
+    """The value of a keyword argument renamed from `old` to `new` (the old spelling keeps
+    working for one release, with a DeprecationWarning)."""
+    if old_value is UNSET:
+        return default if new_value is UNSET else new_value
+    warnings.warn(
+        f"{where}: `{old}=` is deprecated and will be removed; use `{new}=`.",
+        DeprecationWarning,
+        stacklevel=3,
+    )
+    if new_value is not UNSET:
+        raise TypeError(f"{where}: give `{new}=` only (not also the deprecated `{old}=`).")
+    return old_value
 
 
 def as_float(x, name: str, *, ndim: int | None = None):
     """Convert `x` to a float64 (or complex128) JAX array, checking its rank."""
     if x is None:
         raise ValueError(f"`{name}` is required but was None.")
-    if isinstance(x, jax.core.Tracer):
+    if not concrete(x):
         arr = x
     else:
         try:
@@ -35,8 +61,30 @@ def as_float(x, name: str, *, ndim: int | None = None):
     return arr
 
 
-def concrete(x) -> bool:
-    return not isinstance(x, jax.core.Tracer)
+_LONG_QUANTITY = {"displacement": "x", "velocity": "v", "acceleration": "a"}
+
+
+def quantity_arg(quantity, kind=UNSET, *, where: str, allowed=("x", "a"), default="x") -> str:
+    """The one-letter measured quantity ("x", "v", "a") of a `quantity=` argument. The long
+    names ("displacement", ...) and the old `kind=` keyword keep working for one release,
+    with a DeprecationWarning."""
+    q = renamed(quantity, kind, new="quantity", old="kind", where=where, default=default)
+    if q in _LONG_QUANTITY:
+        warnings.warn(
+            f"{where}: quantity {q!r} is deprecated; use {_LONG_QUANTITY[q]!r}.",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        q = _LONG_QUANTITY[q]
+    if q not in allowed:
+        raise ValueError(f"{where}: `quantity` must be one of {allowed}, got {q!r}.")
+    return q
+
+
+def concrete(*xs) -> bool:
+    """True when no leaf of `xs` is a JAX tracer (we are not under a transform): the one
+    test that decides whether value checks and explanations can run."""
+    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
 
 
 def check_finite(x, name: str) -> None:

@@ -1,6 +1,7 @@
 r"""Nonresonant harmonic testing, Eqs. (22)-(23): force designs with independent amplitude
 vectors, settling times, and steady-state amplitudes extracted from sampled time histories."""
 
+import warnings
 from collections.abc import Sequence
 
 import equinox as eqx
@@ -10,11 +11,11 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _lstsq
-from ._checks import as_float, concrete
+from ._checks import UNSET, as_float, concrete, quantity_arg
 from ._lstsq import finite
 from ._model import AbstractModel
 from ._record import SteadyStateRecord, TimeRecord
-from ._solution import RESULTS
+from ._solution import RESULTS, IdentificationError, error_if_failed, message
 
 # The golden ratio's fractional part: its multiples are as evenly spread mod 1 as any
 # sequence can be (three-distance theorem), which keeps the phase design well conditioned.
@@ -112,8 +113,8 @@ class HarmonicAmplitudes(eqx.Module):
 
     - `omega`: the excitation frequency (rad/s); shape (K,) for K tests.
     - `force_sin`, `force_cos`: $S_k$, $C_k$, shape (r,) or (K, r).
-    - `response_sin`, `response_cos`: $A_k$, $B_k$ of the `kind` quantity, (n,) or (K, n).
-    - `kind`: `"displacement"` or `"acceleration"`.
+    - `response_sin`, `response_cos`: $A_k$, $B_k$ of the measured `quantity`, (n,) or (K, n).
+    - `quantity`: `"x"` (displacement) or `"a"` (acceleration).
     - `B`: the force distribution of the record(s).
     - `result`: a [`jaxvib.RESULTS`][] code: `not_enough_samples` when the settling interval
       leaves fewer samples than fitted functions, `rank_deficient` when the basis is
@@ -124,7 +125,9 @@ class HarmonicAmplitudes(eqx.Module):
       `settle` (the discarded interval, s), `n_samples` (samples used), `condition_number`
       of the basis.
 
-    `record` gives the [`jaxvib.SteadyStateRecord`][] for identification.
+    `record` gives the [`jaxvib.SteadyStateRecord`][] for identification. It does not
+    check `result`: [`jaxvib.harmonic_amplitudes`][] raises on a failed fit by default
+    (`throw=True`); with `throw=False` check `result` before identifying.
     """
 
     omega: Float[Array, "*K"]
@@ -132,26 +135,25 @@ class HarmonicAmplitudes(eqx.Module):
     force_cos: Float[Array, "*K r"]
     response_sin: Float[Array, "*K n"]
     response_cos: Float[Array, "*K n"]
-    kind: str = eqx.field(static=True)
+    quantity: str = eqx.field(static=True)
     B: Float[Array, "*K n r"]
     result: RESULTS
     stats: dict
 
     @property
-    def record(self) -> SteadyStateRecord:
-        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows.
+    def kind(self) -> str:
+        """Deprecated: `"displacement"` or `"acceleration"`; use `quantity`."""
+        warnings.warn(
+            "HarmonicAmplitudes.kind is deprecated; use .quantity ('x' or 'a').",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return {"x": "displacement", "a": "acceleration"}[self.quantity]
 
-        Outside transforms, raises `ValueError` when a fit failed (see `result`), so failed
-        amplitudes never reach an identification silently."""
-        code = self.result._value
-        if concrete(code):
-            bad = np.flatnonzero(np.atleast_1d(np.asarray(code)) != RESULTS.successful._value)
-            if bad.size:
-                first = int(np.atleast_1d(np.asarray(code))[bad[0]])
-                raise ValueError(
-                    f"The amplitude fit failed for record(s) {', '.join(str(b) for b in bad)}: "
-                    f"{RESULTS._index_to_message[first]} Check `settle` and the record length."
-                )
+    @property
+    def record(self) -> SteadyStateRecord:
+        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows (the
+        fit's `result` stays on this object)."""
         lead = lambda x, d: x[None] if x.ndim == d else x
         B = self.B if self.B.ndim == 2 else self.B[0]
         return SteadyStateRecord(
@@ -160,22 +162,13 @@ class HarmonicAmplitudes(eqx.Module):
             force_cos=lead(self.force_cos, 1),
             response_sin=lead(self.response_sin, 1),
             response_cos=lead(self.response_cos, 1),
-            kind=self.kind,
+            quantity=self.quantity,
             B=B,
         )
 
 
-def _quantity(kind: str) -> str:
-    if kind == "displacement":
-        return "x"
-    if kind == "acceleration":
-        return "a"
-    raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
-
-
-def _one(record: TimeRecord, omega, kind, settle, detrend) -> HarmonicAmplitudes:
-    q = _quantity(kind)
-    Y = getattr(record, q)
+def _one(record: TimeRecord, omega, quantity, settle, detrend) -> HarmonicAmplitudes:
+    Y = getattr(record, quantity)
     t = record.t
     start = t[0] + settle
     keep = (t >= start).astype(t.dtype)
@@ -219,7 +212,7 @@ def _one(record: TimeRecord, omega, kind, settle, detrend) -> HarmonicAmplitudes
         force_cos=theta[1, n:],
         response_sin=theta[0, :n],
         response_cos=theta[1, :n],
-        kind=kind,
+        quantity=quantity,
         B=record.B,
         result=result,
         stats=stats,
@@ -254,11 +247,13 @@ def harmonic_amplitudes(
     record,
     omega,
     *,
-    kind: str = "displacement",
+    quantity: str = UNSET,
     settle=None,
     model: AbstractModel | None = None,
     tol: float = DEFAULT_SETTLE_TOL,
     detrend: int | None = 1,
+    throw: bool = True,
+    kind: str = UNSET,
 ) -> HarmonicAmplitudes:
     r"""Steady-state amplitudes (Eq. 23) of sampled records by least-squares projection.
 
@@ -273,17 +268,21 @@ def harmonic_amplitudes(
 
     **Arguments:**
 
-    - `record`: a [`jaxvib.TimeRecord`][] with the force `f` and the response of `kind`
+    - `record`: a [`jaxvib.TimeRecord`][] with the force `f` and the response `quantity`
       (x or a); or K such records (a sequence, or one record whose arrays carry a leading
       axis K, such as `jax.vmap(simulate)` returns), one per frequency.
     - `omega`: the known excitation frequency (rad/s); (K,) for K records.
-    - `kind`: `"displacement"` (fit x) or `"acceleration"` (fit a).
+    - `quantity`: `"x"` (fit x, default) or `"a"` (fit a). (`kind="displacement"` /
+      `"acceleration"` is the deprecated spelling.)
     - `settle`: seconds to discard from the start of each record. Default: the model's
       [`jaxvib.settling_time`][] (`tol`) when `model` is given, else 0 (use everything and
       read the residual).
     - `model`: the (nominal) structure, used only for the default `settle`.
     - `tol`: transient tolerance for the default settling time.
     - `detrend`: degree of the polynomial fitted beside the harmonic (None: none).
+    - `throw`: raise when a fit failed (`IdentificationError` outside jit, naming the
+      records; an equinox runtime error inside); with `throw=False` the code is in
+      `result` (use this under `jax.vmap`).
 
     **Returns:** a [`jaxvib.HarmonicAmplitudes`][]; `.record` is the
     [`jaxvib.SteadyStateRecord`][] for `identify`. Pure JAX: jit-, vmap- and grad-able.
@@ -301,7 +300,7 @@ def harmonic_amplitudes(
     jaxvib.identify(amps.record, jaxvib.ConfigurationSpace())
     ```
     """
-    _quantity(kind)
+    q = quantity_arg(quantity, kind, where="harmonic_amplitudes")
     if detrend is not None and (not isinstance(detrend, int | np.integer) or detrend < 0):
         raise ValueError(f"`detrend` must be None or a non-negative integer, got {detrend!r}.")
     if isinstance(record, Sequence) and not isinstance(record, str):
@@ -314,10 +313,9 @@ def harmonic_amplitudes(
         raise ValueError(
             "`record` needs the measured force `f`: the amplitudes S_k, C_k are fitted from it."
         )
-    q = _quantity(kind)
     if getattr(record, q) is None:
         raise ValueError(
-            f"kind={kind!r} fits `{q}`, which the record lacks; pass the kind it measured."
+            f"quantity={q!r} fits `{q}`, which the record lacks; pass the quantity it measured."
         )
     batched = record.t.ndim == 2
     omega = as_float(omega, "omega")
@@ -339,12 +337,28 @@ def harmonic_amplitudes(
         raise ValueError(f"`settle` must be non-negative seconds, got {settle}.")
     if concrete(omega) and concrete(record.t) and concrete(settle):
         _check_sampling(np.asarray(record.t), np.asarray(omega), np.asarray(settle))
-    return _fit(record, omega, settle, kind, detrend)
+    amps = _fit(record, omega, settle, q, detrend)
+    if throw:
+        amps = _raise_if_failed(amps)
+    return amps
+
+
+def _raise_if_failed(amps: HarmonicAmplitudes) -> HarmonicAmplitudes:
+    if not concrete(amps.result):
+        return error_if_failed(amps, amps.result)
+    bad = np.flatnonzero(~np.atleast_1d(np.asarray(amps.result == RESULTS.successful)))
+    if bad.size:
+        raise IdentificationError(
+            f"harmonic_amplitudes: the amplitude fit failed for record(s) "
+            f"{', '.join(str(b) for b in bad)}: {message(amps.result)} Check `settle` and the "
+            "record length (or pass throw=False and read `result`)."
+        )
+    return amps
 
 
 @eqx.filter_jit
-def _fit(record, omega, settle, kind, detrend):
-    fit = lambda rec, w, s: _one(rec, w, kind, s, detrend)
+def _fit(record, omega, settle, quantity, detrend):
+    fit = lambda rec, w, s: _one(rec, w, quantity, s, detrend)
     if record.t.ndim == 2:
         return jax.vmap(fit, in_axes=(0, 0, 0 if settle.ndim else None))(record, omega, settle)
     return fit(record, omega, settle)

@@ -46,3 +46,12 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+qr = _one_at_a_time(lambda a: tuple(jnp.linalg.qr(a, mode="reduced")))
+eig = _one_at_a_time(lambda a: tuple(jnp.linalg.eig(a)))
+cholesky = _one_at_a_time(jnp.linalg.cholesky)
+
+
+def cond(a):
+    """2-norm condition number (largest over smallest singular value)."""
+    s = svdvals(a)
+    return s[0] / s[-1]

@@ -148,9 +148,9 @@ class StructuralModel(AbstractModel):
         r"""Undamped modes: `(omega, E)` with $E^T M E = I$ and
         $E^T K E = \mathrm{diag}(\omega^2)$ (Eqs. 34-35), omega ascending in rad/s.
         Rigid-body modes have omega = 0."""
-        L = jnp.linalg.cholesky(self.M)
+        L = _linalg.cholesky(self.M)
         Kt = jsl.solve_triangular(L, jsl.solve_triangular(L, self.K, lower=True).T, lower=True)
-        w2, V = jnp.linalg.eigh((Kt + Kt.T) / 2)
+        w2, V = _linalg.eigh((Kt + Kt.T) / 2)
         E = jsl.solve_triangular(L.T, V, lower=False)
         return jnp.sqrt(jnp.clip(w2, 0.0)), E
 
@@ -161,7 +161,7 @@ class StructuralModel(AbstractModel):
         Through the symmetric-definite eigenproblem when M is positive definite; otherwise
         (identified models) from the real parts of eig(M^-1 K), clipped at 0."""
         w = self.modes()[0]
-        w2 = jnp.sort(jnp.linalg.eigvals(self.mass_solve(self.K)).real)
+        w2 = jnp.sort(_linalg.eigvals(self.mass_solve(self.K)).real)
         general = jnp.sqrt(jnp.clip(w2, 0.0))
         return jnp.where(jnp.all(jnp.isfinite(w)), w, general)
 
@@ -170,7 +170,7 @@ class StructuralModel(AbstractModel):
         """Damped eigenvalues and state-space eigenvectors [a; lambda a] (Eq. 56), sorted as
         `eigenvalues()`. Eigenvectors are scaled to unit 2-norm."""
         A, _ = self.state_space()
-        lam, V = jnp.linalg.eig(A)
+        lam, V = _linalg.eig(A)
         order = jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
         return lam[order], V[:, order]
 
@@ -218,5 +218,5 @@ class StateSpaceModel(AbstractModel):
     @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
         """sqrt of the eigenvalues of M^-1 K (real parts, clipped at 0), ascending."""
-        w2 = jnp.sort(jnp.linalg.eigvals(self.MinvK).real)
+        w2 = jnp.sort(_linalg.eigvals(self.MinvK).real)
         return jnp.sqrt(jnp.clip(w2, 0.0))

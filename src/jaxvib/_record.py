@@ -1,11 +1,13 @@
 """Measured data: transient time records and harmonic steady-state records."""
 
+import warnings
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, check_times, concrete
+from ._checks import UNSET, as_float, check_finite, check_times, concrete, quantity_arg
 
 
 class TimeRecord(eqx.Module):
@@ -153,7 +155,8 @@ class SteadyStateRecord(eqx.Module):
     - `omega`: (K,) excitation frequencies (rad/s).
     - `force_sin`, `force_cos`: (K, r) force amplitudes S_k, C_k.
     - `response_sin`, `response_cos`: (K, n) response amplitudes A_k, B_k.
-    - `kind`: `"displacement"` or `"acceleration"`: what the response amplitudes are.
+    - `quantity`: `"x"` (displacement) or `"a"` (acceleration): what the response
+      amplitudes are. (`kind="displacement"`/`"acceleration"` is the deprecated spelling.)
     - `B`: (n, r) force distribution, default the identity.
     """
 
@@ -162,7 +165,7 @@ class SteadyStateRecord(eqx.Module):
     force_cos: Float[Array, "K r"]
     response_sin: Float[Array, "K n"]
     response_cos: Float[Array, "K n"]
-    kind: str = eqx.field(static=True)
+    quantity: str = eqx.field(static=True)
     B: Float[Array, "n r"]
 
     def __init__(
@@ -172,11 +175,12 @@ class SteadyStateRecord(eqx.Module):
         force_cos,
         response_sin,
         response_cos,
-        kind: str = "displacement",
+        quantity: str = UNSET,
         B=None,
+        *,
+        kind: str = UNSET,
     ):
-        if kind not in ("displacement", "acceleration"):
-            raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
+        quantity = quantity_arg(quantity, kind, where="SteadyStateRecord")
         omega = as_float(omega, "omega", ndim=1)
         K = omega.shape[0]
         check_finite(omega, "omega")
@@ -213,8 +217,18 @@ class SteadyStateRecord(eqx.Module):
         self.omega = omega
         self.force_sin, self.force_cos = arrs["force_sin"], arrs["force_cos"]
         self.response_sin, self.response_cos = arrs["response_sin"], arrs["response_cos"]
-        self.kind = kind
+        self.quantity = quantity
         self.B = B
+
+    @property
+    def kind(self) -> str:
+        """Deprecated: `"displacement"` or `"acceleration"`; use `quantity` ("x" or "a")."""
+        warnings.warn(
+            "SteadyStateRecord.kind is deprecated; use .quantity ('x' or 'a').",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return {"x": "displacement", "a": "acceleration"}[self.quantity]
 
     @property
     def n(self) -> int:

@@ -11,7 +11,16 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, check_times, concrete
+from . import _linalg
+from ._checks import (
+    UNSET,
+    as_float,
+    check_finite,
+    check_times,
+    concrete,
+    quantity_arg,
+    renamed,
+)
 from ._excitation import AbstractExcitation
 from ._model import StructuralModel
 from ._record import SteadyStateRecord, TimeRecord
@@ -193,7 +202,8 @@ def simulate(
     *,
     x0=None,
     v0=None,
-    method: AbstractSimulator = Diffrax(),
+    simulator: AbstractSimulator = UNSET,
+    method: AbstractSimulator = UNSET,
 ) -> TimeRecord:
     r"""Transient response of Eq. (1), $M\ddot x + C\dot x + Kx = B f(t)$, sampled at `ts`.
 
@@ -207,7 +217,8 @@ def simulate(
       $M^{-1}BJ$ to the initial velocity).
     - `ts`: (m,) increasing sample times; the simulation starts at `ts[0]`.
     - `x0`, `v0`: initial displacement and velocity (default zero).
-    - `method`: `Diffrax()` (default, adaptive, any excitation) or `ZeroOrderHold()`.
+    - `simulator`: `Diffrax()` (default, adaptive, any excitation) or `ZeroOrderHold()`.
+      (`method=` is the deprecated spelling.)
 
     **Returns:** a [`jaxvib.TimeRecord`][] with `t, x, v, a, f, B`.
 
@@ -218,6 +229,14 @@ def simulate(
     rec = jaxvib.simulate(model, jaxvib.Harmonic(jnp.ones(8), 0.5), jnp.linspace(0, 200, 2001))
     ```
     """
+    simulator = renamed(
+        simulator, method, new="simulator", old="method", where="simulate", default=Diffrax()
+    )
+    if not isinstance(simulator, AbstractSimulator):
+        raise TypeError(
+            "`simulator` must be jaxvib.Diffrax(...) or jaxvib.ZeroOrderHold(), got "
+            f"{type(simulator).__name__}."
+        )
     if not isinstance(model, StructuralModel):
         raise TypeError(f"`model` must be a StructuralModel, got {type(model).__name__}.")
     if not isinstance(excitation, AbstractExcitation):
@@ -232,7 +251,7 @@ def simulate(
         )
     ts_given = ts
     ts = as_float(ts, "ts", ndim=1)
-    if not concrete(ts) and not isinstance(ts_given, jax.core.Tracer):
+    if not concrete(ts) and concrete(ts_given):
         # Known times (e.g. a numpy array closed over by an outer jit): integrate on a
         # float64 numpy copy so the step budget and the switching instants stay concrete.
         ts = np.asarray(ts_given, dtype=np.float64)
@@ -247,7 +266,7 @@ def simulate(
     J = excitation.initial_velocity_impulse()
     if J is not None:
         v0 = v0 + model.mass_solve(model.B @ J)
-    x, v, f = method.integrate(model, excitation, ts, x0, v0)
+    x, v, f = simulator.integrate(model, excitation, ts, x0, v0)
     ts = jnp.asarray(ts)
     return TimeRecord(t=ts, x=x, v=v, a=_acceleration(model, x, v, f), f=f, B=model.B)
 
@@ -269,13 +288,20 @@ def _receptance(model, w):
         - (w**2)[:, None, None] * model.M[None]
         + 1j * w[:, None, None] * model.C[None]
     )
-    return jnp.linalg.solve(
+    # One frequency at a time (the batched LAPACK kernel can deadlock; see _linalg).
+    return jax.vmap(_linalg.solve)(
         Z, jnp.broadcast_to(model.B.astype(Z.dtype), (w.shape[0],) + model.B.shape)
     )
 
 
 def steady_state(
-    model: StructuralModel, omega, force_sin, force_cos=None, *, kind: str = "displacement"
+    model: StructuralModel,
+    omega,
+    force_sin,
+    force_cos=None,
+    *,
+    quantity: str = UNSET,
+    kind: str = UNSET,
 ) -> SteadyStateRecord:
     r"""Harmonic steady-state amplitudes of Eq. (23) from the complex frequency response.
 
@@ -285,7 +311,8 @@ def steady_state(
     $B_k = \mathrm{Re}X$. Acceleration amplitudes are $-\omega_k^2$ times these.
 
     **Arguments:** `model`; `omega` (K,) rad/s; `force_sin`, `force_cos` (K, r) (cos default
-    zero); `kind` `"displacement"` or `"acceleration"`.
+    zero); `quantity` `"x"` (displacement, default) or `"a"` (acceleration); `kind=` with
+    `"displacement"`/`"acceleration"` is the deprecated spelling.
 
     **Returns:** a [`jaxvib.SteadyStateRecord`][].
     """
@@ -299,16 +326,15 @@ def steady_state(
             f"`force_sin`/`force_cos` must be (K, r) = ({omega.shape[0]}, {model.r}), got "
             f"{S.shape} and {Cc.shape}."
         )
-    if kind not in ("displacement", "acceleration"):
-        raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
-    A, Bc = _steady_amplitudes(model, omega, S, Cc, kind == "acceleration")
+    quantity = quantity_arg(quantity, kind, where="steady_state")
+    A, Bc = _steady_amplitudes(model, omega, S, Cc, quantity == "a")
     return SteadyStateRecord(
         omega=omega,
         force_sin=S,
         force_cos=Cc,
         response_sin=A,
         response_cos=Bc,
-        kind=kind,
+        quantity=quantity,
         B=model.B,
     )
 

@@ -3,8 +3,9 @@
 from typing import Any
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
+import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
 
 
@@ -34,6 +35,15 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    modes_not_independent = (
+        "The measured modal matrix is singular or ill-conditioned: the free response does "
+        "not show every mode independently. Start it from an impulse or initial state that "
+        "moves every mode, and measure every DOF."
+    )
+    mode_not_forced = (
+        "A mode does not respond to the forced excitation, so its modal mass (scale) is "
+        "undetermined: force it at another location or with other frequency content."
+    )
 
 
 class IdentificationError(ValueError):
@@ -66,13 +76,32 @@ class Identification(eqx.Module):
     uncertainty: Any = None
 
 
-def is_concrete(*xs) -> bool:
-    """True when none of the leaves of `xs` is a JAX tracer (we are not under a transform)."""
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+def failure(result: RESULTS) -> RESULTS:
+    """The first failing element of a concrete (possibly batched) result, as a scalar
+    item; `RESULTS.successful` when every element succeeded."""
+    ok = np.atleast_1d(np.asarray(result == RESULTS.successful))
+    if ok.all():
+        return RESULTS.successful
+    i = int(np.flatnonzero(~ok.ravel())[0])
+    return jax.tree_util.tree_map(lambda v: jnp.ravel(jnp.asarray(v))[i], result)
+
+
+def message(result: RESULTS) -> str:
+    """The message of `failure(result)` (concrete results only)."""
+    return RESULTS[failure(result)]
+
+
+def code(result: RESULTS) -> jax.Array:
+    """The integer code of a result (0 = successful), for per-trial arrays such as
+    `MonteCarloResult.result`. The one place that reads the enumeration's integer."""
+    return result._value
+
+
+def code_names() -> dict[int, str]:
+    """{integer code: item name} of every RESULTS item (for summaries of codes)."""
+    return {int(code(item)): name for name, item in RESULTS._name_to_item.items()}
 
 
 def error_if_failed(x, result: RESULTS):
     """Raise the message of `result` at run time (jit-safe) unless it is successful."""
-    return eqxi.branched_error_if(
-        x, result != RESULTS.successful, result._value, RESULTS._index_to_message
-    )
+    return result.error_if(x, result != RESULTS.successful)

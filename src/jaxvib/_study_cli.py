@@ -69,7 +69,11 @@ def build(config: dict):
         model=model, excitation=excitation, ts=ts, noise=noise, identifier=identifier, simulator=sim
     )
     s = config.get("study", {})
-    opts = {"trials": int(s.get("trials", 1000)), "method": s.get("method", "auto")}
+    # `sampler` (the TOML key `method` is the older spelling)
+    opts = {
+        "trials": int(s.get("trials", 1000)),
+        "sampler": s.get("sampler", s.get("method", "auto")),
+    }
     if "chunk_size" in s:
         opts["chunk_size"] = int(s["chunk_size"])
     grid = {

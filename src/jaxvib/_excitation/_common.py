@@ -1,8 +1,7 @@
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._checks import as_float
+from .._checks import as_float, concrete
 
 
 def channel_array(value, name: str, r: int | None = None):
@@ -25,6 +24,6 @@ def channel_array(value, name: str, r: int | None = None):
 
 
 def concrete_or_none(x):
-    if isinstance(x, jax.core.Tracer):
+    if not concrete(x):
         return None
     return np.asarray(x)

@@ -13,6 +13,8 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float, Int
 
+from .. import _linalg
+
 # Dropped terms are noise when their energy is within NOISE_Z standard deviations of
 # white noise at the floor's level (a chi-square bound).
 NOISE_Z = 3.0
@@ -148,7 +150,7 @@ def fit(
     sw = jnp.sqrt(w)
     Phi = basis(tau, N_max) * sw[:, None]
     yw = y * sw[:, None]
-    Q, R = jnp.linalg.qr(Phi, mode="reduced")
+    Q, R = _linalg.qr(Phi)
     g = Q.T @ yw  # (N_max, c)
     # ||residual||^2 with N terms = floor + the energy of the dropped terms N..N_max-1:
     # tail sums of g^2, free of the cancellation in ||y||^2 - sum(g^2).

@@ -3,7 +3,7 @@ channels, and what to do."""
 
 import numpy as np
 
-from .._solution import RESULTS
+from .._solution import RESULTS, failure
 
 
 def unexcited_dofs(rows, quantities=("x", "v", "a"), tol=1e-12) -> list[int]:
@@ -76,13 +76,13 @@ def explain_regression(
     `needs_forces`: the number of independent DOF force patterns the method needs (n for
     configuration space without known mass), or None.
     """
-    code = int(np.max(np.asarray(solution.result._value)))
+    code = failure(solution.result)
     st = {k: np.asarray(v) for k, v in solution.stats.items()}
     p = int(st["unknowns"])
     m = int(st["n_samples"])
-    msg = [f"{who}: {RESULTS._index_to_message[code]}"]
+    msg = [f"{who}: {RESULTS[code]}"]
     steady = getattr(rows, "steady", False)
-    if code == RESULTS.not_enough_samples._value:
+    if code == RESULTS.not_enough_samples:
         if steady:
             # Each frequency gives a sine and a cosine row (times n for symmetric unknowns).
             per_row = max(1, Z.shape[0] // max(rows.m, 1))
@@ -99,7 +99,7 @@ def explain_regression(
                 f"equations: record at least {need} samples (a longer record or faster sampling)."
             )
         return " ".join(msg)
-    if code == RESULTS.nonfinite_data._value:
+    if code == RESULTS.nonfinite_data:
         return " ".join(msg)
     F = None if rows.f is None else np.asarray(rows.f)
     steady_forces_ok = True

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 import equinox as eqx
 import numpy as np
 
+from .._checks import UNSET, renamed
 from .._excitation import AbstractExcitation
 from .._model import StructuralModel
 from .._simulate import AbstractSimulator, Diffrax, ZeroOrderHold, simulate
@@ -41,9 +42,9 @@ class Identifiability(eqx.Module):
 
 
 @eqx.filter_jit
-def _simulate_zoh(model, excitation, ts, method):
+def _simulate_zoh(model, excitation, ts, simulator):
     # Compiled once per shape and excitation type, so planning many placements is cheap.
-    return simulate(model, excitation, ts, method=method)
+    return simulate(model, excitation, ts, simulator=simulator)
 
 
 def _uncontrollable(model: StructuralModel, tol: float = 1e-7) -> np.ndarray:
@@ -81,8 +82,9 @@ def identifiability(
     identifier: AbstractIdentifier | None = None,
     *,
     B=None,
-    method: AbstractSimulator | None = None,
+    simulator: AbstractSimulator | None = UNSET,
     max_condition: float = 1e8,
+    method: AbstractSimulator | None = UNSET,
 ) -> Identifiability:
     r"""Plan a test: can `identifier` recover `model` from forces at `B` with this waveform?
 
@@ -103,7 +105,7 @@ def identifiability(
     - `ts`: (m,) sample times of each test.
     - `identifier`: default `ConfigurationSpace()`.
     - `B`: (n, r) force locations to try instead of `model.B`.
-    - `method`: simulator; default `ZeroOrderHold()` on a uniform grid (fast, and exact for
+    - `simulator` (deprecated spelling `method=`): default `ZeroOrderHold()` on a uniform grid (fast, and exact for
       the held input), else `Diffrax()`.
     - `max_condition`: condition numbers above this count as `"ill-conditioned"`.
 
@@ -132,17 +134,20 @@ def identifiability(
         if isinstance(excitation, Sequence) and not isinstance(excitation, AbstractExcitation)
         else [excitation]
     )
+    method = renamed(
+        simulator, method, new="simulator", old="method", where="identifiability", default=None
+    )
     if method is None:
         d = np.diff(np.asarray(ts, dtype=float))
         method = ZeroOrderHold() if d.size and np.allclose(d, d[0], rtol=1e-9) else Diffrax()
     sim = _simulate_zoh if isinstance(method, ZeroOrderHold) else simulate
-    records = [sim(model, e, ts, method=method) for e in excitations]
+    records = [sim(model, e, ts, simulator=method) for e in excitations]
     data = records[0] if len(records) == 1 else records
     sol = identify(data, identifier, throw=False)
     st = {k: np.asarray(v) for k, v in sol.stats.items()}
     rank, unknowns = int(st["rank"]), int(st["unknowns"])
     cond = float(st["condition_number"])
-    ok = bool(np.all(np.asarray(sol.result._value) == RESULTS.successful._value))
+    ok = bool(np.all(np.asarray(sol.result == RESULTS.successful)))
     bad = _uncontrollable(model)
     scale = float(np.max(np.abs(np.linalg.eigvals(np.asarray(model.state_space()[0])))))
     controllable = bad.size == 0

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._checks import concrete
 from .._record import SteadyStateRecord, TimeRecord
-from .._solution import is_concrete
 
 
 class Rows(eqx.Module):
@@ -45,7 +45,7 @@ def _steady_rows(rec: SteadyStateRecord) -> Rows:
     # cosine rows, of the harmonic components of x, v, a and f.
     w = rec.omega[:, None]
     A, Bc = rec.response_sin, rec.response_cos
-    if rec.kind == "displacement":
+    if rec.quantity == "x":
         x = jnp.concatenate([A, Bc])
         v = jnp.concatenate([-w * Bc, w * A])
         a = jnp.concatenate([-(w**2) * A, -(w**2) * Bc])
@@ -91,7 +91,7 @@ def as_rows(data) -> Rows:
                     f"(B shapes {sorted(shapes)}); pad B with zero columns to a common set."
                 )
             B = Bs[0]
-            if is_concrete(*Bs) and not all(np.array_equal(b, B) for b in Bs):
+            if concrete(*Bs) and not all(np.array_equal(b, B) for b in Bs):
                 raise ValueError(
                     "Records stacked in one regression must share B; use one B that covers "
                     "every force location (zero forces where a test does not drive)."

@@ -6,7 +6,8 @@ import equinox as eqx
 import numpy as np
 from jaxtyping import Array
 
-from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, is_concrete
+from .._checks import concrete
+from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, message
 
 if TYPE_CHECKING:
     from .._model import StructuralModel
@@ -120,8 +121,8 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
         )
     sol = eqx.filter_jit(_fit)(data, identifier)
     if throw:
-        if is_concrete(sol.result._value):
-            if not bool(np.all(np.asarray(sol.result._value) == RESULTS.successful._value)):
+        if concrete(sol.result):
+            if not bool(np.all(np.asarray(sol.result == RESULTS.successful))):
                 raise IdentificationError(identifier.explain(data, sol))
         else:
             sol = error_if_failed(sol, sol.result)
@@ -134,8 +135,7 @@ def _fit(data, identifier):
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):
     """Explain a least-squares failure from the stats, naming the DOFs/unknowns involved."""
-    code = int(np.max(np.asarray(solution.result._value)))
-    base = RESULTS._index_to_message[code]
+    base = message(solution.result)
     st = {k: np.asarray(v) for k, v in solution.stats.items()}
     lines = [f"{who}: {base}"]
     if "rank" in st and "unknowns" in st:

@@ -4,18 +4,31 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _lstsq
+from .. import _linalg, _lstsq
+from .._checks import quantity_arg
 from .._lstsq import finite
 from .._model import StateSpaceModel
 from .._record import TimeRecord
-from .._solution import RESULTS, Identification
+from .._solution import RESULTS, Identification, failure
 from . import _chebyshev as cheb
 from ._diagnose import explain_regression
 from ._rows import Rows
 from .base import AbstractIdentifier
 
-_QUANTITIES = ("acceleration", "velocity", "displacement")
+_QUANTITIES = ("acceleration", "velocity", "displacement")  # internal names
 _FIELD = {"acceleration": "a", "velocity": "v", "displacement": "x"}
+_LONG = {v: k for k, v in _FIELD.items()}
+
+
+def _short_quantity(q):
+    # `quantity` is "a", "v" or "x" (the long names keep working, with a warning).
+    if q is None or not isinstance(q, str):
+        return q
+    if q in _LONG:
+        return q
+    return quantity_arg(q, where="Chebyshev", allowed=("a", "v", "x"))
+
+
 # Singular values of the identified M^-1 K below this fraction of the largest count as
 # zero when Eqs. (20)-(21) are solved for the initial conditions (rigid-body modes).
 DEFAULT_IC_RCOND = 1e-8
@@ -88,7 +101,8 @@ class Chebyshev(AbstractIdentifier):
 
     - `degree`: a fixed (static) polynomial degree N - 1, or None (automatic).
     - `max_degree`: the largest degree tried (static); default from the number of samples.
-    - `quantity`: `"acceleration"`, `"velocity"` or `"displacement"`, or None.
+    - `quantity`: `"a"`, `"v"` or `"x"`, or None (inferred). The long names
+      `"acceleration"`, `"velocity"`, `"displacement"` are deprecated spellings.
     - `tol`: optionally, the largest acceptable expansion residual (e.g. 1e-10 for exact
       data); a larger residual gives `RESULTS.series_not_converged`.
     - `rcond`: rank threshold of the regression (see `StateSpace`).
@@ -112,7 +126,7 @@ class Chebyshev(AbstractIdentifier):
 
     degree: int | None = eqx.field(static=True, default=None)
     max_degree: int | None = eqx.field(static=True, default=None)
-    quantity: str | None = eqx.field(static=True, default=None)
+    quantity: str | None = eqx.field(static=True, default=None, converter=_short_quantity)
     tol: float | None = eqx.field(static=True, default=None)
     rcond: float | None = eqx.field(static=True, default=None)
     ic_rcond: float = eqx.field(static=True, default=DEFAULT_IC_RCOND)
@@ -143,9 +157,7 @@ class Chebyshev(AbstractIdentifier):
     def min_samples(self, n: int, r: int) -> int:
         # Columns of Eq. (19): y, y1, f and the integration constants (two for
         # accelerations, the default assumption when `quantity` is inferred).
-        constants = {"acceleration": 2, "velocity": 1, "displacement": 0}[
-            self.quantity or "acceleration"
-        ]
+        constants = {"a": 2, "v": 1, "x": 0}[self.quantity or "a"]
         return 2 * n + r + constants
 
     def __check_init__(self):
@@ -153,9 +165,9 @@ class Chebyshev(AbstractIdentifier):
             val = getattr(self, name)
             if val is not None and (not isinstance(val, int | np.integer) or val < 0):
                 raise ValueError(f"`{name}` must be a non-negative int or None, got {val!r}.")
-        if self.quantity is not None and self.quantity not in _QUANTITIES:
+        if self.quantity is not None and self.quantity not in _LONG:
             raise ValueError(
-                f"`quantity` must be one of {_QUANTITIES} or None, got {self.quantity!r}."
+                f"`quantity` must be one of ('a', 'v', 'x') or None, got {self.quantity!r}."
             )
         if not 0 <= self.edge < 0.5:
             raise ValueError(f"`edge` must be in [0, 0.5), got {self.edge!r}.")
@@ -172,10 +184,11 @@ class Chebyshev(AbstractIdentifier):
 
     def _which(self, rec: TimeRecord) -> str:
         if self.quantity is not None:
-            q = self.quantity
+            q = _LONG[self.quantity]
             if getattr(rec, _FIELD[q]) is None:
                 raise ValueError(
-                    f"Chebyshev(quantity={q!r}) needs `{_FIELD[q]}` in the record; it is missing."
+                    f"Chebyshev(quantity={self.quantity!r}) needs `{_FIELD[q]}` in the record; "
+                    "it is missing."
                 )
             return q
         for q in _QUANTITIES:
@@ -265,7 +278,7 @@ class Chebyshev(AbstractIdentifier):
         MinvK, MinvC = -P[:n].T, -P[n : 2 * n].T
         D1 = P[2 * n : 2 * n + r].T if r else jnp.zeros((n, 0))
         # Eqs. (20)-(21) by a pseudo-inverse of M^-1 K (singular with rigid-body modes).
-        U_, sv, Vt = jnp.linalg.svd(MinvK)
+        U_, sv, Vt = _linalg.svd(MinvK)
         live = sv > self.ic_rcond * sv[0]
         inv = jnp.where(live, 1.0 / jnp.where(live, sv, 1.0), 0.0)
         pinv = lambda b: Vt.T @ (inv * (U_.T @ b))
@@ -306,15 +319,15 @@ class Chebyshev(AbstractIdentifier):
     def explain(self, data, solution) -> str:
         rec = self._record(data)
         q = self._which(rec)
-        code = int(np.max(np.asarray(solution.result._value)))
-        if code == RESULTS.series_not_converged._value:
+        code = failure(solution.result)
+        if code == RESULTS.series_not_converged:
             st = solution.stats
             res = float(np.max(np.asarray(st["expansion_residual"])))
             deg = int(np.max(np.asarray(st["degree"])))
             top = int(np.max(np.asarray(st["max_degree"])))
             by = np.asarray(st["residual_by_degree"]).reshape(-1, top + 1)[0]
             return (
-                f"Chebyshev: {RESULTS._index_to_message[code]} The {q} series leaves a "
+                f"Chebyshev: {RESULTS[code]} The {q} series leaves a "
                 f"relative RMS residual of {res:.3g} at degree {deg} (max_degree {top}; "
                 f"{by[top // 2]:.3g} at degree {top // 2}, {by[top]:.3g} at degree {top}): "
                 "it is still falling, so the signal is not resolved, which happens with "

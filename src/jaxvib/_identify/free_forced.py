@@ -1,5 +1,6 @@
 """Identification from free plus forced response, Eqs. (39)-(61)."""
 
+import warnings
 from typing import ClassVar
 
 import equinox as eqx
@@ -8,12 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .._checks import as_float
+from .. import _linalg
+from .._checks import UNSET, as_float, renamed
+from .._lstsq import finite
 from .._modal.fit import fit_damped_modes
 from .._modal.spectral import spectral_peaks
 from .._model import StructuralModel
 from .._record import TimeRecord
-from .._solution import RESULTS, Identification
+from .._solution import RESULTS, Identification, failure
 from ._rows import as_rows
 from .base import AbstractIdentifier
 
@@ -23,8 +26,8 @@ _MODES_MAX_CONDITION = 1e12
 
 def _sandwich(E, D):
     # E^-T D E^-1 by two solves with E^T (no inverse): Y = E^-T D, then (E^-T Y^T)^T.
-    Y = jnp.linalg.solve(E.T, D)
-    return jnp.linalg.solve(E.T, Y.T).T
+    Y = _linalg.solve(E.T, D)
+    return _linalg.solve(E.T, Y.T).T
 
 
 def _weighted_scalar_lstsq(q, h, w):
@@ -48,7 +51,7 @@ class FreeForced(AbstractIdentifier):
 
     **Undamped** (`damped=False`, Eqs. 39-50): the free response is fitted by Eq. (46); each
     mode shape $e_i$ is the common direction of its cosine and sine amplitudes, normalised
-    to the a priori mass when `prior_mass` is given (Eq. 36). In modal coordinates
+    to the a priori mass when `known_mass` is given (Eq. 36). In modal coordinates
     $\eta = E^{-1}x$ (Eq. 48) the forced response obeys Eq. (47),
     $M_m(i)(\ddot\eta_i + \omega_i^2\eta_i) = (E^T f)_i$ with $K_m = [\omega^2]M_m$ (Eq. 44
     as corrected): n scalar linear least-squares problems for the n modal masses. Then
@@ -77,7 +80,8 @@ class FreeForced(AbstractIdentifier):
 
     - `damped`: fit Eq. (58) and identify C (default), or the undamped Eqs. (39)-(50).
     - `impulse`: the known impulse of the free response (see Scale), or None.
-    - `prior_mass`: a priori mass for normalising the measured modes (undamped), or None.
+    - `known_mass`: a priori mass for normalising the measured modes (undamped), or None
+      (`prior_mass=` is the deprecated spelling).
     - `estimate`: `"gauss_newton"` (default: the ERA start refined by Gauss-Newton) or
       `"fft"` (frequencies and shapes from the spectrum peaks only, as the paper's
       finite-Fourier-transform comparison in Example 1).
@@ -96,15 +100,50 @@ class FreeForced(AbstractIdentifier):
 
     damped: bool = eqx.field(static=True, default=True)
     impulse: jax.Array | None = None
-    prior_mass: jax.Array | None = None
+    known_mass: jax.Array | None = None
     estimate: str = eqx.field(static=True, default="gauss_newton")
     solver: optx.AbstractLeastSquaresSolver | None = None
     max_steps: int = eqx.field(static=True, default=100)
+
+    def __init__(
+        self,
+        damped: bool = True,
+        impulse=None,
+        known_mass=UNSET,
+        estimate: str = "gauss_newton",
+        solver=None,
+        max_steps: int = 100,
+        *,
+        prior_mass=UNSET,
+    ):
+        self.damped = damped
+        self.impulse = impulse
+        self.known_mass = renamed(
+            known_mass, prior_mass, new="known_mass", old="prior_mass", where="FreeForced"
+        )
+        self.estimate = estimate
+        self.solver = solver
+        self.max_steps = max_steps
+
+    @property
+    def prior_mass(self):
+        """Deprecated spelling of `known_mass`."""
+        warnings.warn(
+            "FreeForced.prior_mass is deprecated; use .known_mass.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.known_mass
 
     cli_name: ClassVar[str] = "free-forced"
     cli_requires: ClassVar[tuple[str, ...]] = ("x",)
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = (
+        "residual_norm",
+        "rank",
+        "unknowns",
+        "condition_number",
+        "n_samples",
         "fit_iterations",
         "modal_masses",
         "eigenvalues",
@@ -184,20 +223,36 @@ class FreeForced(AbstractIdentifier):
         n = free.n
         modes, fit_result, stats = self._modes(free)
         if self.damped:
-            M, C, K, scale_stats, E_cond = self._damped(modes, free, forced)
+            M, C, K, scale_stats, E = self._damped(modes, free, forced)
         else:
-            M, C, K, scale_stats, E_cond = self._undamped(modes, free, forced)
+            M, C, K, scale_stats, E = self._undamped(modes, free, forced)
         stats.update(scale_stats)
-        stats["eigenvalues"] = modes.eigenvalues()
+        stats["eigenvalues"] = modes.eigenvalues()  # 2n, as models report them
+        # The measured modal matrix E decides identifiability: its rank (singular values
+        # above 1/_MODES_MAX_CONDITION of the largest) out of its columns.
+        s = _linalg.svdvals(E)
+        tiny = jnp.finfo(s.dtype).tiny
+        E_cond = jnp.where(jnp.all(jnp.isfinite(s)), s[0] / jnp.maximum(s[-1], tiny), jnp.inf)
         stats["modes_condition_number"] = E_cond
+        stats["condition_number"] = E_cond
+        stats["rank"] = jnp.sum(s > s[0] / _MODES_MAX_CONDITION)
+        stats["unknowns"] = jnp.asarray(E.shape[1])
+        main = free if forced is None else forced
+        stats["n_samples"] = jnp.sum(as_rows(main).w > 0)
+        nan = jnp.asarray(jnp.nan)
+        stats["residual_norm"] = stats.get("forced_residual", stats.get("fit_residual", nan))
         ok_scale = jnp.all(jnp.isfinite(stats["modal_masses"]))
-        finite = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(K)) & jnp.all(jnp.isfinite(C))
-        result = RESULTS.where(
-            ok_scale & finite & (E_cond < _MODES_MAX_CONDITION),
-            RESULTS.successful,
-            RESULTS.rank_deficient,
-        )
+        mats_ok = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(K)) & jnp.all(jnp.isfinite(C))
+        ok_modes = E_cond < _MODES_MAX_CONDITION
+        # Priority: the modes themselves, then their scale, then anything else non-finite.
+        result = RESULTS.where(mats_ok, RESULTS.successful, RESULTS.modes_not_independent)
+        result = RESULTS.where(ok_scale, result, RESULTS.mode_not_forced)
+        result = RESULTS.where(ok_modes, result, RESULTS.modes_not_independent)
         result = RESULTS.where(fit_result == RESULTS.successful, result, fit_result)
+        data_ok = finite(
+            free.x, *(() if forced is None else (forced.x, forced.v, forced.a, forced.f))
+        )
+        result = RESULTS.where(data_ok, result, RESULTS.nonfinite_data)
         B = jnp.eye(n) if forced is None or forced.B is None else forced.B
         return Identification(
             model=StructuralModel(M=M, C=C, K=K, B=B, check=False), result=result, stats=stats
@@ -218,10 +273,10 @@ class FreeForced(AbstractIdentifier):
         # Eq. (46): both amplitude vectors of mode i are multiples of e_i; take their
         # common direction (leading left singular vector of [C_i, S_i]).
         CS = jnp.stack([modes.C.T, modes.S.T], axis=2)  # (k, p, 2)
-        U, _, _ = jnp.linalg.svd(CS, full_matrices=False)
+        U, _, _ = jax.vmap(_linalg.svd)(CS)  # one mode at a time
         E = U[:, :, 0].T  # (p, k)
-        if self.prior_mass is not None:
-            MA = as_float(self.prior_mass, "prior_mass")
+        if self.known_mass is not None:
+            MA = as_float(self.known_mass, "known_mass")
             E = E / jnp.sqrt(jnp.einsum("ik,ij,jk->k", E, MA, E))[None, :]
         w2 = modes.omega**2
         if self.impulse is not None:
@@ -231,8 +286,8 @@ class FreeForced(AbstractIdentifier):
             st = {"modal_masses": Mm}
         if forced is not None:
             rows = as_rows(forced)
-            eta = jnp.linalg.solve(E, rows.x.T)  # Eq. (48b)
-            eta_dd = jnp.linalg.solve(E, rows.a.T)  # Eq. (48a)
+            eta = _linalg.solve(E, rows.x.T)  # Eq. (48b)
+            eta_dd = _linalg.solve(E, rows.a.T)  # Eq. (48a)
             h = E.T @ rows.forces().T
             q = eta_dd + w2[:, None] * eta
             Mm_f, rel = _weighted_scalar_lstsq(q, h, rows.w)
@@ -247,11 +302,11 @@ class FreeForced(AbstractIdentifier):
         M = _sandwich(E, jnp.diag(Mm))
         K = _sandwich(E, jnp.diag(w2 * Mm))
         M, K = (M + M.T) / 2, (K + K.T) / 2
-        return M, jnp.zeros((n, n)), K, st, jnp.linalg.cond(E)
+        return M, jnp.zeros((n, n)), K, st, E
 
     def _damped(self, modes, free, forced):
         n = free.n
-        lam = modes.eigenvalues()
+        lam = -modes.alpha + 1j * modes.omega  # one per conjugate pair (Eq. 57)
         a = modes.mode_shapes()  # (p, k)
         # Eq. (56): e_i = [a_i; lambda_i a_i], the modes then their conjugates.
         top = jnp.concatenate([a, jnp.conj(a)], axis=1)
@@ -266,8 +321,8 @@ class FreeForced(AbstractIdentifier):
             rows = as_rows(forced)
             g = jnp.concatenate([rows.x, rows.v], axis=1).T.astype(E.dtype)
             gd = jnp.concatenate([rows.v, rows.a], axis=1).T.astype(E.dtype)
-            eta = jnp.linalg.solve(E, g)[:n]  # Eq. (59)
-            eta_d = jnp.linalg.solve(E, gd)[:n]
+            eta = _linalg.solve(E, g)[:n]  # Eq. (59)
+            eta_d = _linalg.solve(E, gd)[:n]
             h = (lam[:, None] * a.T) @ rows.forces().T.astype(a.dtype)  # (E^T f*)_i
             q = eta_d - lam[:, None] * eta  # Eq. (60) with K*_m = -Lambda M*_m
             m_f, rel = _weighted_scalar_lstsq(q, h, rows.w)
@@ -290,28 +345,28 @@ class FreeForced(AbstractIdentifier):
         K = -Ms[:n, :n].real
         C = Ks[n:, n:].real
         sym = lambda X: (X + X.T) / 2
-        return sym(M), sym(C), sym(K), st, jnp.linalg.cond(E)
+        return sym(M), sym(C), sym(K), st, E
 
     def explain(self, data, solution):
-        code = int(np.max(np.asarray(solution.result._value)))
+        code = failure(solution.result)
         st = {k: np.asarray(v) for k, v in solution.stats.items()}
-        parts = [f"FreeForced: {RESULTS._index_to_message[code]}"]
-        if code == RESULTS.fit_not_converged._value:
+        parts = [f"FreeForced: {RESULTS[code]}"]
+        if code == RESULTS.fit_not_converged:
             parts.append(
                 f"The free-response fit stopped after {int(st['fit_iterations'])} iterations "
                 f"(relative residual {float(st.get('fit_residual', np.nan)):.3g})."
             )
-        else:
+        elif code == RESULTS.mode_not_forced:
             mm = st["modal_masses"]
             bad = [str(i + 1) for i in range(mm.shape[-1]) if not np.isfinite(mm[..., i]).all()]
-            if bad:
-                parts.append(
-                    f"Mode(s) {', '.join(bad)} do not respond to the forced excitation: force "
-                    "them (another location or frequency content)."
-                )
             parts.append(
-                f"The measured modal matrix has condition number "
-                f"{float(st['modes_condition_number']):.3g}: the free response must excite "
-                "every mode and be measured at every DOF."
+                f"Mode(s) {', '.join(bad)} (by ascending frequency) do not respond to the "
+                "forced excitation."
+            )
+        elif code == RESULTS.modes_not_independent:
+            parts.append(
+                f"The measured modal matrix has rank {int(np.max(st['rank']))} of "
+                f"{int(np.max(st['unknowns']))} (condition number "
+                f"{float(np.max(st['modes_condition_number'])):.3g})."
             )
         return " ".join(parts)

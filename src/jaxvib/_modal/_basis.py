@@ -5,6 +5,8 @@ import jax.numpy as jnp
 import jax.scipy.linalg as jsl
 from jaxtyping import Array, Float
 
+from .. import _linalg
+
 
 def basis(tau: Float[Array, " m"], alpha, omega) -> Float[Array, "m 2k"]:
     """The columns of Eq. (58): 2 e^{-alpha tau} cos(omega tau), -2 e^{-alpha tau} sin(omega tau)."""
@@ -19,7 +21,7 @@ def project(tau, X, sw, alpha, omega):
     Phi = basis(tau, alpha, omega) * sw[:, None]
     norms = jnp.linalg.norm(Phi, axis=0)
     norms = jnp.where(norms > 0, norms, 1.0)
-    Q, R = jnp.linalg.qr(Phi / norms[None, :])
+    Q, R = _linalg.qr(Phi / norms[None, :])
     Xw = X * sw[:, None]
     QtX = Q.T @ Xw
     return Q, R, norms, QtX, Xw

@@ -1,5 +1,6 @@
 """The result types of the modal fitters: damped modes and a fit solution."""
 
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -33,13 +34,33 @@ class DampedModes(eqx.Module):
         """Number of modes."""
         return self.omega.shape[-1]
 
-    def eigenvalues(self) -> Complex[Array, " k"]:
-        """lambda_i = -alpha_i + j omega_i (one of each conjugate pair), ascending omega."""
+    def eigenvalues(self) -> Complex[Array, " 2k"]:
+        """The 2k eigenvalues -alpha_i -+ j omega_i, as models report them
+        (`AbstractModel.eigenvalues`): ascending damped frequency, conjugates adjacent
+        (negative imaginary part first). `eigenvalues()[1::2]` is one per pair."""
+        lam = self._upper()
+        both = jnp.stack([jnp.conj(lam), lam], axis=-1)
+        return both.reshape(*lam.shape[:-1], 2 * lam.shape[-1])
+
+    def _upper(self) -> Complex[Array, " k"]:
+        # lambda_i = -alpha_i + j omega_i: the pole of Eq. (57) of each mode.
         return -self.alpha + 1j * self.omega
+
+    def damping_ratios(self) -> Float[Array, " 2k"]:
+        """Damping ratios zeta = -Re(lambda)/|lambda| in the order of `eigenvalues()` (2k,
+        each mode's twice), as models report them; `damping_ratios()[1::2]` is one per
+        mode."""
+        lam = self.eigenvalues()
+        return -lam.real / jnp.abs(lam)
 
     @property
     def zeta(self) -> Float[Array, " k"]:
-        """Damping ratios zeta_i = alpha_i / |lambda_i|."""
+        """Deprecated: one ratio per mode; use `damping_ratios()[1::2]`."""
+        warnings.warn(
+            "DampedModes.zeta is deprecated; use DampedModes.damping_ratios()[1::2].",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return self.alpha / jnp.sqrt(self.alpha**2 + self.omega**2)
 
     def natural_frequencies(self) -> Float[Array, " k"]:
@@ -55,9 +76,7 @@ class DampedModes(eqx.Module):
 
     def response(self, t: Float[Array, " m"]) -> Float[Array, "m p"]:
         """Eq. (58) evaluated at times `t` (measured from the fitted record's start)."""
-        return 2 * jnp.real(
-            jnp.exp(t[:, None] * self.eigenvalues()[None, :]) @ self.mode_shapes().T
-        )
+        return 2 * jnp.real(jnp.exp(t[:, None] * self._upper()[None, :]) @ self.mode_shapes().T)
 
 
 class ModalFit(eqx.Module):

@@ -2,11 +2,14 @@
 
 import jax.numpy as jnp
 
-from .._checks import as_float, check_square
+from .. import _linalg
+from .._checks import UNSET, as_float, check_square, renamed
 from .._model import StructuralModel
 
 
-def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
+def berman_update(
+    known_mass=UNSET, modes=None, omega=None, *, K_A=None, M_A=UNSET
+) -> StructuralModel:
     r"""Berman's "nearest neighbour" mass update, Eq. (38), and the matching stiffness.
 
     The measured modes E are normalised to the a priori mass, $e_i^T M_A e_i = 1$ (Eq. 36);
@@ -26,7 +29,7 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
 
     **Arguments:**
 
-    - `M_A`: (n, n) a priori mass matrix.
+    - `known_mass`: (n, n) a priori mass matrix $M_A$ (`M_A=` is the deprecated spelling).
     - `modes`: (n, k) measured real mode shapes (columns, any scaling).
     - `omega`: (k,) measured natural frequencies (rad/s).
     - `K_A`: (n, n) a priori stiffness, needed when k < n.
@@ -41,8 +44,11 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
     jaxvib.berman_update(prior.M, E, w).M    # [[96.67, 6.67], [6.67, 206.67]]
     ```
     """
-    M_A = as_float(M_A, "M_A")
-    check_square(M_A, "M_A")
+    M_A = renamed(known_mass, M_A, new="known_mass", old="M_A", where="berman_update")
+    if M_A is None or modes is None or omega is None:
+        raise TypeError("berman_update needs `known_mass`, `modes` and `omega`.")
+    M_A = as_float(M_A, "known_mass")
+    check_square(M_A, "known_mass")
     n = M_A.shape[0]
     E = as_float(modes, "modes")
     if E.ndim != 2 or E.shape[0] != n:
@@ -61,7 +67,7 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
     ma = E.T @ M_A @ E
     G = M_A @ E
     # m_a^-1 (I - m_a) m_a^-1 by two solves (m_a is symmetric).
-    core = jnp.linalg.solve(ma, jnp.linalg.solve(ma, jnp.eye(k) - ma).T)
+    core = _linalg.solve(ma, _linalg.solve(ma, jnp.eye(k) - ma).T)
     M = M_A + G @ core @ G.T
     M = (M + M.T) / 2
     ME = M @ E

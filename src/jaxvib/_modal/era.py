@@ -3,10 +3,11 @@
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _linalg
+from .._checks import concrete
 from .._record import TimeRecord
 from .._solution import RESULTS
 from ._basis import amplitudes, basis
@@ -31,7 +32,7 @@ def _poles(U, s, Vt, H1, order: int, dt):
     Un, Vn = U[:, :order], Vt[:order].T
     isq = 1 / jnp.sqrt(s[:order])
     A = isq[:, None] * (Un.T @ H1 @ Vn) * isq[None, :]
-    z = jnp.linalg.eigvals(A)
+    z = _linalg.eigvals(A)
     lam = jnp.log(z) / dt
     # Keep one of each conjugate pair: the half with the largest imaginary parts.
     lam = lam[jnp.argsort(-lam.imag)][: order // 2]
@@ -41,7 +42,7 @@ def _poles(U, s, Vt, H1, order: int, dt):
 
 @eqx.filter_jit
 def _factor(Y, rows: int, cols: int):
-    U, s, Vt = jnp.linalg.svd(_hankel(Y, rows, cols, 0), full_matrices=False)
+    U, s, Vt = _linalg.svd(_hankel(Y, rows, cols, 0))
     return U, s, Vt, _hankel(Y, rows, cols, 1)
 
 
@@ -119,7 +120,7 @@ def era(
 
     ```python
     sol = jaxvib.era(record)            # order from the singular values
-    sol.value.omega, sol.value.zeta, sol.stats["stable"]
+    sol.value.omega, sol.value.damping_ratios(), sol.stats["stable"]
     ```
     """
     record = None
@@ -128,7 +129,7 @@ def era(
         tau, X, w = free_response(data, quantity, "era")
         Y = X[:, :, None]
         step = data.t[1] - data.t[0]
-        if not isinstance(step, jax.core.Tracer):
+        if concrete(step):
             d = np.diff(np.asarray(data.t))
             if not np.allclose(d, d[0], rtol=1e-9, atol=0):
                 raise ValueError("era needs uniformly sampled data: resample the record.")
@@ -151,7 +152,7 @@ def era(
         raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
     U, s, Vt, H1 = _factor(Y, rows, cols)
     if order is None:
-        if isinstance(s, jax.core.Tracer):
+        if not concrete(s):
             raise ValueError(
                 "era chooses the order from the singular values only outside jit/vmap: pass "
                 "`order=` (fit_damped_modes: `n_modes=` or an explicit `initial`)."

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
-from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
+from .._checks import concrete
+from .._solution import RESULTS, IdentificationError, error_if_failed, message
 from ._basis import amplitudes, project
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
@@ -116,7 +117,7 @@ def fit_damped_modes(
     ```python
     rec = jaxvib.simulate(jaxvib.systems.example2(), jaxvib.Impulse([0.0, 1.0]), ts)
     sol = jaxvib.fit_damped_modes(rec)
-    sol.value.eigenvalues(), sol.value.zeta, sol.stats["iterations"]
+    sol.value.eigenvalues(), sol.value.damping_ratios(), sol.stats["iterations"]
     ```
     """
     if solver is None:
@@ -130,7 +131,7 @@ def fit_damped_modes(
     alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
     sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped)
     if throw:
-        if is_concrete(sol.result._value):
+        if concrete(sol.result):
             if sol.result != RESULTS.successful:
                 raise optx_error(sol)
         else:
@@ -141,7 +142,7 @@ def fit_damped_modes(
 def optx_error(sol):
     st = sol.stats
     return IdentificationError(
-        f"fit_damped_modes: {RESULTS._index_to_message[int(sol.result._value)]} "
+        f"fit_damped_modes: {message(sol.result)} "
         f"(after {int(st['iterations'])} iterations, relative residual "
         f"{float(st['residual_norm']):.3g}, basis pivot ratio "
         f"{float(st['basis_pivot_ratio']):.3g}; a ratio near 0 means two modes merged: "

@@ -85,13 +85,13 @@ def run() -> Report:
     J = jnp.array([0.0, 1.0])
     force = BangBang(jnp.array([0.1, 0.0]), 0.2)
     ts = jnp.arange(401) * DT
-    free = simulate(truth, Impulse(J), ts, method=zoh)
-    forced = simulate(truth, force, ts, method=zoh)
-    gn = identify((free, forced), FreeForced(damped=False, prior_mass=prior.M))
+    free = simulate(truth, Impulse(J), ts, simulator=zoh)
+    forced = simulate(truth, force, ts, simulator=zoh)
+    gn = identify((free, forced), FreeForced(damped=False, known_mass=prior.M))
     ts_long = jnp.arange(3820) * DT  # 600 s: the FFT needs a long record
-    free_l = simulate(truth, Impulse(J), ts_long, method=zoh)
-    forced_l = simulate(truth, force, ts_long, method=zoh)
-    fft = identify((free_l, forced_l), FreeForced(damped=False, prior_mass=prior.M, estimate="fft"))
+    free_l = simulate(truth, Impulse(J), ts_long, simulator=zoh)
+    forced_l = simulate(truth, force, ts_long, simulator=zoh)
+    fft = identify((free_l, forced_l), FreeForced(damped=False, known_mass=prior.M, estimate="fft"))
     rep.lines.append("")
     rep.lines.append(
         "Example 1, free (impulse on mass 2) + forced (0.1 sign(sin 0.2 t) on mass 1), undamped:"
@@ -143,11 +143,11 @@ def run() -> Report:
 
     # --- Example 2: damped ----------------------------------------------------------
     m2 = systems.example2()
-    free2 = simulate(m2, Impulse(J), ts, method=zoh)
-    forced2 = simulate(m2, force, ts, method=zoh)
+    free2 = simulate(m2, Impulse(J), ts, simulator=zoh)
+    forced2 = simulate(m2, force, ts, simulator=zoh)
     sol = identify((free2, forced2), FreeForced())
     sol_imp = identify(free2, FreeForced(impulse=J))
-    lam = np.asarray(sol.stats["eigenvalues"])
+    lam = np.asarray(sol.stats["eigenvalues"])[1::2]  # one per conjugate pair
     rep.lines.append("")
     rep.lines.append("Example 2 (M = diag(1, 2)), eigenvalues from the Gauss-Newton fit:")
     for i, p in enumerate(EIGS_PRINTED):

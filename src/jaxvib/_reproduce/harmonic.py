@@ -99,8 +99,8 @@ def run() -> Report:
         "nonlinearly (jaxvib.harmonic_forces); relative errors (paper: 'identified exactly'):"
     )
     S, C = harmonic_forces(K, 8)
-    for kind in ("displacement", "acceleration"):
-        rec = steady_state(truss, PAPER_OMEGA, S, C, kind=kind)
+    for kind, q in (("displacement", "x"), ("acceleration", "a")):
+        rec = steady_state(truss, PAPER_OMEGA, S, C, quantity=q)
         cs, ss, e_cs, e_ss = _errors(truss, rec)
         L.append(
             f"  {kind:<12}  M {e_cs['M']:.1e}  C {e_cs['C']:.1e}  K {e_cs['K']:.1e}  "

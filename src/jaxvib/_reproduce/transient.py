@@ -50,7 +50,7 @@ TABLE3 = [
 
 @eqx.filter_jit
 def _simulate(model, excitation, ts):
-    return simulate(model, excitation, ts, method=ZeroOrderHold())
+    return simulate(model, excitation, ts, simulator=ZeroOrderHold())
 
 
 def _forced_at(model: StructuralModel, dofs) -> StructuralModel:

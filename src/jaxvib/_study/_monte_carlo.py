@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .._solution import RESULTS
+from .._checks import UNSET, renamed
+from .._solution import RESULTS, code, code_names
 from ._prepare import (
     Point,
     layout,
@@ -28,7 +29,7 @@ from ._summary import summarise
 from ._trials import METHODS, run_chunk
 
 FORMAT = "jaxvib-study-1"
-_CODE_NAMES = {int(item._value): name for name, item in RESULTS._name_to_item.items()}
+_CODE_NAMES = code_names()
 
 
 class MonteCarloResult(eqx.Module):
@@ -68,7 +69,7 @@ class MonteCarloResult(eqx.Module):
     @property
     def successful(self) -> np.ndarray:
         """(trials,) True where the trial's result code is `successful`."""
-        return self.result == int(RESULTS.successful._value)
+        return self.result == int(code(RESULTS.successful))
 
     def result_names(self) -> list[str]:
         """The result code of each trial by name (e.g. `'successful'`, `'rank_deficient'`)."""
@@ -129,11 +130,11 @@ def _resolve_method(method: str, study: Study, point: Point) -> str:
     if method == "auto":
         return "wishart" if point.compressed is not None else "explicit"
     if method not in METHODS:
-        raise ValueError(f"`method` must be 'auto' or one of {METHODS}, got {method!r}.")
+        raise ValueError(f"`sampler` must be 'auto' or one of {METHODS}, got {method!r}.")
     if method == "wishart" and point.compressed is None:
         why = wishart_supported(study, point.records)
         raise ValueError(
-            f"method='wishart' is not exact here ({why}); use method='explicit' or 'auto'."
+            f"sampler='wishart' is not exact here ({why}); use sampler='explicit' or 'auto'."
         )
     return method
 
@@ -250,7 +251,7 @@ def _result(point: Point, cat: dict, method, settings, complete) -> MonteCarloRe
     estimates = {nm: cat[f"estimate__{nm}"] for nm in names}
     truth = {nm: np.asarray(v) for nm, v in point.truth.items()}
     lam0 = np.asarray(point.true_eigenvalues)
-    ok = cat["result"] == int(RESULTS.successful._value)
+    ok = cat["result"] == int(code(RESULTS.successful))
     codes, counts = np.unique(cat["result"], return_counts=True)
     tally = {_CODE_NAMES[int(c)]: int(k) for c, k in zip(codes, counts, strict=True)}
     summary = summarise(cat["eigenvalues"], lam0, errors, estimates, truth, ok, tally)
@@ -279,8 +280,9 @@ def monte_carlo(
     devices=None,
     path=None,
     progress: bool = True,
-    method: str = "auto",
+    sampler: str = UNSET,
     max_chunks: int | None = None,
+    method: str = UNSET,
 ) -> MonteCarloResult:
     r"""Run `trials` independent noisy identifications of one [`jaxvib.Study`][].
 
@@ -292,7 +294,7 @@ def monte_carlo(
     `devices` (a 1-D `jax.sharding.Mesh`; on a CPU call [`jaxvib.use_host_devices`][]
     first to get one device per core).
 
-    **Methods:**
+    **Samplers** (`sampler=`; `method=` is the deprecated spelling):
 
     - `"wishart"` (exact fast path; the default through `"auto"` wherever it is exact:
       `GaussianNoise`, `ConfigurationSpace` (also `symmetric=True`, `known_mass`) or
@@ -324,6 +326,7 @@ def monte_carlo(
       settings resumes, loading finished chunks instead of recomputing them.
     - `progress`: show a progress bar with trials/s (tqdm if installed, else a line on
       stderr).
+    - `sampler`: `"auto"` (default), `"wishart"`, `"explicit"` or `"gram"` (above).
     - `max_chunks`: compute at most this many new chunks, then return the partial result
       (`complete=False`); with `path` a later call resumes.
 
@@ -337,6 +340,9 @@ def monte_carlo(
     """
     if not isinstance(study, Study):
         raise TypeError(f"`study` must be a jaxvib.Study, got {type(study).__name__}.")
+    method = renamed(
+        sampler, method, new="sampler", old="method", where="monte_carlo", default="auto"
+    )
     records = simulate_all(study, study.excitations)
     point = prepare(study, records, traced_noise(study.noise), fast=method in ("auto", "wishart"))
     return _run_point(
@@ -368,7 +374,8 @@ def sweep(
     devices=None,
     path=None,
     progress: bool = True,
-    method: str = "auto",
+    sampler: str = UNSET,
+    method: str = UNSET,
 ) -> Sweep:
     """[`jaxvib.monte_carlo`][] over the Cartesian grid of the axes given, in one call.
 
@@ -391,6 +398,7 @@ def sweep(
     """
     if not isinstance(study, Study):
         raise TypeError(f"`study` must be a jaxvib.Study, got {type(study).__name__}.")
+    method = renamed(sampler, method, new="sampler", old="method", where="sweep", default="auto")
     axes = {}
     if noise_levels is not None:
         axes["noise_level"] = tuple(float(v) for v in np.atleast_1d(noise_levels))

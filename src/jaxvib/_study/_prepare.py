@@ -133,7 +133,7 @@ def compress(record: TimeRecord, noise: GaussianNoise) -> Compressed:
 
 
 def simulate_all(study: Study, excitations) -> list[TimeRecord]:
-    return [simulate(study.model, e, study.ts, method=study.simulator) for e in excitations]
+    return [simulate(study.model, e, study.ts, simulator=study.simulator) for e in excitations]
 
 
 def mask(ts: np.ndarray, dt: float | None, duration: float | None) -> np.ndarray | None:

@@ -28,7 +28,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from .. import _linalg
 from .._identify import identify
-from .._solution import RESULTS
+from .._solution import RESULTS, code
 from ._prepare import Compressed, Point, layout, stack, unstack
 
 METHODS = ("explicit", "gram", "wishart")
@@ -125,7 +125,7 @@ def trial(point: Point, method: str, key) -> dict:
         "eigenvalues": sol.model.eigenvalues(),
         "estimates": est,
         "errors": errors,
-        "result": result._value,
+        "result": code(result),
         "rank": sol.stats.get("rank", jnp.asarray(-1)),
         "condition_number": sol.stats.get("condition_number", jnp.asarray(jnp.nan)),
     }
