@@ -135,7 +135,7 @@ def test_study_and_monte_carlo(name):
     res = jv.monte_carlo(study, trials=4, key=jax.random.key(0), chunk_size=4, progress=False)
     assert res.method == ("wishart" if identifier.gram_sufficient else "explicit")
     assert set(res.errors) == set(identifier.truth(case.model))
-    assert np.all(res.result == int(jv.RESULTS.successful._value))
+    assert set(res.result_names()) == {"successful"}
     for k, e in res.errors.items():
         assert np.all(e < 1e-3), (k, e)
 

@@ -55,9 +55,8 @@ def test_throw_false_under_jit_and_vmap_carries_the_code():
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), rec, _deficient())
     fit = jax.jit(jax.vmap(lambda r: jv.identify(r, jv.StateSpace(), throw=False).result))
     codes = fit(batch)
-    ok = jv.RESULTS.successful._value
-    assert int(codes._value[0]) == ok
-    assert int(codes._value[1]) != ok
+    ok = np.asarray(codes == jv.RESULTS.successful)
+    assert ok.tolist() == [True, False]
 
 
 def test_throw_true_under_jit_raises_equinox_runtime_error():

@@ -51,17 +51,17 @@ def test_berman_example1_printed_mass_and_stiffness():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
     w, E = truth.modes()
     upd = jv.berman_update(prior.M, E, w)
-    np.testing.assert_array_equal(np.round(np.asarray(upd.M), 2), [[96.67, 6.67], [6.67, 206.67]])
+    np.testing.assert_array_equal(np.round(np.asarray(upd.model.M), 2), [[96.67, 6.67], [6.67, 206.67]])
     np.testing.assert_array_equal(
-        np.round(np.asarray(upd.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
+        np.round(np.asarray(upd.model.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
     )
     # The update reproduces the measured modes exactly (the orthogonality conditions).
-    w_upd, _ = jv.StructuralModel(M=upd.M, K=upd.K).modes()
+    w_upd, _ = jv.StructuralModel(M=upd.model.M, K=upd.model.K).modes()
     np.testing.assert_allclose(w_upd, w, rtol=1e-12)
     # The paper's printed K (68.36, -32.52, 71.68) does not: its omega_1^2 is 0.85% low,
     # an arithmetic slip (RECONSTRUCTION.md).
     K_printed = np.array([[68.36, -32.52], [-32.52, 71.68]])
-    w2 = scipy.linalg.eigh(K_printed, np.asarray(upd.M), eigvals_only=True)
+    w2 = scipy.linalg.eigh(K_printed, np.asarray(upd.model.M), eigvals_only=True)
     assert abs(w2[0] - 0.226303) < 5e-6 and abs(float(w[0]) ** 2 - 0.228231) < 5e-6
 
 
@@ -71,9 +71,9 @@ def test_berman_is_not_unique():
     a = jv.berman_update(np.diag([90.0, 220.0]), E, w)
     b = jv.berman_update(np.diag([110.0, 180.0]), E, w)
     for upd in (a, b):
-        En = np.asarray(E) / np.sqrt(np.diag(np.asarray(E).T @ np.asarray(upd.M) @ np.asarray(E)))
-        np.testing.assert_allclose(En.T @ np.asarray(upd.M) @ En, np.eye(2), atol=1e-12)
-    assert rel_err(a.M, b.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
+        En = np.asarray(E) / np.sqrt(np.diag(np.asarray(E).T @ np.asarray(upd.model.M) @ np.asarray(E)))
+        np.testing.assert_allclose(En.T @ np.asarray(upd.model.M) @ En, np.eye(2), atol=1e-12)
+    assert rel_err(a.model.M, b.model.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
 
 
 def test_berman_fewer_modes_needs_prior_stiffness():
@@ -85,7 +85,7 @@ def test_berman_fewer_modes_needs_prior_stiffness():
         np.diag([90.0, 220.0]), E[:, :1], w[:1], K_A=jv.systems.example1_prior().K
     )
     e = np.asarray(E[:, :1])
-    ratio = (e.T @ np.asarray(upd.K) @ e) / (e.T @ np.asarray(upd.M) @ e)
+    ratio = (e.T @ np.asarray(upd.model.K) @ e) / (e.T @ np.asarray(upd.model.M) @ e)
     np.testing.assert_allclose(ratio[0, 0], float(w[0]) ** 2, rtol=1e-12)
 
 
@@ -174,14 +174,15 @@ def test_fit_membrane_close_modes_from_era():
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
     # The spectrum cannot separate the three modes near 21 rad/s (their half-power bands
     # overlap): fewer peaks than modes.
-    assert jv.spectral_peaks(rec).k < 6
+    assert jv.spectral_peaks(rec).value.k < 6
 
 
 @pytest.mark.parametrize("solver", ["gn", "lm"])
 def test_fit_from_fft_start(example2_records, solver):
     model, free, _ = example2_records
     start = jv.spectral_peaks(free)
-    assert start.k == 2 and _freq_err(start, model)[0] < 1e-2
+    assert start.result == jv.RESULTS.successful
+    assert start.value.k == 2 and _freq_err(start.value, model)[0] < 1e-2
     kw = {} if solver == "gn" else {"solver": optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)}
     sol = jv.fit_damped_modes(free, "fft", **kw)
     assert int(sol.stats["iterations"]) > 1
@@ -211,8 +212,9 @@ def test_vmap_over_records_with_throw_false(example2_records):
 
     sols = jax.vmap(one)(X, *starts)
     codes = [jv.RESULTS.successful, jv.RESULTS.successful, jv.RESULTS.fit_not_converged]
-    for i, code in enumerate(codes):
-        assert bool(sols.result._value[i] == code._value)
+    got = [jax.tree.map(lambda v, i=i: v[i], sols.result) for i in range(3)]
+    for g, code in zip(got, codes, strict=True):
+        assert bool(g == code)
     lam = _true_eigs(model)
     np.testing.assert_allclose(sols.value.omega[:2], np.tile(lam.imag, (2, 1)), rtol=EIGHT_DIGITS)
 

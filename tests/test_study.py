@@ -186,7 +186,7 @@ def test_failed_trials_are_codes_and_the_rest_of_the_batch_is_intact():
     for i in ok + bad:
         noisy = noise(record, key=jax.random.fold_in(KEY, i))
         sol = jv.identify(noisy, jv.ConfigurationSpace(), throw=False)
-        assert int(sol.result._value) == int(res.result[i])
+        assert bool(sol.result == jv.RESULTS.successful) == (names[i] == "successful")
         if i in ok:
             np.testing.assert_allclose(res.estimates["K"][i], sol.model.K, rtol=1e-10)
     assert np.all(np.isfinite(res.summary["matrix_relative_error"]["K"]["quantiles"]))
@@ -195,12 +195,17 @@ def test_failed_trials_are_codes_and_the_rest_of_the_batch_is_intact():
 
 
 def test_too_few_samples_is_a_code_in_the_fast_path():
-    # 4 kept samples < 9 unknowns: not_enough_samples from the fast (Wishart) path too, which
-    # itself falls back to explicit noise here (fewer samples than raw columns).
-    sw = jv.sweep(
-        study(), trials=16, key=KEY, record_lengths=[1.5], progress=False, sampler="explicit"
-    )
-    assert set(sw.results[0].result_names()) == {"not_enough_samples"}
+    # 4 kept samples < 9 unknowns. The compressed (gram) path identifies from a 12-row
+    # square root of the Gram matrix, so the sample count that matters is the original
+    # one: the override from `identifier.min_samples` must report not_enough_samples, as
+    # the explicit path does. (The Wishart path needs at least as many samples as the 12
+    # raw columns, so it cannot meet this case; `auto` falls back to explicit here.)
+    for sampler in ("gram", "explicit", "auto"):
+        sw = jv.sweep(
+            study(), trials=16, key=KEY, record_lengths=[1.5], progress=False, sampler=sampler
+        )
+        assert sw.results[0].method == ("explicit" if sampler == "auto" else sampler)
+        assert set(sw.results[0].result_names()) == {"not_enough_samples"}
 
 
 def test_sweep_over_noise_levels_and_record_lengths():

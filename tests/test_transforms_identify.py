@@ -34,7 +34,7 @@ def test_vmap_over_batch_of_records():
     for i in range(3):
         model = jax.tree.map(lambda x, i=i: x[i], sols.model)
         assert max(state_space_errors(model, MODEL).values()) <= EIGHT_DIGITS
-    assert np.all(np.asarray(sols.result._value) == jv.RESULTS.successful._value)
+    assert np.all(np.asarray(sols.result == jv.RESULTS.successful))
 
 
 def _fd(fun, x, h):

@@ -84,7 +84,7 @@ def _diffrax_solve(method, model, excitation, ts, x0, v0, jumps, max_steps: int)
         dt0=None,
         y0=jnp.concatenate([x0, v0]),
         args=(
-            jsl.cho_factor(model.M, lower=True),
+            (_linalg.cholesky(model.M), True),  # (L, lower) for cho_solve
             model.C,
             model.K,
             model.B,

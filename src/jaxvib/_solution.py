@@ -1,5 +1,6 @@
 """Result codes and the result type shared by every identifier."""
 
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -35,6 +36,10 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    realization_failed = (
+        "ERA's realization has non-finite poles: the Hankel matrix has fewer significant "
+        "singular values than the order asks for. Lower `order` or lengthen the record."
+    )
     modes_not_independent = (
         "The measured modal matrix is singular or ill-conditioned: the free response does "
         "not show every mode independently. Start it from an impulse or initial state that "
@@ -53,8 +58,11 @@ class IdentificationError(ValueError):
     """
 
 
+_MODEL_FIELDS = ("M", "C", "K", "B")
+
+
 class Identification(eqx.Module):
-    """The result of [`jaxvib.identify`][].
+    """The result of [`jaxvib.identify`][] (and of [`jaxvib.berman_update`][]).
 
     **Fields:**
 
@@ -74,6 +82,18 @@ class Identification(eqx.Module):
     stats: dict[str, Any]
     initial_conditions: Any = None
     uncertainty: Any = None
+
+    def __getattr__(self, name):
+        # `berman_update` returned a bare StructuralModel before: `upd.M` keeps working
+        # for one release (deprecated; use `upd.model.M`).
+        if name in _MODEL_FIELDS:
+            warnings.warn(
+                f"Accessing `.{name}` on a solution is deprecated; use `.model.{name}`.",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            return getattr(self.model, name)
+        raise AttributeError(name)
 
 
 def failure(result: RESULTS) -> RESULTS:
@@ -100,6 +120,17 @@ def code(result: RESULTS) -> jax.Array:
 def code_names() -> dict[int, str]:
     """{integer code: item name} of every RESULTS item (for summaries of codes)."""
     return {int(code(item)): name for name, item in RESULTS._name_to_item.items()}
+
+
+def raise_if_failed(solution, who: str, hint: str = ""):
+    """The `throw=True` behaviour of a solution with a `result`: outside transforms raise
+    `IdentificationError` ("who: message hint"); under jit an equinox runtime error."""
+    result = solution.result
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(result)):
+        return error_if_failed(solution, result)
+    if not bool(np.all(np.asarray(result == RESULTS.successful))):
+        raise IdentificationError(f"{who}: {message(result)}" + (f" {hint}" if hint else ""))
+    return solution
 
 
 def error_if_failed(x, result: RESULTS):

@@ -199,7 +199,7 @@ class FreeForced(AbstractIdentifier):
         n = free.n
         free.require("x", who="FreeForced (free record)")
         if self.estimate == "fft":
-            modes = spectral_peaks(free, n)
+            modes = spectral_peaks(free, n, throw=False).value
             if not self.damped:
                 modes = eqx.tree_at(lambda m: m.alpha, modes, jnp.zeros(n))
             return modes, RESULTS.successful, {"fit_iterations": jnp.asarray(0)}

@@ -79,9 +79,23 @@ class DampedModes(eqx.Module):
         return 2 * jnp.real(jnp.exp(t[:, None] * self._upper()[None, :]) @ self.mode_shapes().T)
 
 
+_MODES_ATTRIBUTES = (
+    "alpha",
+    "omega",
+    "C",
+    "S",
+    "k",
+    "eigenvalues",
+    "damping_ratios",
+    "natural_frequencies",
+    "mode_shapes",
+    "response",
+)
+
+
 class ModalFit(eqx.Module):
-    """The result of [`jaxvib.fit_damped_modes`][] and [`jaxvib.era`][], shaped like
-    `optimistix.Solution`.
+    """The result of [`jaxvib.fit_damped_modes`][], [`jaxvib.era`][] and
+    [`jaxvib.spectral_peaks`][], shaped like `optimistix.Solution`.
 
     **Fields:**
 
@@ -90,8 +104,23 @@ class ModalFit(eqx.Module):
       converge, or converged onto a degenerate basis).
     - `stats`: `iterations`, `residual_norm` (relative, ||x - fit|| / ||x||), and
       method-specific entries (ERA: `singular_values`, `order`, `stable`).
+
+    Every modal result has `result` and `stats` (and `value`), like
+    [`jaxvib.Identification`][] (`model`).
     """
 
     value: DampedModes
     result: RESULTS
     stats: dict[str, Any]
+
+    def __getattr__(self, name):
+        # `spectral_peaks` returned bare DampedModes before: `peaks.omega` keeps working
+        # for one release (deprecated; use `peaks.value.omega`).
+        if name in _MODES_ATTRIBUTES:
+            warnings.warn(
+                f"Accessing `.{name}` on a ModalFit is deprecated; use `.value.{name}`.",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            return getattr(self.value, name)
+        raise AttributeError(name)

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 from .. import _linalg
 from .._checks import UNSET, as_float, check_square, renamed
 from .._model import StructuralModel
+from .._solution import RESULTS, Identification, raise_if_failed
 
 
 def berman_update(
@@ -33,15 +34,21 @@ def berman_update(
     - `modes`: (n, k) measured real mode shapes (columns, any scaling).
     - `omega`: (k,) measured natural frequencies (rad/s).
     - `K_A`: (n, n) a priori stiffness, needed when k < n.
+    - `throw`: raise when the update is not finite (measured modes that are dependent or
+      M_A-orthogonal to nothing: `modes_not_independent`); with `throw=False` the code is
+      in `result`.
 
-    **Returns:** an (unchecked) [`jaxvib.StructuralModel`][] with the updated M and K.
+    **Returns:** a [`jaxvib.Identification`][] whose `model` is an (unchecked)
+    [`jaxvib.StructuralModel`][] with the updated M and K; `stats`: `mass_change`
+    ($\|\Delta M\|_F / \|M_A\|_F$). (`upd.M`, `upd.K` keep working for one release, with
+    a DeprecationWarning: use `upd.model.M`.)
 
     **Example:**
 
     ```python
     truth, prior = jaxvib.systems.example1(), jaxvib.systems.example1_prior()
     w, E = truth.modes()
-    jaxvib.berman_update(prior.M, E, w).M    # [[96.67, 6.67], [6.67, 206.67]]
+    jaxvib.berman_update(prior.M, E, w).model.M    # [[96.67, 6.67], [6.67, 206.67]]
     ```
     """
     M_A = renamed(known_mass, M_A, new="known_mass", old="M_A", where="berman_update")
@@ -77,4 +84,9 @@ def berman_update(
         check_square(K_A, "K_A", n)
         P = ME @ E.T  # M E E^T
         K = K_A - P @ K_A - K_A @ P.T + P @ K_A @ P.T + K
-    return StructuralModel(M=M, K=(K + K.T) / 2, check=False)
+    model = StructuralModel(M=M, K=(K + K.T) / 2, check=False)
+    ok = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(K))
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.modes_not_independent)
+    stats = {"mass_change": jnp.linalg.norm(M - M_A) / jnp.linalg.norm(M_A)}
+    sol = Identification(model=model, result=result, stats=stats)
+    return raise_if_failed(sol, "berman_update") if throw else sol

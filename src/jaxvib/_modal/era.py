@@ -9,7 +9,7 @@ import numpy as np
 from .. import _linalg
 from .._checks import concrete
 from .._record import TimeRecord
-from .._solution import RESULTS
+from .._solution import RESULTS, raise_if_failed
 from ._basis import amplitudes, basis
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
@@ -90,6 +90,7 @@ def era(
     rows: int | None = None,
     quantity: str | None = None,
     stabilisation: int = 2,
+    throw: bool = True,
 ) -> ModalFit:
     r"""Modal parameters by the Eigensystem Realization Algorithm (Juang and Pappa, Ref. 5).
 
@@ -111,6 +112,9 @@ def era(
     - `quantity`: which measured quantity of a record (`"x"` default, `"v"`, `"a"`).
     - `stabilisation`: also realize orders N + 2, ..., N + 2 `stabilisation` and mark the
       modes whose frequency (1%) and damping ratio (5% relative) persist at every one.
+    - `throw`: raise on failure (`IdentificationError` outside jit, an equinox runtime
+      error inside); with `throw=False` the code is in `result` (`nonfinite_data`,
+      `realization_failed`).
 
     **Returns:** a [`jaxvib.ModalFit`][] with the `DampedModes` (amplitudes only for records)
     and `stats`: `singular_values` (normalised by the largest), `order`, `stable` (k,) bool,
@@ -174,5 +178,7 @@ def era(
     if record is not None:
         C, S, stats["residual_norm"] = _amplitudes(tau, X, w, alpha, omega)
     ok = jnp.all(jnp.isfinite(alpha)) & jnp.all(jnp.isfinite(omega))
-    result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
-    return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.realization_failed)
+    result = RESULTS.where(jnp.all(jnp.isfinite(Y)), result, RESULTS.nonfinite_data)
+    sol = ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
+    return raise_if_failed(sol, "era") if throw else sol

@@ -35,15 +35,19 @@ def _unpack(y, scale, damped):
 
 def _initial(record, initial, n_modes, damped, quantity):
     if initial is None or (isinstance(initial, str) and initial == "era"):
-        sol = era(record, order=None if n_modes is None else 2 * n_modes, quantity=quantity)
+        sol = era(
+            record, order=None if n_modes is None else 2 * n_modes, quantity=quantity, throw=False
+        )
         return sol.value.alpha, sol.value.omega
     if isinstance(initial, str) and initial == "fft":
-        modes = spectral_peaks(record, n_modes, quantity=quantity)
+        modes = spectral_peaks(record, n_modes, quantity=quantity, throw=False).value
         return modes.alpha, modes.omega
     if isinstance(initial, str):
         raise ValueError(
             f"`initial` must be None, 'era', 'fft', DampedModes or (alpha, omega); got {initial!r}."
         )
+    if isinstance(initial, ModalFit):
+        initial = initial.value
     if isinstance(initial, DampedModes):
         return initial.alpha, initial.omega
     if isinstance(initial, tuple) and len(initial) == 2:

@@ -6,7 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._data import free_response
-from ._solution import DampedModes
+from .._solution import RESULTS, raise_if_failed
+from ._solution import DampedModes, ModalFit
 
 _HANN_HALF_POWER_BINS = 0.72  # half the -3 dB width of the Hann main lobe, in FFT bins
 
@@ -32,7 +33,8 @@ def spectral_peaks(
     pad: int = 8,
     prominence: float = 1.0,
     window_bins: int = 12,
-) -> DampedModes:
+    throw: bool = True,
+) -> ModalFit:
     r"""Modal estimates from peaks of the power spectral density, summed over channels, of
     a free response: the paper's advice to start Gauss-Newton from the psd plot.
 
@@ -54,9 +56,13 @@ def spectral_peaks(
     - `pad`, `prominence`, `window_bins`: zero-padding factor, prominence threshold
       (decades of PSD) and the prominence window (resolution bins).
 
-    **Returns:** a [`jaxvib.DampedModes`][] with `alpha`, `omega` and amplitudes `C`, `S`
-    (real and imaginary parts of the spectrum at the peak bin: correct in shape across
-    channels, not in scale).
+    - `throw`: raise when the estimates are not finite (`nonfinite_data`); with
+      `throw=False` the code is in `result`.
+
+    **Returns:** a [`jaxvib.ModalFit`][] whose `value` is a [`jaxvib.DampedModes`][] with
+    `alpha`, `omega` and amplitudes `C`, `S` (real and imaginary parts of the spectrum at
+    the peak bin: correct in shape across channels, not in scale); `stats`:
+    `prominence` (decades, per kept peak), `iterations` (0).
     """
     tau, X, w = free_response(record, quantity, "spectral_peaks")
     logP, prom, F, dw = _spectrum(tau, X, w, pad, window_bins)
@@ -68,7 +74,12 @@ def spectral_peaks(
                 f"{prominence} decades; lower `prominence` or give `n_modes`."
             )
         n_modes = count
-    return _peaks(logP, prom, F, dw, n_modes, pad)
+    modes, kept = _peaks(logP, prom, F, dw, n_modes, pad)
+    ok = jnp.all(jnp.isfinite(modes.alpha)) & jnp.all(jnp.isfinite(modes.omega))
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
+    stats = {"prominence": kept, "iterations": jnp.asarray(0)}
+    sol = ModalFit(value=modes, result=result, stats=stats)
+    return raise_if_failed(sol, "spectral_peaks") if throw else sol
 
 
 @eqx.filter_jit
@@ -121,4 +132,4 @@ def _peaks(logP, prom, F, dw, n_modes: int, pad: int):
     alpha = jnp.maximum(hw - _HANN_HALF_POWER_BINS * pad, 0.1 * pad) * dw
     alpha = jnp.minimum(alpha, 0.5 * omega)
     amp = F[idx].T  # (p, k)
-    return DampedModes(alpha=alpha, omega=omega, C=amp.real, S=amp.imag)
+    return DampedModes(alpha=alpha, omega=omega, C=amp.real, S=amp.imag), prom[idx]

@@ -56,17 +56,17 @@ def run() -> Report:
     rep.lines.append(f"  {'entry':<7} {'jaxvib':>10} {'paper':>8}")
     for i in range(2):
         for j in range(2):
-            m = float(upd.M[i, j])
+            m = float(upd.model.M[i, j])
             rep.add(Check(f"Berman M[{i + 1},{j + 1}]", m, BERMAN_M[i][j], 0.005))
             rep.lines.append(f"  M[{i + 1},{j + 1}]  {m:10.4f} {BERMAN_M[i][j]:8.2f}")
     # Independent reference for K: numpy's eigenvectors, normalised to the updated M.
-    Mb = np.asarray(upd.M)
+    Mb = np.asarray(upd.model.M)
     w2, V = np.linalg.eig(np.linalg.solve(np.asarray(truth.M), np.asarray(truth.K)))
     V = V / np.sqrt(np.diag(V.T @ Mb @ V))[None, :]
     K_ref = Mb @ V @ np.diag(w2) @ V.T @ Mb
     for i in range(2):
         for j in range(2):
-            k = float(upd.K[i, j])
+            k = float(upd.model.K[i, j])
             rep.add(Check(f"Berman K[{i + 1},{j + 1}]", k, None, 1e-10, "rel", float(K_ref[i, j])))
             rep.lines.append(
                 f"  K[{i + 1},{j + 1}]  {k:10.4f} {BERMAN_K_PRINTED[i][j]:8.2f}"
