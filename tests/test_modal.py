@@ -51,7 +51,9 @@ def test_berman_example1_printed_mass_and_stiffness():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
     w, E = truth.modes()
     upd = jv.berman_update(prior.M, E, w)
-    np.testing.assert_array_equal(np.round(np.asarray(upd.model.M), 2), [[96.67, 6.67], [6.67, 206.67]])
+    np.testing.assert_array_equal(
+        np.round(np.asarray(upd.model.M), 2), [[96.67, 6.67], [6.67, 206.67]]
+    )
     np.testing.assert_array_equal(
         np.round(np.asarray(upd.model.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
     )
@@ -71,7 +73,9 @@ def test_berman_is_not_unique():
     a = jv.berman_update(np.diag([90.0, 220.0]), E, w)
     b = jv.berman_update(np.diag([110.0, 180.0]), E, w)
     for upd in (a, b):
-        En = np.asarray(E) / np.sqrt(np.diag(np.asarray(E).T @ np.asarray(upd.model.M) @ np.asarray(E)))
+        En = np.asarray(E) / np.sqrt(
+            np.diag(np.asarray(E).T @ np.asarray(upd.model.M) @ np.asarray(E))
+        )
         np.testing.assert_allclose(En.T @ np.asarray(upd.model.M) @ En, np.eye(2), atol=1e-12)
     assert rel_err(a.model.M, b.model.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
 

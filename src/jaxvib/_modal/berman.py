@@ -9,8 +9,8 @@ from .._solution import RESULTS, Identification, raise_if_failed
 
 
 def berman_update(
-    known_mass=UNSET, modes=None, omega=None, *, K_A=None, M_A=UNSET
-) -> StructuralModel:
+    known_mass=UNSET, modes=None, omega=None, *, K_A=None, throw: bool = True, M_A=UNSET
+) -> Identification:
     r"""Berman's "nearest neighbour" mass update, Eq. (38), and the matching stiffness.
 
     The measured modes E are normalised to the a priori mass, $e_i^T M_A e_i = 1$ (Eq. 36);

@@ -5,8 +5,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._data import free_response
 from .._solution import RESULTS, raise_if_failed
+from ._data import free_response
 from ._solution import DampedModes, ModalFit
 
 _HANN_HALF_POWER_BINS = 0.72  # half the -3 dB width of the Hann main lobe, in FFT bins
