@@ -249,7 +249,10 @@ def test_residual_tells_how_steady(truss_records):
     # Settling past the end of the record leaves nothing to fit: reported, not garbage.
     gone = jv.harmonic_amplitudes(records, omega, settle=1e6, throw=False)
     assert bool(jnp.all(gone.result == jv.RESULTS.not_enough_samples))
-    assert gone.record.omega.shape == omega.shape  # no raising here: the code is in result
+    rec = gone.record  # no raising here: the code is in `result`
+    assert rec.omega.shape == omega.shape
+    sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
+    assert sol.result != jv.RESULTS.successful
     with pytest.raises(jv.IdentificationError, match="amplitude fit failed for record"):
         jv.harmonic_amplitudes(records, omega, settle=1e6)
     with pytest.raises(Exception, match="Fewer samples"):  # inside jit: equinox's error

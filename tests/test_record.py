@@ -75,7 +75,7 @@ def test_steady_state_record():
     w = np.array([0.5, 1.0])
     S, R = np.ones((2, 3)), np.arange(6.0).reshape(2, 3)
     rec = jv.SteadyStateRecord(w, S, 0 * S, R, -R)
-    assert rec.n == 3 and rec.kind == "displacement"
+    assert rec.n == 3 and rec.quantity == "x"
     np.testing.assert_array_equal(rec.B, np.eye(3))
     one = jv.SteadyStateRecord(w, np.ones(2), np.zeros(2), R, R, B=np.ones((3, 1)))
     assert one.force_sin.shape == (2, 1)

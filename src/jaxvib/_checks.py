@@ -68,7 +68,11 @@ def quantity_arg(quantity, kind=UNSET, *, where: str, allowed=("x", "a"), defaul
     """The one-letter measured quantity ("x", "v", "a") of a `quantity=` argument. The long
     names ("displacement", ...) and the old `kind=` keyword keep working for one release,
     with a DeprecationWarning."""
-    q = renamed(quantity, kind, new="quantity", old="kind", where=where, default=default)
+    if kind is not UNSET:  # one warning for the old keyword (its values were long names)
+        q = renamed(quantity, kind, new="quantity", old="kind", where=where)
+        q = _LONG_QUANTITY.get(q, q)
+    else:
+        q = default if quantity is UNSET else quantity
     if q in _LONG_QUANTITY:
         warnings.warn(
             f"{where}: quantity {q!r} is deprecated; use {_LONG_QUANTITY[q]!r}.",

@@ -152,18 +152,24 @@ class HarmonicAmplitudes(eqx.Module):
 
     @property
     def record(self) -> SteadyStateRecord:
-        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows (the
-        fit's `result` stays on this object)."""
+        """The amplitudes as a SteadyStateRecord (Eqs. 22-23) with K = 1 or K rows.
+
+        Never raises on a failed fit: the amplitudes go in as they are (non-finite ones
+        make `identify` report `RESULTS.nonfinite_data`), and the fit's own code stays in
+        `result`."""
         lead = lambda x, d: x[None] if x.ndim == d else x
         B = self.B if self.B.ndim == 2 else self.B[0]
-        return SteadyStateRecord(
-            omega=lead(self.omega, 0),
-            force_sin=lead(self.force_sin, 1),
-            force_cos=lead(self.force_cos, 1),
-            response_sin=lead(self.response_sin, 1),
-            response_cos=lead(self.response_cos, 1),
-            quantity=self.quantity,
-            B=B,
+        amps = tuple(
+            lead(a, 1)
+            for a in (self.force_sin, self.force_cos, self.response_sin, self.response_cos)
+        )
+        # Built on finite placeholders of the same shapes, then filled: the record's value
+        # checks (meant for user input) would otherwise raise on a failed fit's NaNs.
+        rec = SteadyStateRecord(
+            lead(self.omega, 0), *(jnp.zeros_like(a) for a in amps), self.quantity, B
+        )
+        return eqx.tree_at(
+            lambda r: (r.force_sin, r.force_cos, r.response_sin, r.response_cos), rec, amps
         )
 
 

@@ -20,7 +20,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
 
     rank_deficient = (
         "The least-squares regressor is rank deficient: the data do not determine every "
-        "unknown. Add independent excitations, excite every DOF, or give `known_mass`."
+        "unknown. Add independent excitations or excite every DOF (ConfigurationSpace: "
+        "or give `known_mass`)."
     )
     not_enough_samples = "Fewer samples (rows) than unknowns: lengthen the record or sample faster."
     dependent_excitations = (

@@ -75,10 +75,10 @@ class Chebyshev(AbstractIdentifier):
     **Other measured quantities** (`quantity`, inferred from the record when None: `a` if
     present, else `v`, else `x`):
 
-    - `"velocity"`: the velocity series is differentiated (accelerations) and integrated
+    - `"v"` (velocity): the series is differentiated (accelerations) and integrated
       once ($x = y + c''$); regressors $[y\ \dot x\ f\ 1]$, unknown $d_2 = -M^{-1}K c''$;
       the initial velocity is the series at $t_0$.
-    - `"displacement"`: the series is differentiated twice; regressors $[x\ \dot x\ f]$
+    - `"x"` (displacement): the series is differentiated twice; regressors $[x\ \dot x\ f]$
       (no integration constants); both initial conditions are the series at $t_0$.
 
     **Degree.** `degree=None` picks it from the data: the smallest degree at which the
@@ -107,7 +107,7 @@ class Chebyshev(AbstractIdentifier):
       data); a larger residual gives `RESULTS.series_not_converged`.
     - `rcond`: rank threshold of the regression (see `StateSpace`).
     - `ic_rcond`: rank threshold of $M^{-1}K$ in Eqs. (20)-(21).
-    - `edge`: for `"velocity"` and `"displacement"`, the fraction of the span at each end
+    - `edge`: for `"v"` and `"x"`, the fraction of the span at each end
       whose samples are left out of the regression (default 0.025): the differentiated
       series there is least accurate (Markov's $N^2$ against Bernstein's
       $N/\sqrt{1-\tau^2}$ inside). The series is still fitted to every sample.

@@ -40,12 +40,14 @@ class MonteCarloResult(eqx.Module):
     - `eigenvalues`: (trials, 2n) identified eigenvalues, sorted like
       `StructuralModel.eigenvalues()`; `true_eigenvalues`: (2n,).
     - `estimates`: {name: (trials, ...)} identified matrices (`M, C, K`, or
-      `MinvK, MinvC, D1` for `StateSpace`); `truth`: the true ones.
+      `MinvK, MinvC, D1` for `StateSpace`: the identifier's `truth`/`estimates` keys);
+      `truth`: the true ones.
     - `errors`: {name: (trials,)} relative Frobenius errors of each matrix.
     - `result`: (trials,) `RESULTS` codes as integers (0 = successful; names via
       `result_names`); `rank`, `condition_number`: (trials,) regressor diagnostics.
     - `summary`: statistics over the successful trials (see `jaxvib.monte_carlo`).
-    - `method`: the sampling path used; `settings`: the grid point (for sweeps);
+    - `method` (also `sampler`): the sampling path used (`"wishart"`, `"explicit"`,
+      `"gram"`); `settings`: the grid point (for sweeps);
       `complete`: False when `max_chunks` stopped the study early.
     """
 
@@ -65,6 +67,11 @@ class MonteCarloResult(eqx.Module):
     @property
     def trials(self) -> int:
         return int(self.result.shape[0])
+
+    @property
+    def sampler(self) -> str:
+        """The sampling path used (the `sampler=` of `monte_carlo`; same as `method`)."""
+        return self.method
 
     @property
     def successful(self) -> np.ndarray:
@@ -297,8 +304,8 @@ def monte_carlo(
     **Samplers** (`sampler=`; `method=` is the deprecated spelling):
 
     - `"wishart"` (exact fast path; the default through `"auto"` wherever it is exact:
-      `GaussianNoise`, `ConfigurationSpace` (also `symmetric=True`, `known_mass`) or
-      `StateSpace`, 0/1 weights). These estimators depend on the noisy data only through
+      `GaussianNoise`, an identifier that declares `gram_sufficient` (`ConfigurationSpace`,
+      also `symmetric=True`, `known_mass`, or `StateSpace`), 0/1 weights). These estimators depend on the noisy data only through
       the Gram matrix $G = D^T W D$ of the raw columns $D = [a\ v\ x\ f]$, which for white
       Gaussian noise is noncentral Wishart. It is drawn exactly from the thin QR of the
       noise-free data and Bartlett's decomposition with O(q k) random numbers per trial
