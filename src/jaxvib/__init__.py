@@ -38,13 +38,32 @@ from ._io import (  # noqa: E402
     load_record as load_record,
     save_record as save_record,
 )
+from ._formats import (  # noqa: E402
+    FrequencyResponse as FrequencyResponse,
+    load_frf as load_frf,
+    load_nodes as load_nodes,
+    load_results as load_results,
+    mode_table as mode_table,
+    save_frf as save_frf,
+    save_modes as save_modes,
+    save_results as save_results,
+)
+from ._exchange import (  # noqa: E402
+    from_control as from_control,
+    to_control as to_control,
+    to_scipy as to_scipy,
+)
 from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402
 from ._model import (  # noqa: E402
     AbstractModel as AbstractModel,
     StateSpaceModel as StateSpaceModel,
     StructuralModel as StructuralModel,
 )
-from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
+from ._record import (  # noqa: E402
+    RecordInfo as RecordInfo,
+    SteadyStateRecord as SteadyStateRecord,
+    TimeRecord as TimeRecord,
+)
 from ._simulate import (  # noqa: E402
     AbstractSimulator as AbstractSimulator,
     Diffrax as Diffrax,

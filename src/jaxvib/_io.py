@@ -1,4 +1,5 @@
-"""Reading and writing measured time records (`.npz` and `.csv`)."""
+"""Reading and writing measured time records (`.npz` and `.csv` here; UFF, MATLAB, HDF5
+and strong-motion formats in `_formats/`, dispatched by extension)."""
 
 import csv
 import os
@@ -11,6 +12,11 @@ from ._record import TimeRecord
 _QUANTITIES = ("x", "v", "a", "f")
 _FORCE_AT = re.compile(r"^f(\d+)@(\d+)$")
 _CHANNEL = re.compile(r"^([xvaf])(\d+)$")
+
+
+# Every extension load_record reads (the readers beyond .npz/.csv live in _formats/).
+_EXTENSIONS = (".npz", ".csv", ".uff", ".unv", ".mat", ".h5", ".hdf5", ".v1", ".v2", ".v3",
+               ".zip", ".at2")
 
 
 class RecordFileError(ValueError):
@@ -139,13 +145,29 @@ def _load_csv(path, require):
 
 
 def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
-    r"""Read a measured [`jaxvib.TimeRecord`][] from `.npz` or `.csv`.
+    r"""Read a measured [`jaxvib.TimeRecord`][] from a file, chosen by its extension.
 
     - `.npz`: arrays `t` (m,), `x`, `v`, `a` (m, n), `f` (m, r) and optional `B` (n, r).
     - `.csv`: a header row, then one row per sample. Columns `t`, `x1..xn`, `v1..vn`,
       `a1..an` (1-based DOF numbers) and `f1..fr`; B is the identity (r = n), or name the
       driven DOF of each force as `f1@8, f2@3, ...` (unit forces, B = columns of I).
       Lines starting with `#` are comments.
+    - `.uff`/`.unv` (extra `uff`, pyuff): universal file dataset 58 time records
+      (function type 1); the quantity from the ordinate data type (8 displacement,
+      11 velocity, 12 acceleration, 9/13 force) or, when that is 0/1, from the unit label;
+      DOFs are the (node, direction) pairs of the responses in file order; each force
+      drives the DOF at its node and direction. FRFs, nodes and other datasets are skipped
+      and listed in `record.info.unmapped`.
+    - `.mat` (extra `mat`, scipy.io; v7.3 via h5py): variables `t, x, v, a, f, B`, optional
+      `units` struct and `dofs`/`forces` cell arrays.
+    - `.h5`/`.hdf5` (extra `hdf5`, h5py): datasets `t, x, v, a, f, B` with a `units`
+      attribute each; root attributes `dofs`, `forces`.
+    - `.v1`/`.v2`/`.v3`/`.zip` (CSMIP channel files and event archives) and `.at2` (NGA),
+      extra `strong-motion` (quakeio): one DOF per channel, x, v, a where the file has them.
+
+    Units the file states (m, mm, cm, in, m/s, m/s^2, g, gal, cm/s^2, N, kN, lbf, ...) are
+    converted to SI on reading; `record.info` (a [`jaxvib.RecordInfo`][]) states the SI
+    units, the units the file gave, the DOF and force labels and what could not be mapped.
 
     **Arguments:** `path`; `require`: quantities that must be present.
 
@@ -160,13 +182,20 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
     elif ext == ".csv":
         fields = _load_csv(path, require)
     else:
-        _fail(path, f"unknown extension {ext!r}; use .npz or .csv.")
+        from . import _formats
+
+        rec = _formats.read(path, ext, require, _build)
+        if rec is None:
+            _fail(path, f"unknown extension {ext!r}; use one of {', '.join(_EXTENSIONS)}.")
+        return rec
     return _build(path, fields, require)
 
 
 def save_record(path, record: TimeRecord) -> None:
-    """Write a [`jaxvib.TimeRecord`][] as `.npz` (every field) or `.csv` (the columns that
-    [`jaxvib.load_record`][] reads; B must be the identity or columns of it)."""
+    """Write a [`jaxvib.TimeRecord`][] as `.npz` (every field), `.csv` (the columns that
+    [`jaxvib.load_record`][] reads; B must be the identity or columns of it), `.uff`/`.unv`
+    (dataset 58, binary float64; B of signed identity columns), `.mat` or `.h5`/`.hdf5`
+    (with SI units and the labels of `record.info`)."""
     ext = os.path.splitext(os.fspath(path))[1].lower()
     present = {
         q: np.asarray(getattr(record, q)) for q in _QUANTITIES if getattr(record, q) is not None
@@ -176,7 +205,14 @@ def save_record(path, record: TimeRecord) -> None:
         np.savez(path, t=np.asarray(record.t), **present, **extra)
         return
     if ext != ".csv":
-        raise ValueError(f"`path` must end in .npz or .csv, got {ext!r}.")
+        from . import _formats
+
+        if not _formats.write(path, ext, record):
+            raise ValueError(
+                f"`path` must end in .npz, .csv, {', '.join(_formats.WRITE_EXTENSIONS)}; got "
+                f"{ext!r}."
+            )
+        return
     header, cols = ["t"], [np.asarray(record.t)[:, None]]
     for q, val in present.items():
         if q == "f":

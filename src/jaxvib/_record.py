@@ -1,11 +1,70 @@
 """Measured data: transient time records and harmonic steady-state records."""
 
+import dataclasses
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
 from ._checks import as_float, check_finite, check_times, concrete
+
+
+def _pairs(val) -> tuple:
+    if isinstance(val, dict):
+        return tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in val.items())
+    return tuple(val)
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordInfo:
+    r"""What a record file said about its data, beside the numbers (hashable, so that a
+    [`jaxvib.TimeRecord`][] carrying it still works under `jax.jit`).
+
+    **Fields** (dictionaries are stored as tuples of pairs; `dict(info.units)` reads them):
+
+    - `units`: quantity -> the SI unit its values are in, e.g. `{"a": "m/s^2", "f": "N"}`.
+    - `file_units`: quantity -> the unit the file gave, where it differs from SI or was
+      missing (`"(none given; taken as SI)"`), e.g. `{"a": "g"}`.
+    - `dofs`: one label per response DOF, in column order, e.g. `("3+X", "3+Y", "5+Z")`
+      (UFF node and direction) or `("chan 7",)` (strong motion).
+    - `forces`: one label per force channel (where it acts).
+    - `unmapped`: sentences naming what the reader found but could not map to a DOF or a
+      quantity (skipped datasets, channels of unknown type).
+    - `source`: the file and its format.
+    """
+
+    units: tuple = ()
+    file_units: tuple = ()
+    dofs: tuple = ()
+    forces: tuple = ()
+    unmapped: tuple = ()
+    source: str = ""
+
+    def __post_init__(self):
+        for name in ("units", "file_units", "dofs", "forces", "unmapped"):
+            object.__setattr__(self, name, _pairs(getattr(self, name)))
+
+    def describe(self) -> str:
+        """A few lines for printing: units, DOF labels and what was not mapped."""
+        lines = []
+        if self.source:
+            lines.append(f"source: {self.source}")
+        if self.units:
+            conv = dict(self.file_units)
+            lines.append(
+                "units: "
+                + ", ".join(
+                    f"{q} in {u}" + (f" (file: {conv[q]})" if q in conv else "")
+                    for q, u in self.units
+                )
+            )
+        if self.dofs:
+            lines.append("DOFs: " + ", ".join(f"{i + 1}={d}" for i, d in enumerate(self.dofs)))
+        if self.forces:
+            lines.append("forces: " + ", ".join(f"f{j + 1} at {d}" for j, d in enumerate(self.forces)))
+        lines += [f"not mapped: {u}" for u in self.unmapped]
+        return "\n".join(lines)
 
 
 class TimeRecord(eqx.Module):
@@ -21,6 +80,8 @@ class TimeRecord(eqx.Module):
       when r = n.
     - `weights`: optional (m,) non-negative per-sample weights for the regression (0/1
       weights let records of different lengths share one shape, so sweeps can vmap).
+    - `info`: optional [`jaxvib.RecordInfo`][] from a file reader (units, DOF labels, what
+      could not be mapped); static metadata, ignored by the numerics.
 
     All arrays are converted to float64; shapes are checked when the record is built.
     """
@@ -32,8 +93,9 @@ class TimeRecord(eqx.Module):
     f: Float[Array, "m r"] | None
     B: Float[Array, "n r"] | None
     weights: Float[Array, " m"] | None
+    info: RecordInfo | None = eqx.field(static=True)
 
-    def __init__(self, t, x=None, v=None, a=None, f=None, B=None, weights=None):
+    def __init__(self, t, x=None, v=None, a=None, f=None, B=None, weights=None, info=None):
         t = as_float(t, "t", ndim=1)
         check_times(t)
         m = t.shape[0]
@@ -94,6 +156,9 @@ class TimeRecord(eqx.Module):
             check_finite(weights, "weights")
             if concrete(weights) and np.any(np.asarray(weights) < 0):
                 raise ValueError("`weights` must be non-negative.")
+        if info is not None and not isinstance(info, RecordInfo):
+            raise TypeError(f"`info` must be a jaxvib.RecordInfo or None, got {type(info).__name__}.")
+        self.info = info
         self.weights = weights
         self.t = t
         self.x, self.v, self.a, self.f = fields["x"], fields["v"], fields["a"], fields["f"]
@@ -139,6 +204,11 @@ class TimeRecord(eqx.Module):
             f=self.f,
             B=None if self.B is None else self.B[idx],
             weights=self.weights,
+            info=None
+            if self.info is None
+            else dataclasses.replace(self.info, dofs=tuple(self.info.dofs[i] for i in idx))
+            if len(self.info.dofs) == self.n
+            else self.info,
         )
 
 
