@@ -9,6 +9,11 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import systems as systems  # noqa: E402
+from ._exchange import (  # noqa: E402
+    from_control as from_control,
+    to_control as to_control,
+    to_scipy as to_scipy,
+)
 from ._excitation import (  # noqa: E402
     AbstractExcitation as AbstractExcitation,
     BangBang as BangBang,
@@ -17,6 +22,16 @@ from ._excitation import (  # noqa: E402
     Multisine as Multisine,
     Sampled as Sampled,
     SweptSine as SweptSine,
+)
+from ._formats import (  # noqa: E402
+    FrequencyResponse as FrequencyResponse,
+    load_frf as load_frf,
+    load_nodes as load_nodes,
+    load_results as load_results,
+    mode_table as mode_table,
+    save_frf as save_frf,
+    save_modes as save_modes,
+    save_results as save_results,
 )
 from ._harmonic import (  # noqa: E402
     HarmonicAmplitudes as HarmonicAmplitudes,
@@ -37,21 +52,6 @@ from ._io import (  # noqa: E402
     RecordFileError as RecordFileError,
     load_record as load_record,
     save_record as save_record,
-)
-from ._formats import (  # noqa: E402
-    FrequencyResponse as FrequencyResponse,
-    load_frf as load_frf,
-    load_nodes as load_nodes,
-    load_results as load_results,
-    mode_table as mode_table,
-    save_frf as save_frf,
-    save_modes as save_modes,
-    save_results as save_results,
-)
-from ._exchange import (  # noqa: E402
-    from_control as from_control,
-    to_control as to_control,
-    to_scipy as to_scipy,
 )
 from ._measure import GaussianNoise as GaussianNoise, measure as measure, realised as realised  # noqa: E402
 from ._model import (  # noqa: E402

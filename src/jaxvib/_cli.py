@@ -71,7 +71,7 @@ def _cmd_identify(args) -> int:
         make, names, required = IDENTIFY_METHODS[args.method]
         identifier = make(args)
         record = load_record(args.file, require=required)
-    except ValueError as e:
+    except (ValueError, ImportError) as e:  # a bad file, or a format's extra not installed
         print(f"jaxvib identify: error: {e}", file=sys.stderr)
         return 2
     try:
@@ -95,6 +95,8 @@ def _cmd_identify(args) -> int:
         f"{int(stats['unknowns'])} unknowns; condition number {stats['condition_number']:.4g}; "
         f"relative residual {stats['residual_norm']:.3g}; {int(stats['n_samples'])} samples"
     )
+    if record.info is not None:
+        print(record.info.describe())
     for nm in names:
         mat = np.array2string(np.asarray(getattr(model, nm)), precision=6, max_line_width=120)
         print(f"{nm} =\n{mat}")
@@ -119,6 +121,8 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "units": None if record.info is None else dict(record.info.units),
+            "dofs": None if record.info is None else list(record.info.dofs),
         }
         with open(args.json, "w") as fh:
             json.dump(out, fh, indent=2)
@@ -145,12 +149,14 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "identify",
         help="identify M, C, K (or M^-1 K, M^-1 C, D1) from a measured record",
-        description="Read a record (.npz with arrays t, x, v, a, f and optional B; or .csv "
-        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF), "
+        description="Read a record (.npz with arrays t, x, v, a, f and optional B; .csv "
+        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF; "
+        "universal file .uff/.unv dataset 58; MATLAB .mat; HDF5 .h5; strong motion .v2/.zip/"
+        ".at2), "
         "identify it and print the matrices, eigenvalues and diagnostics. Exit 2 on a bad "
         "file, 1 when the data do not identify the model.",
     )
-    p.add_argument("file", help="record file (.npz or .csv)")
+    p.add_argument("file", help="record file (.npz, .csv, .uff, .unv, .mat, .h5, .v2, .zip, .at2)")
     p.add_argument("--method", required=True, choices=list(IDENTIFY_METHODS))
     p.add_argument(
         "--symmetric", action="store_true", help="constrain M, C, K symmetric (configuration space)"

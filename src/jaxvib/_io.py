@@ -15,8 +15,20 @@ _CHANNEL = re.compile(r"^([xvaf])(\d+)$")
 
 
 # Every extension load_record reads (the readers beyond .npz/.csv live in _formats/).
-_EXTENSIONS = (".npz", ".csv", ".uff", ".unv", ".mat", ".h5", ".hdf5", ".v1", ".v2", ".v3",
-               ".zip", ".at2")
+_EXTENSIONS = (
+    ".npz",
+    ".csv",
+    ".uff",
+    ".unv",
+    ".mat",
+    ".h5",
+    ".hdf5",
+    ".v1",
+    ".v2",
+    ".v3",
+    ".zip",
+    ".at2",
+)
 
 
 class RecordFileError(ValueError):

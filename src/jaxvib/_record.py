@@ -62,7 +62,9 @@ class RecordInfo:
         if self.dofs:
             lines.append("DOFs: " + ", ".join(f"{i + 1}={d}" for i, d in enumerate(self.dofs)))
         if self.forces:
-            lines.append("forces: " + ", ".join(f"f{j + 1} at {d}" for j, d in enumerate(self.forces)))
+            lines.append(
+                "forces: " + ", ".join(f"f{j + 1} at {d}" for j, d in enumerate(self.forces))
+            )
         lines += [f"not mapped: {u}" for u in self.unmapped]
         return "\n".join(lines)
 
@@ -157,7 +159,9 @@ class TimeRecord(eqx.Module):
             if concrete(weights) and np.any(np.asarray(weights) < 0):
                 raise ValueError("`weights` must be non-negative.")
         if info is not None and not isinstance(info, RecordInfo):
-            raise TypeError(f"`info` must be a jaxvib.RecordInfo or None, got {type(info).__name__}.")
+            raise TypeError(
+                f"`info` must be a jaxvib.RecordInfo or None, got {type(info).__name__}."
+            )
         self.info = info
         self.weights = weights
         self.t = t

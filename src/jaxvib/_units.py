@@ -26,8 +26,13 @@ def _table() -> dict[str, dict[str, float]]:
             vel[f"{lu}/{s}"] = lf
             for sq in (f"{s}^2", f"{s}2", f"{s}**2", f"{s}/{s}"):
                 acc[f"{lu}/{sq}"] = lf
-    return {"time": dict(_TIME), "length": dict(_LENGTH), "velocity": vel,
-            "acceleration": acc, "force": dict(_FORCE)}
+    return {
+        "time": dict(_TIME),
+        "length": dict(_LENGTH),
+        "velocity": vel,
+        "acceleration": acc,
+        "force": dict(_FORCE),
+    }
 
 
 _FACTORS = _table()
@@ -57,9 +62,7 @@ def factor(unit: str, quantity: str) -> float:
         other = kind_of(unit)
         why = f"a {other} unit" if other else "not a unit jaxvib knows"
         known = ", ".join(sorted(k for k in table if not re.search(r"\*\*|sec|s2$|/s/s$", k)))
-        raise ValueError(
-            f"unit {unit!r} is {why}; `{quantity}` ({kind}) needs one of {known}."
-        )
+        raise ValueError(f"unit {unit!r} is {why}; `{quantity}` ({kind}) needs one of {known}.")
     return table[u]
 
 

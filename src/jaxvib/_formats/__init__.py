@@ -42,8 +42,7 @@ def read(path, ext: str, require, build) -> TimeRecord | None:
         return None
     fields, info = reader(path)
     rec = build(path, {k: v for k, v in fields.items() if v is not None}, require)
-    return TimeRecord(t=rec.t, x=rec.x, v=rec.v, a=rec.a, f=rec.f, B=rec.B,
-                      info=RecordInfo(**info))
+    return TimeRecord(t=rec.t, x=rec.x, v=rec.v, a=rec.a, f=rec.f, B=rec.B, info=RecordInfo(**info))
 
 
 def write(path, ext: str, record: TimeRecord) -> bool:
@@ -143,9 +142,14 @@ def mode_table(model, dofs=None) -> list[dict]:
         phi = V[:n, i]
         phi = phi / phi[np.argmax(np.abs(phi))]
         out.append(
-            dict(number=k + 1, eigenvalue=complex(lam[i]),
-                 natural_frequency_hz=float(abs(lam[i]) / (2 * np.pi)),
-                 damping_ratio=float(-lam[i].real / abs(lam[i])), shape=phi, dofs=labels)
+            dict(
+                number=k + 1,
+                eigenvalue=complex(lam[i]),
+                natural_frequency_hz=float(abs(lam[i]) / (2 * np.pi)),
+                damping_ratio=float(-lam[i].real / abs(lam[i])),
+                shape=phi,
+                dofs=labels,
+            )
         )
     return out
 
@@ -169,13 +173,16 @@ def save_modes(path, model, *, dofs=None, nodes=None) -> None:
         doc = {
             "format": "jaxvib modes",
             "dofs": labels,
-            "nodes": None if nodes is None else {str(k): list(map(float, v))
-                                                 for k, v in nodes.items()},
+            "nodes": None
+            if nodes is None
+            else {str(k): list(map(float, v)) for k, v in nodes.items()},
             "modes": [
-                {**{k: v for k, v in m.items() if k not in ("shape", "dofs", "eigenvalue")},
-                 "eigenvalue": {"real": m["eigenvalue"].real, "imag": m["eigenvalue"].imag},
-                 "natural_frequency_rad_s": abs(m["eigenvalue"]),
-                 "shape": {"real": m["shape"].real.tolist(), "imag": m["shape"].imag.tolist()}}
+                {
+                    **{k: v for k, v in m.items() if k not in ("shape", "dofs", "eigenvalue")},
+                    "eigenvalue": {"real": m["eigenvalue"].real, "imag": m["eigenvalue"].imag},
+                    "natural_frequency_rad_s": abs(m["eigenvalue"]),
+                    "shape": {"real": m["shape"].real.tolist(), "imag": m["shape"].imag.tolist()},
+                }
                 for m in modes
             ],
         }

@@ -10,8 +10,13 @@ from .. import _units
 from .._io import RecordFileError
 
 # Which optional extra installs each library (pyproject.toml).
-_EXTRA = {"pyuff": "uff", "scipy": "mat", "h5py": "hdf5", "quakeio": "strong-motion",
-          "control": "control"}
+_EXTRA = {
+    "pyuff": "uff",
+    "scipy": "mat",
+    "h5py": "hdf5",
+    "quakeio": "strong-motion",
+    "control": "control",
+}
 
 
 def fail(path, msg):

@@ -60,8 +60,16 @@ def read_record(path, *, matlab: bool = False):
             name: [_text(s) for s in np.atleast_1d(fh.attrs[name])] if name in fh.attrs else []
             for name in ("dofs", "forces")
         }
-    return finish(path, noun, fields, units, labels["dofs"], labels["forces"], unmapped,
-                  f"{os.fspath(path)} ({'MATLAB v7.3' if matlab else 'HDF5'})")
+    return finish(
+        path,
+        noun,
+        fields,
+        units,
+        labels["dofs"],
+        labels["forces"],
+        unmapped,
+        f"{os.fspath(path)} ({'MATLAB v7.3' if matlab else 'HDF5'})",
+    )
 
 
 def write_record(path, record):
@@ -118,8 +126,11 @@ def read_tree(path, like):
             name = jax.tree_util.keystr(kp).strip(".").replace("[", "/").replace("]", "")
             name = name.replace("'", "").replace('"', "").replace(".", "/") or "value"
             if name not in fh:
-                fail(path, f"dataset `{name}` is missing; was the file written for a "
-                     f"{type(like).__name__} of this shape?")
+                fail(
+                    path,
+                    f"dataset `{name}` is missing; was the file written for a "
+                    f"{type(like).__name__} of this shape?",
+                )
             arr = fh[name][()]
             want = tuple(getattr(leaf, "shape", np.shape(leaf)))
             if arr.shape != want:

@@ -76,19 +76,29 @@ def read_record(path):
         if k in _ARRAYS:
             arr = np.asarray(val)
             if arr.dtype.kind not in "fiu" and arr.dtype != bool:
-                fail(path, f"variable `{k}` must be a numeric matrix, got MATLAB class "
-                     f"{'struct/cell' if arr.dtype.kind in 'OV' else arr.dtype}.")
+                fail(
+                    path,
+                    f"variable `{k}` must be a numeric matrix, got MATLAB class "
+                    f"{'struct/cell' if arr.dtype.kind in 'OV' else arr.dtype}.",
+                )
             fields[k] = arr
         elif k in _META:
             meta[k] = val
         else:
-            unmapped.append(f"variable `{k}` is not one of t, x, v, a, f, B, units, dofs, "
-                            "forces; skipped.")
+            unmapped.append(
+                f"variable `{k}` is not one of t, x, v, a, f, B, units, dofs, forces; skipped."
+            )
     units_given = _units_struct(path, meta["units"]) if "units" in meta else {}
-    return finish(path, "variable", fields, units_given,
-                  _strings(meta["dofs"]) if "dofs" in meta else [],
-                  _strings(meta["forces"]) if "forces" in meta else [], unmapped,
-                  f"{os.fspath(path)} (MATLAB .mat)")
+    return finish(
+        path,
+        "variable",
+        fields,
+        units_given,
+        _strings(meta["dofs"]) if "dofs" in meta else [],
+        _strings(meta["forces"]) if "forces" in meta else [],
+        unmapped,
+        f"{os.fspath(path)} (MATLAB .mat)",
+    )
 
 
 def finish(path, noun, fields, units_given, dofs, forces, unmapped, source):
@@ -103,15 +113,27 @@ def finish(path, noun, fields, units_given, dofs, forces, unmapped, source):
             fields[q] = units.convert(path, f"{noun} `units`", q, fields[q], units_given.get(q), q)
     present = [q for q in ("x", "v", "a", "f") if q in fields]
     si, given = units.info(present)
-    n = next((np.shape(fields[q])[1] for q in ("x", "v", "a") if q in fields
-              and np.ndim(fields[q]) == 2), None)
+    n = next(
+        (
+            np.shape(fields[q])[1]
+            for q in ("x", "v", "a")
+            if q in fields and np.ndim(fields[q]) == 2
+        ),
+        None,
+    )
     if dofs and n is not None and len(dofs) != n:
         fail(path, f"{noun} `dofs` has {len(dofs)} labels for {n} response channels.")
     r = np.shape(fields["f"])[1] if "f" in fields and np.ndim(fields["f"]) == 2 else None
     if forces and r is not None and len(forces) != r:
         fail(path, f"{noun} `forces` has {len(forces)} labels for {r} force channels.")
-    return fields, dict(units=si, file_units=given, dofs=tuple(dofs), forces=tuple(forces),
-                        unmapped=tuple(unmapped), source=source)
+    return fields, dict(
+        units=si,
+        file_units=given,
+        dofs=tuple(dofs),
+        forces=tuple(forces),
+        unmapped=tuple(unmapped),
+        source=source,
+    )
 
 
 def write_record(path, record):

@@ -6,7 +6,9 @@ stored as the positive DOF (+X) with its sign flipped, so forces and responses a
 node agree.
 """
 
+import gc
 import os
+import warnings
 
 import numpy as np
 
@@ -17,19 +19,54 @@ _DIR_CODE = {v: k for k, v in _DIR.items() if v}
 # UFF "specific data type" (record 8-11, field 1) of an ordinate -> jaxvib quantity.
 _SPEC = {8: "x", 11: "v", 12: "a", 9: "f", 13: "f"}
 _SPEC_OUT = {"x": 8, "v": 11, "a": 12, "f": 13}
-_SPEC_NAME = {0: "unknown", 1: "general", 2: "stress", 3: "strain", 5: "temperature",
-              6: "heat flux", 8: "displacement", 9: "reaction force", 11: "velocity",
-              12: "acceleration", 13: "excitation force", 15: "pressure", 16: "mass",
-              17: "time", 18: "frequency", 19: "rpm"}
-_FUNC = {0: "general", 1: "time response", 2: "auto spectrum", 3: "cross spectrum",
-         4: "frequency response function", 5: "transmissibility", 6: "coherence",
-         7: "auto correlation", 8: "cross correlation", 9: "power spectral density",
-         10: "energy spectral density", 11: "probability density function",
-         12: "spectrum", 13: "cumulative frequency distribution", 14: "peaks valley",
-         15: "stress/cycles", 16: "strain/cycles", 17: "orbit", 18: "mode indicator function",
-         19: "force pattern", 20: "partial power", 21: "partial coherence",
-         22: "eigenvalue", 23: "eigenvector", 24: "shock response spectrum",
-         25: "finite impulse response filter", 26: "multiple coherence", 27: "order function"}
+_SPEC_NAME = {
+    0: "unknown",
+    1: "general",
+    2: "stress",
+    3: "strain",
+    5: "temperature",
+    6: "heat flux",
+    8: "displacement",
+    9: "reaction force",
+    11: "velocity",
+    12: "acceleration",
+    13: "excitation force",
+    15: "pressure",
+    16: "mass",
+    17: "time",
+    18: "frequency",
+    19: "rpm",
+}
+_FUNC = {
+    0: "general",
+    1: "time response",
+    2: "auto spectrum",
+    3: "cross spectrum",
+    4: "frequency response function",
+    5: "transmissibility",
+    6: "coherence",
+    7: "auto correlation",
+    8: "cross correlation",
+    9: "power spectral density",
+    10: "energy spectral density",
+    11: "probability density function",
+    12: "spectrum",
+    13: "cumulative frequency distribution",
+    14: "peaks valley",
+    15: "stress/cycles",
+    16: "strain/cycles",
+    17: "orbit",
+    18: "mode indicator function",
+    19: "force pattern",
+    20: "partial power",
+    21: "partial coherence",
+    22: "eigenvalue",
+    23: "eigenvector",
+    24: "shock response spectrum",
+    25: "finite impulse response filter",
+    26: "multiple coherence",
+    27: "order function",
+}
 _KIND_OF = {"x": "receptance", "v": "mobility", "a": "accelerance"}
 _Q_OF_KIND = {v: k for k, v in _KIND_OF.items()}
 
@@ -98,12 +135,18 @@ def _abscissa(path, where, ds, want: str):
     spec = ds.get("abscissa_spec_data_type")
     if want == "t":
         if spec not in (0, 1, 17, None):
-            fail(path, f"{where}: field `abscissa_spec_data_type` is {spec} "
-                 f"({_SPEC_NAME.get(spec, 'other')}), not 17 (time).")
+            fail(
+                path,
+                f"{where}: field `abscissa_spec_data_type` is {spec} "
+                f"({_SPEC_NAME.get(spec, 'other')}), not 17 (time).",
+            )
         return x, unit
     if spec not in (0, 1, 18, None):
-        fail(path, f"{where}: field `abscissa_spec_data_type` is {spec} "
-             f"({_SPEC_NAME.get(spec, 'other')}), not 18 (frequency).")
+        fail(
+            path,
+            f"{where}: field `abscissa_spec_data_type` is {spec} "
+            f"({_SPEC_NAME.get(spec, 'other')}), not 18 (frequency).",
+        )
     return x, unit
 
 
@@ -144,23 +187,33 @@ def read_record(path):
             fail(path, f"{where}: field `data` is complex; a time record must be real.")
         t, tunit = _abscissa(path, where, ds, "t")
         t = units.convert(path, where, "abscissa_axis_units_lab", t, tunit, "t")
-        vals = units.convert(path, where, "ordinate_axis_units_lab", data, ds.get(
-            "ordinate_axis_units_lab"), q)
+        vals = units.convert(
+            path, where, "ordinate_axis_units_lab", data, ds.get("ordinate_axis_units_lab"), q
+        )
         sign = -1.0 if d < 0 else 1.0
         chans.append((i, where, q, (node, abs(d)), sign * vals, t))
     if not chans:
-        fail(path, "no dataset 58 time records of displacement, velocity, acceleration or "
-             "force (function type 1)." + (" " + " ".join(unmapped) if unmapped else ""))
+        fail(
+            path,
+            "no dataset 58 time records of displacement, velocity, acceleration or "
+            "force (function type 1)." + (" " + " ".join(unmapped) if unmapped else ""),
+        )
     i0, w0, _, _, _, t = chans[0]
     for _, where, _, _, _, tj in chans[1:]:
         if tj.shape != t.shape:
-            fail(path, f"{where}: field `num_pts` is {tj.size} but {w0} has {t.size}; all time "
-                 "records of one test must have the same samples.")
+            fail(
+                path,
+                f"{where}: field `num_pts` is {tj.size} but {w0} has {t.size}; all time "
+                "records of one test must have the same samples.",
+            )
         if not np.allclose(tj, t, rtol=1e-9, atol=1e-12 * max(1.0, abs(t[-1]))):
-            fail(path, f"{where}: fields `abscissa_min`/`abscissa_inc` give other sample "
-                 f"times than {w0}; all time records of one test must share the sampling.")
+            fail(
+                path,
+                f"{where}: fields `abscissa_min`/`abscissa_inc` give other sample "
+                f"times than {w0}; all time records of one test must share the sampling.",
+            )
     dofs, seen = [], {}
-    for _, where, q, key, _, _ in chans:
+    for _, _w, q, key, _, _ in chans:
         if q != "f" and key not in dofs:
             dofs.append(key)
     fields = {"t": t}
@@ -171,32 +224,46 @@ def read_record(path):
         cols = {}
         for _, where, _, key, vals, _ in mine:
             if key in cols:
-                fail(path, f"{where}: fields `rsp_node`/`rsp_dir`: a second {q} record at DOF "
-                     f"{dof_label(*key)} (first in {seen[(q, key)]}).")
+                fail(
+                    path,
+                    f"{where}: fields `rsp_node`/`rsp_dir`: a second {q} record at DOF "
+                    f"{dof_label(*key)} (first in {seen[(q, key)]}).",
+                )
             cols[key], seen[(q, key)] = vals, where
         missing = [dof_label(*k) for k in dofs if k not in cols]
         if missing:
-            fail(path, f"{mine[0][1]}: {q} is recorded at DOFs "
-                 f"{', '.join(dof_label(*k) for k in cols)} but not at {', '.join(missing)}; "
-                 "x, v and a of one record must be measured at the same DOFs (drop the "
-                 "extra datasets or add the missing ones).")
+            fail(
+                path,
+                f"{mine[0][1]}: {q} is recorded at DOFs "
+                f"{', '.join(dof_label(*k) for k in cols)} but not at {', '.join(missing)}; "
+                "x, v and a of one record must be measured at the same DOFs (drop the "
+                "extra datasets or add the missing ones).",
+            )
         fields[q] = np.stack([cols[k] for k in dofs], axis=1)
     forces = [c for c in chans if c[2] == "f"]
     if forces:
         B = np.zeros((len(dofs), len(forces)))
         for j, (_, where, _, key, _, _) in enumerate(forces):
             if key not in dofs:
-                fail(path, f"{where}: fields `rsp_node`/`rsp_dir`: the force acts at DOF "
-                     f"{dof_label(*key)}, where no response is recorded (responses at "
-                     f"{', '.join(dof_label(*k) for k in dofs) or 'none'}); B cannot be built.")
+                fail(
+                    path,
+                    f"{where}: fields `rsp_node`/`rsp_dir`: the force acts at DOF "
+                    f"{dof_label(*key)}, where no response is recorded (responses at "
+                    f"{', '.join(dof_label(*k) for k in dofs) or 'none'}); B cannot be built.",
+                )
             B[dofs.index(key), j] = 1.0
         fields["f"] = np.stack([c[4] for c in forces], axis=1)
         fields["B"] = B
     present = [q for q in ("x", "v", "a", "f") if q in fields]
     si, given = units.info(present)
-    info = dict(units=si, file_units=given, dofs=tuple(dof_label(*k) for k in dofs),
-                forces=tuple(dof_label(*c[3]) for c in forces), unmapped=tuple(unmapped),
-                source=f"{os.fspath(path)} (universal file, dataset 58)")
+    info = dict(
+        units=si,
+        file_units=given,
+        dofs=tuple(dof_label(*k) for k in dofs),
+        forces=tuple(dof_label(*c[3]) for c in forces),
+        unmapped=tuple(unmapped),
+        source=f"{os.fspath(path)} (universal file, dataset 58)",
+    )
     return fields, info
 
 
@@ -213,7 +280,12 @@ def _write(path, sets):
     if os.path.exists(path):
         os.remove(path)
     try:
-        pyuff.UFF(os.fspath(path)).write_sets(sets, "add")
+        # pyuff's binary writer reopens the file without closing it; the handles are
+        # flushed and closed when dropped, so their ResourceWarnings are noise here.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ResourceWarning)
+            pyuff.UFF(os.fspath(path)).write_sets(sets, "add")
+            gc.collect()
     except Exception as e:  # pyuff raises bare Exception
         raise OSError(f"{os.fspath(path)}: pyuff could not write the file ({e}).") from e
 
@@ -230,9 +302,17 @@ def write_record(path, record):
     t = np.asarray(record.t)
     even = _even(t)
     keys = _dof_keys(record.info, record.n)
-    common = dict(binary=1, func_type=1, ref_node=0, ref_dir=0, x=t,
-                  abscissa_spacing=1 if even else 0, abscissa_spec_data_type=17,
-                  abscissa_axis_units_lab="s", orddenom_spec_data_type=0)
+    common = dict(
+        binary=1,
+        func_type=1,
+        ref_node=0,
+        ref_dir=0,
+        x=t,
+        abscissa_spacing=1 if even else 0,
+        abscissa_spec_data_type=17,
+        abscissa_axis_units_lab="s",
+        orddenom_spec_data_type=0,
+    )
     from .._units import SI
 
     sets = []
@@ -242,10 +322,17 @@ def write_record(path, record):
             continue
         val = np.asarray(val)
         for j, (node, d) in enumerate(keys):
-            sets.append(pyuff.prepare_58(
-                **common, rsp_node=node, rsp_dir=d, data=val[:, j],
-                id1=f"{q}{j + 1} at {dof_label(node, d)}", ordinate_spec_data_type=_SPEC_OUT[q],
-                ordinate_axis_units_lab=SI[q]))
+            sets.append(
+                pyuff.prepare_58(
+                    **common,
+                    rsp_node=node,
+                    rsp_dir=d,
+                    data=val[:, j],
+                    id1=f"{q}{j + 1} at {dof_label(node, d)}",
+                    ordinate_spec_data_type=_SPEC_OUT[q],
+                    ordinate_axis_units_lab=SI[q],
+                )
+            )
     if record.f is not None:
         B, f = np.asarray(record.B), np.asarray(record.f)
         for j in range(B.shape[1]):
@@ -257,10 +344,17 @@ def write_record(path, record):
                     f"made of (signed) columns of the identity; column {j + 1} is {col.tolist()}."
                 )
             node, d = keys[k]
-            sets.append(pyuff.prepare_58(
-                **common, rsp_node=node, rsp_dir=d, data=col[k] * f[:, j],
-                id1=f"f{j + 1} at {dof_label(node, d)}", ordinate_spec_data_type=13,
-                ordinate_axis_units_lab="N"))
+            sets.append(
+                pyuff.prepare_58(
+                    **common,
+                    rsp_node=node,
+                    rsp_dir=d,
+                    data=col[k] * f[:, j],
+                    id1=f"f{j + 1} at {dof_label(node, d)}",
+                    ordinate_spec_data_type=13,
+                    ordinate_axis_units_lab="N",
+                )
+            )
     _write(path, sets)
 
 
@@ -275,18 +369,26 @@ def read_frf(path):
         where = _where(i, ds)
         if ds.get("type") != 58 or ds.get("func_type") != 4:
             if ds.get("type") == 58:
-                unmapped.append(f"{where}: function type {ds.get('func_type')} "
-                                f"({_FUNC.get(ds.get('func_type'), 'other')}) is not an FRF; skipped.")
+                unmapped.append(
+                    f"{where}: function type {ds.get('func_type')} "
+                    f"({_FUNC.get(ds.get('func_type'), 'other')}) is not an FRF; skipped."
+                )
             continue
         q, spec = _quantity(ds, "ordinate_spec_data_type", "ordinate_axis_units_lab")
         if q not in ("x", "v", "a"):
-            fail(path, f"{where}: field `ordinate_spec_data_type` is {spec} "
-                 f"({_SPEC_NAME.get(spec, 'other')}); an FRF needs displacement (8), velocity "
-                 "(11) or acceleration (12) over force.")
+            fail(
+                path,
+                f"{where}: field `ordinate_spec_data_type` is {spec} "
+                f"({_SPEC_NAME.get(spec, 'other')}); an FRF needs displacement (8), velocity "
+                "(11) or acceleration (12) over force.",
+            )
         den = ds.get("orddenom_spec_data_type")
         if den not in (0, 9, 13, None):
-            fail(path, f"{where}: field `orddenom_spec_data_type` is {den} "
-                 f"({_SPEC_NAME.get(den, 'other')}), not a force (9, 13).")
+            fail(
+                path,
+                f"{where}: field `orddenom_spec_data_type` is {den} "
+                f"({_SPEC_NAME.get(den, 'other')}), not a force (9, 13).",
+            )
         x, xunit = _abscissa(path, where, ds, "w")
         xu = "hz" if blank(xunit) else str(xunit).strip().lower().replace(" ", "")
         if xu not in ("hz", "rad/s"):
@@ -303,9 +405,11 @@ def read_frf(path):
                 den_unit = None
         else:
             den_unit = ds.get("orddenom_axis_units_lab")
-        H = units_num.convert(path, where, "ordinate_axis_units_lab", np.asarray(ds["data"]).real,
-                              num, q) + 1j * units_num.convert(
-            path, where, "ordinate_axis_units_lab", np.asarray(ds["data"]).imag, num, q)
+        H = units_num.convert(
+            path, where, "ordinate_axis_units_lab", np.asarray(ds["data"]).real, num, q
+        ) + 1j * units_num.convert(
+            path, where, "ordinate_axis_units_lab", np.asarray(ds["data"]).imag, num, q
+        )
         if not blank(den_unit):
             from .._units import factor
 
@@ -318,11 +422,18 @@ def read_frf(path):
         sign = (-1.0 if rsp[1] < 0 else 1.0) * (-1.0 if ref[1] < 0 else 1.0)
         chans.append((where, q, (rsp[0], abs(rsp[1])), (ref[0], abs(ref[1])), omega, sign * H))
     if not chans:
-        fail(path, "no dataset 58 FRFs (function type 4)." + (" " + " ".join(unmapped) if unmapped else ""))
+        fail(
+            path,
+            "no dataset 58 FRFs (function type 4)."
+            + (" " + " ".join(unmapped) if unmapped else ""),
+        )
     kinds = {c[1] for c in chans}
     if len(kinds) > 1:
-        fail(path, f"{chans[0][0]}: field `ordinate_spec_data_type`: the file mixes "
-             f"{', '.join(_KIND_OF[k] for k in sorted(kinds))}; give one kind of FRF per file.")
+        fail(
+            path,
+            f"{chans[0][0]}: field `ordinate_spec_data_type`: the file mixes "
+            f"{', '.join(_KIND_OF[k] for k in sorted(kinds))}; give one kind of FRF per file.",
+        )
     outs, ins = [], []
     for c in chans:
         outs += [c[2]] if c[2] not in outs else []
@@ -331,19 +442,34 @@ def read_frf(path):
     H = np.full((omega.size, len(outs), len(ins)), np.nan + 0j)
     for where, _, o, r, w, h in chans:
         if w.shape != omega.shape or not np.allclose(w, omega, rtol=1e-9):
-            fail(path, f"{where}: field `x` (frequencies) differs from {chans[0][0]}; all FRFs "
-                 "of one file must share the frequency lines.")
+            fail(
+                path,
+                f"{where}: field `x` (frequencies) differs from {chans[0][0]}; all FRFs "
+                "of one file must share the frequency lines.",
+            )
         H[:, outs.index(o), ins.index(r)] = h
-    gaps = [(dof_label(*o), dof_label(*r)) for o in outs for r in ins
-            if np.isnan(H[0, outs.index(o), ins.index(r)])]
+    gaps = [
+        (dof_label(*o), dof_label(*r))
+        for o in outs
+        for r in ins
+        if np.isnan(H[0, outs.index(o), ins.index(r)])
+    ]
     if gaps:
-        fail(path, "missing FRF(s) for response/reference "
-             + ", ".join(f"{a}/{b}" for a, b in gaps)
-             + ": give every response at every reference (dataset 58, fields rsp_node/ref_node).")
+        fail(
+            path,
+            "missing FRF(s) for response/reference "
+            + ", ".join(f"{a}/{b}" for a, b in gaps)
+            + ": give every response at every reference (dataset 58, fields rsp_node/ref_node).",
+        )
     q = chans[0][1]
-    info = dict(units={q: "SI per N"}, file_units={}, dofs=tuple(dof_label(*k) for k in outs),
-                forces=tuple(dof_label(*k) for k in ins), unmapped=tuple(unmapped),
-                source=f"{os.fspath(path)} (universal file, dataset 58 FRFs)")
+    info = dict(
+        units={q: "SI per N"},
+        file_units={},
+        dofs=tuple(dof_label(*k) for k in outs),
+        forces=tuple(dof_label(*k) for k in ins),
+        unmapped=tuple(unmapped),
+        source=f"{os.fspath(path)} (universal file, dataset 58 FRFs)",
+    )
     return omega, H, _KIND_OF[q], info
 
 
@@ -362,13 +488,26 @@ def write_frf(path, frf):
     sets = []
     for i, (on, od) in enumerate(outs):
         for j, (rn, rd) in enumerate(ins):
-            sets.append(pyuff.prepare_58(
-                binary=1, func_type=4, rsp_node=on, rsp_dir=od, ref_node=rn, ref_dir=rd,
-                data=H[:, i, j].astype(complex), x=w / (2 * np.pi), abscissa_spacing=0,
-                id1=f"H {dof_label(on, od)} / {dof_label(rn, rd)}",
-                abscissa_spec_data_type=18, abscissa_axis_units_lab="Hz",
-                ordinate_spec_data_type=_SPEC_OUT[q], ordinate_axis_units_lab=SI[q],
-                orddenom_spec_data_type=13, orddenom_axis_units_lab="N"))
+            sets.append(
+                pyuff.prepare_58(
+                    binary=1,
+                    func_type=4,
+                    rsp_node=on,
+                    rsp_dir=od,
+                    ref_node=rn,
+                    ref_dir=rd,
+                    data=H[:, i, j].astype(complex),
+                    x=w / (2 * np.pi),
+                    abscissa_spacing=0,
+                    id1=f"H {dof_label(on, od)} / {dof_label(rn, rd)}",
+                    abscissa_spec_data_type=18,
+                    abscissa_axis_units_lab="Hz",
+                    ordinate_spec_data_type=_SPEC_OUT[q],
+                    ordinate_axis_units_lab=SI[q],
+                    orddenom_spec_data_type=13,
+                    orddenom_axis_units_lab="N",
+                )
+            )
     _write(path, sets)
 
 
@@ -385,8 +524,11 @@ def read_nodes(path) -> dict:
             nums = np.atleast_1d(ds["node_nums"]).astype(int)
             xyz = np.stack([np.atleast_1d(ds[c]).astype(float) for c in "xyz"], axis=1)
         except (KeyError, TypeError, ValueError) as e:
-            fail(path, f"{where}: field `{getattr(e, 'args', ['node_nums'])[0]}` is missing "
-                 "or not numeric (nodes need node_nums, x, y, z).")
+            fail(
+                path,
+                f"{where}: field `{getattr(e, 'args', ['node_nums'])[0]}` is missing "
+                "or not numeric (nodes need node_nums, x, y, z).",
+            )
         if xyz.shape[0] != nums.size:
             fail(path, f"{where}: field `x`: {xyz.shape[0]} coordinates for {nums.size} nodes.")
         for k, c in zip(nums.tolist(), xyz, strict=True):
@@ -405,24 +547,49 @@ def write_modes(path, modes, labels, nodes):
     if nodes is not None:
         ids = sorted(nodes)
         xyz = np.array([np.asarray(nodes[k], float).reshape(3) for k in ids])
-        sets.append(pyuff.prepare_2411(node_nums=np.array(ids), def_cs=np.ones(len(ids)),
-                                       disp_cs=np.ones(len(ids)), color=np.ones(len(ids)),
-                                       x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2]))
+        sets.append(
+            pyuff.prepare_2411(
+                node_nums=np.array(ids),
+                def_cs=np.ones(len(ids), int),
+                disp_cs=np.ones(len(ids), int),
+                color=np.ones(len(ids), int),
+                x=xyz[:, 0],
+                y=xyz[:, 1],
+                z=xyz[:, 2],
+            )
+        )
     for mode in modes:
         r = {d: np.zeros(len(node_ids), complex) for d in (1, 2, 3)}
         for (node, d), val in zip(keys, mode["shape"], strict=True):
             if d < 0:
                 d, val = -d, -val
             if d not in (1, 2, 3):
-                raise ValueError(f"dataset 55 here stores translations only; DOF "
-                                 f"{dof_label(node, d)} is a rotation or scalar.")
+                raise ValueError(
+                    f"dataset 55 here stores translations only; DOF "
+                    f"{dof_label(node, d)} is a rotation or scalar."
+                )
             r[d][node_ids.index(node)] = val
         lam = mode["eigenvalue"]
-        sets.append(pyuff.prepare_55(
-            id1=f"mode {mode['number']}", id2=f"natural frequency {mode['natural_frequency_hz']:.8g} Hz",
-            id3=f"damping ratio {mode['damping_ratio']:.8g}", model_type=1, analysis_type=3,
-            data_ch=2, spec_data_type=8, data_type=5, n_data_per_node=3,
-            r1=r[1], r2=r[2], r3=r[3], load_case=1, mode_n=mode["number"],
-            eig=complex(lam), modal_a=1.0 + 0j, modal_b=0j,
-            node_nums=np.array(node_ids)))
+        sets.append(
+            pyuff.prepare_55(
+                id1=f"mode {mode['number']}",
+                id2=f"natural frequency {mode['natural_frequency_hz']:.8g} Hz",
+                id3=f"damping ratio {mode['damping_ratio']:.8g}",
+                model_type=1,
+                analysis_type=3,
+                data_ch=2,
+                spec_data_type=8,
+                data_type=5,
+                n_data_per_node=3,
+                r1=r[1],
+                r2=r[2],
+                r3=r[3],
+                load_case=1,
+                mode_n=mode["number"],
+                eig=complex(lam),
+                modal_a=1.0 + 0j,
+                modal_b=0j,
+                node_nums=np.array(node_ids),
+            )
+        )
     _write(path, sets)
