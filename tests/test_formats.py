@@ -91,6 +91,17 @@ def test_uff_round_trip_uneven_step_and_negative_forces(tmp_path):
     _same(back, jv.TimeRecord(t, a=rec.a, f=-rec.f, B=np.array([[0.0], [1.0]])))
 
 
+def test_record_info_is_static_metadata(record):
+    """A record read from a file still goes through jit; info rides along unchanged."""
+    import jax
+
+    total = jax.jit(lambda r: jnp.sum(r.x))(record)
+    np.testing.assert_allclose(total, np.sum(np.asarray(record.x)))
+    assert jax.jit(lambda r: r)(record).info == record.info
+    with pytest.raises(TypeError, match="`info` must be a jaxvib.RecordInfo"):
+        jv.TimeRecord(record.t, x=record.x, info={"units": "m"})
+
+
 def test_long_hdf5_record_is_chunked(tmp_path):
     m = 100_000
     t = np.arange(m) * 1e-3
@@ -504,6 +515,8 @@ def test_frf_round_trip_and_pyuff_written_frf(tmp_path):
     _pyuff_write(tmp_path / "acc.uff", sets)
     acc = jv.load_frf(tmp_path / "acc.uff")
     assert acc.kind == "accelerance" and acc.H.shape == (40, 3, 1)
+    assert dict(acc.info.units) == {"H": "m/s^2/N"}
+    assert dict(acc.info.file_units) == {"H": "g (numerator)"}
     assert rel_err(acc.H[:, :, 0], -(w**2)[:, None] * H[:, :, 0]) < 1e-9
     np.testing.assert_allclose(acc.omega, w, rtol=1e-5)  # %13.5e even-spacing header
 

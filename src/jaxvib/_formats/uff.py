@@ -12,6 +12,7 @@ import warnings
 
 import numpy as np
 
+from .. import _units
 from ._common import Units, blank, fail, need
 
 _DIR = {0: "", 1: "X", 2: "Y", 3: "Z", 4: "RX", 5: "RY", 6: "RZ"}
@@ -462,9 +463,11 @@ def read_frf(path):
             + ": give every response at every reference (dataset 58, fields rsp_node/ref_node).",
         )
     q = chans[0][1]
+    si_unit = {"x": "m/N", "v": "m/s/N", "a": "m/s^2/N"}[q]
+    said = units_num.file.get(q, [])
     info = dict(
-        units={q: "SI per N"},
-        file_units={},
+        units={"H": si_unit},
+        file_units={} if said == [_units.SI[q]] else {"H": ", ".join(said) + " (numerator)"},
         dofs=tuple(dof_label(*k) for k in outs),
         forces=tuple(dof_label(*k) for k in ins),
         unmapped=tuple(unmapped),
