@@ -350,6 +350,29 @@ def test_strong_motion_channels_of_different_length_are_refused(tmp_path, motion
         jv.load_record(path, require=("a",))
 
 
+def test_csmip_header_fields_do_not_leak_between_files(tmp_path, motions):
+    """quakeio's header parser keeps a shared dict; a file without the peak-acceleration
+    line (the units; quakeio's sequential parse then finds no later field either) must
+    fail, not inherit the previous file's units and time step."""
+    dt, ch = motions
+    comp, loc, acc, vel, dis = ch[7]
+    text = _v2_text(7, comp, loc, acc, vel, dis, dt)
+    (tmp_path / "good.v2").write_text(text)
+    jv.load_record(tmp_path / "good.v2", require=("a",))
+    lines = text.splitlines(keepends=True)
+    bad = [
+        ln if not ln.startswith("Peak acceleration") else "Peak (not recorded)\n" for ln in lines
+    ]
+    (tmp_path / "nounits.v2").write_text("".join(bad))
+    with pytest.raises(
+        jv.RecordFileError, match=r"nounits\.v2: .*field `(accel\.units|time_step)`.* missing"
+    ):
+        jv.load_record(tmp_path / "nounits.v2", require=("a",))
+    (tmp_path / "cut.v2").write_text("".join(lines[:30]))
+    with pytest.raises(jv.RecordFileError, match=r"channel file cut\.v2: cannot read"):
+        jv.load_record(tmp_path / "cut.v2", require=("a",))
+
+
 # --- bad and partial files name the dataset and the field ------------------------------
 
 

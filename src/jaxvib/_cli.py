@@ -167,12 +167,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="identify M, C, K (or M^-1 K, M^-1 C, D1) from a measured record",
         description="Read a record (.npz with arrays t, x, v, a, f and optional B; .csv "
         "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF; "
-        "universal file .uff/.unv dataset 58; MATLAB .mat; HDF5 .h5; strong motion .v2/.zip/"
-        ".at2), "
+        "universal file .uff/.unv dataset 58; MATLAB .mat; HDF5 .h5; strong motion .v2/.zip), "
         "identify it and print the matrices, eigenvalues and diagnostics. Exit 2 on a bad "
         "file, 1 when the data do not identify the model.",
     )
-    p.add_argument("file", help="record file (.npz, .csv, .uff, .unv, .mat, .h5, .v2, .zip, .at2)")
+    p.add_argument("file", help="record file (.npz, .csv, .uff, .unv, .mat, .h5, .v2, .zip)")
     p.add_argument("--method", required=True, choices=list(_methods()))
     p.add_argument(
         "--forced",

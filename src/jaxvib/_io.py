@@ -23,11 +23,8 @@ _EXTENSIONS = (
     ".mat",
     ".h5",
     ".hdf5",
-    ".v1",
     ".v2",
-    ".v3",
     ".zip",
-    ".at2",
 )
 
 
@@ -174,8 +171,8 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
       `units` struct and `dofs`/`forces` cell arrays.
     - `.h5`/`.hdf5` (extra `hdf5`, h5py): datasets `t, x, v, a, f, B` with a `units`
       attribute each; root attributes `dofs`, `forces`.
-    - `.v1`/`.v2`/`.v3`/`.zip` (CSMIP channel files and event archives) and `.at2` (NGA),
-      extra `strong-motion` (quakeio): one DOF per channel, x, v, a where the file has them.
+    - `.v2`/`.zip` (CSMIP Volume 2 channel files and event archives), extra
+      `strong-motion` (quakeio): one DOF per channel, with x, v and a.
 
     Units the file states (m, mm, cm, in, m/s, m/s^2, g, gal, cm/s^2, N, kN, lbf, ...) are
     converted to SI on reading; `record.info` (a [`jaxvib.RecordInfo`][]) states the SI

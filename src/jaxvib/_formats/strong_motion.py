@@ -1,11 +1,14 @@
-"""Strong-motion records through quakeio: CSMIP Volume 1/2/3 channel files (`.v1`, `.v2`,
-`.v3`), CSMIP event archives (`.zip` of channel files) and NGA `.at2` files.
+"""Strong-motion records through quakeio: CSMIP Volume 2 channel files (`.v2`) and CSMIP
+event archives (`.zip` of channel files).
 
 Each channel is one DOF. Volume 2 files carry corrected acceleration, velocity and
-displacement (cm/s^2, cm/s, cm), so the record gets `a`, `v` and `x`; `.v1` and `.at2`
-carry acceleration only. There are no force channels: ground (input) channels are DOFs
-like the others; pick the structure's channels with `record.select(...)` (the labels in
-`record.info.dofs` say which is which).
+displacement (cm/s^2, cm/s, cm), so the record gets `a`, `v` and `x`. There are no force
+channels: ground (input) channels are DOFs like the others; pick the structure's channels
+with `record.select(...)` (the labels in `record.info.dofs` say which is which).
+
+Not offered, though quakeio reads them: NGA `.at2` (quakeio 0.1.21 drops the last data
+line: its `genfromtxt(..., skip_footer=1)`), CSMIP `.v1` (its headers give no units to
+quakeio) and `.v3` (response spectra, not time series).
 """
 
 import os
@@ -15,14 +18,7 @@ import numpy as np
 
 from ._common import Units, fail, need
 
-EXTENSIONS = (".v1", ".v2", ".v3", ".zip", ".at2")
-_FORMAT = {
-    ".v1": "csmip.v1",
-    ".v2": "csmip.v2",
-    ".v3": "csmip.v3",
-    ".zip": "csmip.zip",
-    ".at2": "nga.at2",
-}
+EXTENSIONS = (".v2", ".zip")
 _SERIES = (("a", "accel"), ("v", "veloc"), ("x", "displ"))
 
 
@@ -38,30 +34,41 @@ def _label(meta, fallback: str) -> str:
     return parts[0] + (f" ({', '.join(parts[1:])})" if len(parts) > 1 else "")
 
 
+def _fresh_header(quakeio) -> None:
+    # quakeio's header parser accumulates into a mutable default dict shared by every
+    # call, so a field missing from one file would silently keep the previous file's
+    # value (its units, its time step). Empty it before each channel file.
+    defaults = quakeio.utils.parseutils.parse_sequential_fields.__defaults__
+    if defaults and isinstance(defaults[0], dict):
+        defaults[0].clear()
+
+
 def _components(path, ext):
-    quakeio = need("quakeio", "Reading strong-motion records (.v1, .v2, .v3, .zip, .at2)")
+    quakeio = need("quakeio", "Reading strong-motion records (.v2, .zip)")
+    from quakeio.parse.csmip import read_record_v2
+
+    def one(name, archive=None):
+        _fresh_header(quakeio)
+        try:
+            return read_record_v2(name, archive)
+        except Exception as e:  # quakeio's parser raises AssertionError, ValueError, ...
+            fail(
+                path,
+                f"channel file {os.path.basename(name)}: cannot read as CSMIP Volume 2 "
+                f"({type(e).__name__}: {e}); is the header (lines 1-45) complete?",
+            )
+
+    if ext == ".v2":
+        return [(os.path.basename(path), one(os.fspath(path)))]
     try:
-        got = quakeio.read(os.fspath(path), input_format=_FORMAT[ext])
-    except zipfile.BadZipFile as e:
-        fail(path, f"cannot read as a CSMIP event archive ({e}).")
-    except Exception as e:  # quakeio's parsers raise AssertionError, ValueError, ...
-        fail(
-            path,
-            f"cannot read as {_FORMAT[ext]} ({type(e).__name__}: {e}); is the "
-            "header (lines 1-45) complete?",
-        )
-    if ext == ".zip":
-        comps = [
-            (f"{mkey}/{ckey}", c)
-            for mkey, m in got.motions.items()
-            for ckey, c in m.components.items()
-        ]
-        if not comps:
-            fail(path, "the archive holds no .v1/.v2 channel files.")
-        return comps
-    if ext == ".at2":
-        return [(os.path.basename(path), {"accel": got, "meta": {}})]
-    return [(os.path.basename(path), got)]
+        archive = zipfile.ZipFile(os.fspath(path))
+    except (zipfile.BadZipFile, OSError) as e:
+        fail(path, f"cannot read as a CSMIP event archive ({type(e).__name__}: {e}).")
+    with archive:
+        names = [n for n in archive.namelist() if n.lower().endswith(".v2")]
+        if not names:
+            fail(path, "the archive holds no .v2 channel files (CSMIP Volume 2).")
+        return [(n, one(n, archive)) for n in names]
 
 
 def _chan_number(label: str) -> float:
@@ -73,15 +80,11 @@ def read_record(path):
     ext = os.path.splitext(os.fspath(path))[1].lower()
     units, chans = Units(), []
     for name, comp in _components(path, ext):
-        meta = comp["meta"] if ext == ".at2" else comp
-        where = f"channel file {dict.get(meta, 'file_name') or name}"
+        meta = comp
+        where = f"channel file {os.path.basename(name)}"
         series = {}
         for q, key in _SERIES:
-            s = (
-                comp["accel"]
-                if (ext == ".at2" and key == "accel")
-                else (None if ext == ".at2" else getattr(comp, key, None))
-            )
+            s = getattr(comp, key, None)
             if s is None or len(np.atleast_1d(s.data)) == 0:
                 continue
             data = np.asarray(s.data, dtype=float)
@@ -93,7 +96,7 @@ def read_record(path):
                     f"at ...') is missing or not positive ({dt!r}).",
                 )
             unit = dict.get(s, "units")
-            if unit is None and ext != ".at2":
+            if unit is None:
                 fail(
                     path,
                     f"{where}: field `{key}.units` (the 'Peak {key}... = <value> "
@@ -121,7 +124,7 @@ def read_record(path):
             fields[q] = np.stack([c[2][q][0] for c in chans], axis=1)
     present = [q for q in ("x", "v", "a") if q in fields]
     si, given = units.info(present)
-    kind = {".zip": "CSMIP event archive", ".at2": "NGA AT2"}.get(ext, f"CSMIP {ext[1:].upper()}")
+    kind = "CSMIP event archive" if ext == ".zip" else "CSMIP Volume 2"
     return fields, dict(
         units=si,
         file_units=given,
