@@ -614,6 +614,35 @@ def test_identification_results_to_hdf5_and_back(tmp_path, record):
         assert fh.attrs["method"] == "state-space"
 
 
+def test_monte_carlo_result_to_hdf5_and_back(tmp_path):
+    import jax
+
+    s = jv.Study(
+        model=jv.systems.spring_mass_chain(3),
+        excitation=jv.BangBang(jnp.ones(3), np.array([0.25, 0.45, 0.7]), np.zeros(3)),
+        ts=jnp.linspace(0.0, 100.0, 201),
+        noise=jv.GaussianNoise(relative=0.01),
+        identifier=jv.ConfigurationSpace(),
+        simulator=jv.ZeroOrderHold(),
+    )
+    res = jv.monte_carlo(s, trials=8, key=jax.random.key(0), progress=False, chunk_size=8)
+    jv.save_results(tmp_path / "mc.h5", res)
+    back = jv.load_results(tmp_path / "mc.h5", res)
+    np.testing.assert_array_equal(back.eigenvalues, res.eigenvalues)
+    np.testing.assert_array_equal(back.estimates["K"], res.estimates["K"])
+    with h5py.File(tmp_path / "mc.h5") as fh:
+        assert fh["estimates/K"].shape == (8, 3, 3)  # one dataset per leaf, named by path
+        assert "summary" in fh
+    with pytest.raises(jv.RecordFileError, match=r"dataset `eigenvalues`: shape"):
+        jv.load_results(tmp_path / "mc.h5", eqx_replace_eigs(res))
+
+
+def eqx_replace_eigs(res):
+    import equinox as eqx
+
+    return eqx.tree_at(lambda r: r.eigenvalues, res, jnp.zeros((3, 6), complex))
+
+
 # --- the command line ------------------------------------------------------------------
 
 
