@@ -102,6 +102,17 @@ def test_record_info_is_static_metadata(record):
         jv.TimeRecord(record.t, x=record.x, info={"units": "m"})
 
 
+def test_labels_and_units_survive_noise_and_sensor_selection(tmp_path, record):
+    import jax
+
+    jv.save_record(tmp_path / "r.h5", record)
+    rec = jv.load_record(tmp_path / "r.h5")
+    noisy = jv.GaussianNoise(relative=0.01)(rec, key=jax.random.key(0))
+    assert noisy.info == rec.info
+    two = jv.measure(rec, quantities=("a", "f"), dofs=[0, 2])
+    assert two.info.dofs == ("3+X", "5+Z") and dict(two.info.units)["a"] == "m/s^2"
+
+
 def test_long_hdf5_record_is_chunked(tmp_path):
     m = 100_000
     t = np.arange(m) * 1e-3

@@ -70,7 +70,7 @@ class GaussianNoise(eqx.Module):
                     )
                 val = val + self.sigma(val)[None, :] * jax.random.normal(k, val.shape, val.dtype)
             out[q] = val
-        return TimeRecord(t=record.t, B=record.B, weights=record.weights, **out)
+        return TimeRecord(t=record.t, B=record.B, weights=record.weights, info=record.info, **out)
 
 
 def measure(record: TimeRecord, *, quantities=("x", "v", "a", "f"), dofs=None) -> TimeRecord:
@@ -84,7 +84,7 @@ def measure(record: TimeRecord, *, quantities=("x", "v", "a", "f"), dofs=None) -
         raise ValueError(f"`quantities` must be some of {_CHANNELS}, got {quantities!r}.")
     rec = record if dofs is None else record.select(dofs)
     keep = {q: getattr(rec, q) if q in quantities else None for q in _CHANNELS}
-    return TimeRecord(t=rec.t, B=rec.B, weights=rec.weights, **keep)
+    return TimeRecord(t=rec.t, B=rec.B, weights=rec.weights, info=rec.info, **keep)
 
 
 def realised(
