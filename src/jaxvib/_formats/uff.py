@@ -3,7 +3,8 @@ nodes, 55 modes.
 
 DOFs are (node, direction) pairs; a channel measured in a negative direction (-X) is
 stored as the positive DOF (+X) with its sign flipped, so forces and responses at one
-node agree.
+node agree. Units come from each dataset's unit label (record 9, field 6); a missing label
+means SI, and a dataset-164 unit system is reported, not applied.
 """
 
 import gc
@@ -160,8 +161,14 @@ def read_record(path):
     unmapped, chans = [], []
     for i, ds in enumerate(sets):
         where, typ = _where(i, ds), ds.get("type")
-        if typ in (15, 2411, 151, 164, 2412, 18, 2420):
-            continue  # geometry, header, units, coordinate systems: not signals
+        if typ == 164:
+            unmapped.append(
+                f"{where}: the unit system (dataset 164) is not applied; each dataset's unit "
+                "label (ordinate_axis_units_lab) decides, and a missing label means SI."
+            )
+            continue
+        if typ in (15, 2411, 151, 2412, 18, 2420):
+            continue  # geometry, header, coordinate systems: not signals
         if typ != 58:
             unmapped.append(f"{where}: not a dataset 58 time record; skipped.")
             continue
