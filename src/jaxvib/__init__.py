@@ -44,6 +44,14 @@ from ._model import (  # noqa: E402
     StateSpaceModel as StateSpaceModel,
     StructuralModel as StructuralModel,
 )
+from ._parametrised import (  # noqa: E402
+    AbstractParametrisedModel as AbstractParametrisedModel,
+    ParametrisedModel as ParametrisedModel,
+    fe_beam as fe_beam,
+    parametrised_chain as parametrised_chain,
+    parametrised_truss as parametrised_truss,
+    shear_building as shear_building,
+)
 from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
 from ._simulate import (  # noqa: E402
     AbstractSimulator as AbstractSimulator,
