@@ -29,6 +29,7 @@ from ._identify import (  # noqa: E402
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
     Identifiability as Identifiability,
+    ParametrisedLeastSquares as ParametrisedLeastSquares,
     StateSpace as StateSpace,
     identifiability as identifiability,
     identify as identify,

@@ -5,4 +5,5 @@ from ._identifiability import (
 from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
 from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
+from .parametrised import ParametrisedLeastSquares as ParametrisedLeastSquares
 from .state_space import StateSpace as StateSpace
