@@ -75,6 +75,12 @@ from ._study import (  # noqa: E402
     sweep as sweep,
     use_host_devices as use_host_devices,
 )
+from ._updating import (  # noqa: E402
+    MeasuredModes as MeasuredModes,
+    ModelUpdate as ModelUpdate,
+    lowest_modes as lowest_modes,
+    update_model as update_model,
+)
 
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402

@@ -1,0 +1,7 @@
+from ._eigen import lowest_modes as lowest_modes
+from ._modes import MeasuredModes as MeasuredModes
+from .update import (
+    ModelUpdate as ModelUpdate,
+    explain_update as explain_update,
+    update_model as update_model,
+)

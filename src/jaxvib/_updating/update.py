@@ -1,0 +1,270 @@
+"""Model updating from measured modes: Gauss-Newton in theta with exact modal sensitivities."""
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+from jaxtyping import Array, Float
+
+from .. import _linalg
+from .._model import StructuralModel
+from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
+from .._parametrised.base import AbstractParametrisedModel
+from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
+from ._eigen import lowest_modes, mac
+from ._modes import MeasuredModes
+
+_RCOND = 1e-8
+
+
+class ModelUpdate(eqx.Module):
+    """The result of [`jaxvib.update_model`][].
+
+    **Fields:**
+
+    - `theta`: all q parameters after updating (fixed ones at their nominal values).
+    - `theta_std`: their standard errors from the modal data's (0 for fixed ones), by
+      linearisation at the solution: cov = H^-1 J^T J H^-1 with J the whitened residual
+      Jacobian and H = J^T J + regularisation (in the log coordinates, then mapped to theta).
+    - `covariance`: (f, f) covariance of the free parameters (in theta).
+    - `model`: the updated [`jaxvib.StructuralModel`][].
+    - `result`: [`jaxvib.RESULTS`][]: `successful`, `fit_not_converged`, or
+      `rank_deficient` (the modal data do not determine some free parameter; named by
+      `explain_update`).
+    - `stats`: `iterations`, `residual_norm` (whitened, sqrt of the sum of squares),
+      `chi2_per_dof`, `pairs` (model mode index paired with each measured mode, by MAC at
+      the nominal parameters), `mac` (MAC of each pair at the solution), `pairs_final`
+      (pairing redone at the solution; differs from `pairs` if the pairing changed),
+      `frequency_errors` (model minus measured, rad/s), `singular_values` and `determined`
+      (per free parameter) of the column-scaled whitened Jacobian, `regularisation`.
+    """
+
+    theta: Float[Array, " q"]
+    theta_std: Float[Array, " q"]
+    covariance: Float[Array, "f f"]
+    model: StructuralModel
+    result: RESULTS
+    stats: dict[str, Any]
+
+
+def _default_solver():
+    # Steps in log theta below 1e-9 stop it (rounding in the eigen-derivatives keeps
+    # the last steps near 1e-12, so tighter tolerances would never be met).
+    # SVD (minimum-norm steps), so a rank-deficient problem does not produce NaN and the
+    # rank test at the solution can name the undetermined parameters.
+    return optx.GaussNewton(rtol=1e-9, atol=1e-9, linear_solver=lx.SVD())
+
+
+def _model_modes(pm, theta, n_candidates):
+    M, _, K = pm.matrices(theta)
+    lam, Phi = lowest_modes(K, M, n_candidates)
+    return lam, Phi
+
+
+def _pair(pm, theta, modes: MeasuredModes, n_candidates):
+    lam, Phi = _model_modes(pm, theta, n_candidates)
+    sens = np.asarray(modes.sensors)
+    macs = mac(modes.shapes, Phi[sens])
+    # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
+    rigid = lam <= 1e-10 * jnp.max(jnp.abs(lam))
+    macs = jnp.where(rigid[None, :], -1.0, macs)
+    return jnp.argmax(macs, axis=1)
+
+
+def _residual(z, args):
+    pm, modes, pairs, n_candidates, weight = args
+    theta = pm.expand(pm.from_unconstrained(z))
+    lam, Phi = _model_modes(pm, theta, n_candidates)
+    lam, Phi = lam[pairs], Phi[np.asarray(modes.sensors)][:, pairs]
+    omega = jnp.sqrt(jnp.clip(lam, 0.0))
+    r_omega = (omega - modes.omega) / modes.omega_std
+    # Mode-shape residual invariant to the model shape's scale and sign: the measured shape
+    # minus its projection on the model shape.
+    e = modes.shapes
+    alpha = jnp.sum(e * Phi, axis=0) / jnp.sum(Phi * Phi, axis=0)
+    r_shape = ((e - alpha[None, :] * Phi) / modes.shape_std).ravel()
+    return jnp.concatenate([r_omega, r_shape, jnp.sqrt(weight) * z])
+
+
+def update_model(
+    parametrised: AbstractParametrisedModel,
+    modes: MeasuredModes,
+    *,
+    regularisation: float | Array = 0.0,
+    solver: optx.AbstractLeastSquaresSolver | None = None,
+    max_steps: int = 100,
+    n_candidates: int | None = None,
+    throw: bool = True,
+) -> ModelUpdate:
+    r"""Update the free parameters of `parametrised` to match measured natural frequencies
+    and mode shapes (sensitivity-based model updating).
+
+    Each measured mode j is paired (by MAC, at the nominal parameters) with a model mode;
+    the residual is
+
+    $$r = \Big[\frac{\omega_j(\theta) - \tilde\omega_j}{\sigma_{\omega_j}},\;
+    \frac{\tilde\phi_j - \alpha_j\phi_j(\theta)}{\sigma_{\phi_j}},\;
+    \sqrt{\mu}\,z\Big],\quad \alpha_j = \frac{\tilde\phi_j^T\phi_j}{\phi_j^T\phi_j},$$
+
+    with $\phi_j(\theta)$ the model shape at the sensors (so the scaling and sign of the
+    measured shapes do not matter) and $z = \log(\theta/\theta_0)$ the free parameters in
+    log coordinates (positivity; the Tikhonov term $\mu\|z\|^2$ penalises relative change
+    from the nominal values). Minimised by Gauss-Newton on optimistix; the Jacobian is
+    exact: JAX forward-mode through the assembly and the eigen-derivatives of
+    `lowest_modes`. The undamped modes depend on M and K only, so damping parameters are
+    never updated here (they are treated as fixed).
+
+    **Arguments:**
+
+    - `parametrised`: an [`jaxvib.AbstractParametrisedModel`][]; its `theta` is the prior
+      (starting point and Tikhonov centre), its `free` mask the parameters to update.
+      Frequencies and shapes fix only ratios of K to M: keep the masses (or one scale)
+      fixed unless the data say more.
+    - `modes`: [`jaxvib.MeasuredModes`][] (frequencies, shapes at sensor DOFs, standard
+      errors).
+    - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
+      [`jaxvib.l_curve`][] or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
+      prior on log theta).
+    - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
+      = 1e-9 on log theta).
+    - `n_candidates`: how many of the lowest model modes the pairing searches (default:
+      all n up to 3 k + 6).
+    - `throw`: raise (with an explanation naming the undetermined parameters) when the
+      result is not successful; with `throw=False` the code is in `result`.
+
+    **Returns:** a [`jaxvib.ModelUpdate`][].
+
+    **Example:**
+
+    ```python
+    truss = jaxvib.parametrised_truss().with_free(["k1", "k2", "k3", "k4", "k5"])
+    data = jaxvib.MeasuredModes.from_model(truss.scaled({"k3": 0.85}).model(), range(8), range(3, 8))
+    jaxvib.update_model(truss, data).theta[:5]
+    ```
+    """
+    if not isinstance(parametrised, AbstractParametrisedModel):
+        raise TypeError(
+            "`parametrised` must be a jaxvib parametrised model (e.g. jaxvib.fe_beam()), got "
+            f"{type(parametrised).__name__}."
+        )
+    if not isinstance(modes, MeasuredModes):
+        raise TypeError(
+            "`modes` must be jaxvib.MeasuredModes (build it with MeasuredModes(...), "
+            f".from_damped(...) or .from_model(...)), got {type(modes).__name__}."
+        )
+    pm = _without_damping(parametrised)
+    n = pm.n
+    if max(modes.sensors) >= n or min(modes.sensors) < 0:
+        raise ValueError(
+            f"`modes.sensors` must be DOFs 0..{n - 1} of the model, got {modes.sensors}."
+        )
+    k = modes.k
+    nc = min(n, 3 * k + 6) if n_candidates is None else int(n_candidates)
+    if not k <= nc <= n:
+        raise ValueError(f"`n_candidates` must lie in [{k}, {n}], got {n_candidates}.")
+    solver = _default_solver() if solver is None else solver
+    sol = eqx.filter_jit(_update)(
+        pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc
+    )
+    if throw:
+        if is_concrete(sol.result._value):
+            if sol.result != RESULTS.successful:
+                raise IdentificationError(explain_update(parametrised, modes, sol))
+        else:
+            sol = error_if_failed(sol, sol.result)
+    return sol
+
+
+def _without_damping(pm):
+    if not hasattr(pm, "acts_on"):
+        return pm
+    mk = pm.acts_on("M") | pm.acts_on("K")
+    free = tuple(f and bool(a) for f, a in zip(pm.free, mk, strict=True))
+    if not any(free):
+        raise ValueError(
+            "No free parameter of `parametrised` enters M or K: free some stiffness or "
+            "mass parameters with with_free()."
+        )
+    return pm.with_free([nm for nm, f in zip(pm.names, free, strict=True) if f])
+
+
+def _update(pm, modes, weight, solver, max_steps, nc):
+    pairs = _pair(pm, pm.theta, modes, nc)
+    args = (pm, modes, pairs, nc, weight)
+    f = pm.free_index.size
+    z0 = jnp.zeros(f)
+    res = optx.least_squares(_residual, solver, z0, args, max_steps=max_steps, throw=False)
+    finite = jnp.all(jnp.isfinite(res.value))
+    # A failed solve (non-finite) is analysed at the prior instead.
+    z = jnp.where(finite, res.value, z0)
+    theta = pm.expand(pm.from_unconstrained(z))
+    # Whitened Jacobian of the data residuals at the solution (forward mode: f columns).
+    J = jax.jacfwd(lambda zz: _residual(zz, args))(z)
+    nd = modes.k * (1 + len(modes.sensors))
+    Jd = J[:nd]
+    H = Jd.T @ Jd + weight * jnp.eye(f)
+    Hinv_JT = _linalg.solve(H, Jd.T)
+    cov_z = Hinv_JT @ Hinv_JT.T
+    dtheta = pm.from_unconstrained(z) * jnp.asarray(_positive(pm)) + (
+        1.0 - jnp.asarray(_positive(pm))
+    )
+    cov = dtheta[:, None] * cov_z * dtheta[None, :]
+    std = jnp.zeros(len(pm.names)).at[pm.free_index].set(jnp.sqrt(jnp.diagonal(cov)))
+    norms = jnp.linalg.norm(Jd, axis=0)
+    s, share, _, _ = null_share(Jd / jnp.where(norms > 0, norms, 1.0)[None, :], _RCOND)
+    determined = (share <= NULL_SHARE) | (weight > 0)
+    r = _residual(z, args)[:nd]
+    ok = (res.result == optx.RESULTS.successful) & finite
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
+    result = RESULTS.where(jnp.all(determined), result, RESULTS.rank_deficient)
+    lam, Phi = _model_modes(pm, theta, nc)
+    sens = np.asarray(modes.sensors)
+    final_mac = mac(modes.shapes, Phi[sens][:, pairs])
+    stats = {
+        "iterations": res.stats["num_steps"],
+        "residual_norm": jnp.linalg.norm(r),
+        "chi2_per_dof": jnp.sum(r**2) / jnp.maximum(nd - modes.k - f, 1),
+        "pairs": pairs,
+        "pairs_final": _pair(pm, theta, modes, nc),
+        "mac": jnp.diagonal(final_mac),
+        "frequency_errors": jnp.sqrt(jnp.clip(lam[pairs], 0.0)) - modes.omega,
+        "singular_values": s,
+        "determined": determined,
+        "regularisation": weight,
+    }
+    M, C, K = pm.matrices(theta)
+    model = StructuralModel(M=M, C=C, K=K, B=pm.B, check=False)
+    return ModelUpdate(
+        theta=theta, theta_std=std, covariance=cov, model=model, result=result, stats=stats
+    )
+
+
+def _positive(pm):
+    return np.asarray(pm.positive, dtype=float)[pm.free_index]
+
+
+def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) -> str:
+    """Why an update failed, naming the parameters the modal data do not determine."""
+    pm = _without_damping(parametrised)
+    code = int(np.max(np.asarray(solution.result._value)))
+    lines = [f"update_model: {RESULTS._index_to_message[code]}"]
+    st = solution.stats
+    det = np.asarray(st["determined"])
+    if not det.all():
+        # Recompute the null space at the solution and name it.
+        nc = min(pm.n, 3 * modes.k + 6)
+        args = (pm, modes, st["pairs"], max(nc, int(np.max(st["pairs"])) + 1), jnp.asarray(0.0))
+        z = pm.to_unconstrained(pm.restrict(solution.theta))
+        J = jax.jacfwd(lambda zz: _residual(zz, args))(z)[: modes.k * (1 + len(modes.sensors))]
+        norms = jnp.linalg.norm(J, axis=0)
+        s, _, Vt, null = null_share(J / jnp.where(norms > 0, norms, 1.0)[None, :], _RCOND)
+        lines += describe_null_space(pm.free_names, s, Vt, null)
+        lines.append(
+            f"{modes.k} modes at {len(modes.sensors)} sensors: measure more modes or sensors, "
+            "fix those parameters (with_free), or regularise."
+        )
+    return " ".join(lines)

@@ -1,0 +1,154 @@
+"""Model updating from modes: eigen-derivatives vs finite differences, exact recovery of
+theta (chain, truss, FE beam), undetermined parameters named, Berman beside it, noise and
+uncertainties, jit/vmap."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.linalg as sl
+
+import jaxvib as jv
+
+EIGHT_DIGITS = 1e-8
+
+
+def test_lowest_modes_match_scipy_and_finite_differences():
+    b = jv.fe_beam(6, zones=3)
+    M, _, K = (np.asarray(a) for a in b.matrices(b.theta))
+    lam, Phi = jv.lowest_modes(jnp.asarray(K), jnp.asarray(M), 4)
+    ref = sl.eigh(K, M, eigvals_only=True)[:4]
+    np.testing.assert_allclose(lam, ref, rtol=1e-11)
+    np.testing.assert_allclose(Phi.T @ M @ Phi, np.eye(4), atol=1e-11)
+
+    def f(theta):
+        M, _, K = b.matrices(theta)
+        lam, Phi = jv.lowest_modes(K, M, 4)
+        Phi = Phi * jnp.sign(Phi[-2:-1, :])  # fix the sign (tip displacement > 0)
+        return jnp.concatenate([lam, Phi.ravel()])
+
+    J = jax.jacfwd(f)(b.theta)
+    h = 1e-6
+    cols = []
+    for i in range(b.theta.size):
+        d = h * float(b.theta[i])
+        cols.append((f(b.theta.at[i].add(d)) - f(b.theta.at[i].add(-d))) / (2 * d))
+    Jfd = np.stack(cols, axis=1)
+    assert np.max(np.abs(J - Jfd)) <= 1e-6 * np.max(np.abs(J))
+    # Damping parameters do not move the undamped modes.
+    assert np.all(J[:, 6:] == 0.0)
+
+
+def test_repeated_eigenvalues_give_finite_derivatives():
+    # The Table 1 truss: three rigid-body zeros and a triple 0.8485 rad/s.
+    t = jv.parametrised_truss()
+
+    def f(theta):
+        M, _, K = t.matrices(theta)
+        return jv.lowest_modes(K, M, 8)[0]
+
+    J = jax.jacfwd(f)(t.theta)
+    assert np.all(np.isfinite(J))
+
+
+def _case(name):
+    if name == "chain":
+        pm = jv.parametrised_chain(8, m=np.linspace(90, 110, 8)).with_free(
+            [f"k{i}" for i in range(1, 9)]
+        )
+        truth = pm.scaled({"k3": 0.8, "k6": 1.1})
+        return pm, truth, [1, 3, 5, 7], range(8)
+    if name == "truss":
+        pm = jv.parametrised_truss(k=[30.0, 36, 42, 48, 40]).with_free(
+            ["k1", "k2", "k3", "k4", "k5"]
+        )
+        return pm, pm.scaled({"k3": 0.85}), range(8), range(3, 8)
+    pm = jv.fe_beam(10, zones=5).with_free([f"EI{i}" for i in range(1, 6)])
+    return pm, pm.scaled({"EI2": 0.8, "EI5": 1.05}), list(range(0, 20, 2)), range(5)
+
+
+@pytest.mark.parametrize("name", ["chain", "truss", "fe_beam"])
+def test_exact_modes_recover_theta(name):
+    pm, truth, sensors, modes = _case(name)
+    data = jv.MeasuredModes.from_model(truth.model(), sensors, modes)
+    sol = jv.update_model(pm, data)
+    err = np.max(np.abs(np.asarray(sol.theta) / np.asarray(truth.theta) - 1))
+    assert err <= EIGHT_DIGITS
+    np.testing.assert_allclose(sol.stats["mac"], 1.0, atol=1e-12)
+    assert np.all(np.asarray(sol.stats["pairs"]) == np.asarray(sol.stats["pairs_final"]))
+    assert int(sol.stats["iterations"]) < 20
+    # The updated model has the measured frequencies.
+    w = np.asarray(sol.model.natural_frequencies())
+    np.testing.assert_allclose(w[np.asarray(sol.stats["pairs"])], data.omega, rtol=1e-9)
+
+
+def test_masses_and_stiffnesses_together_are_not_determined():
+    # Frequencies and unscaled shapes fix K relative to M only: a common scale is free.
+    pm = jv.parametrised_chain(3, m=[1.0, 2, 3], k=[4.0, 5, 6]).with_free(
+        ["k1", "k2", "k3", "m1", "m2", "m3"]
+    )
+    data = jv.MeasuredModes.from_model(pm.scaled({"k2": 0.9}).model(), range(3), range(3))
+    sol = jv.update_model(pm, data, throw=False)
+    assert sol.result == jv.RESULTS.rank_deficient
+    with pytest.raises(
+        jv.IdentificationError, match="Only a combination of k1, k2, k3, m1, m2, m3"
+    ):
+        jv.update_model(pm, data)
+    # Fixing the masses (known) makes it determined; regularisation also makes it unique.
+    ok = jv.update_model(pm.with_free(["k1", "k2", "k3"]), data)
+    np.testing.assert_allclose(ok.theta[:3], [4.0, 4.5, 6.0], rtol=1e-9)
+    reg = jv.update_model(pm, data, regularisation=1e-2)
+    assert reg.result == jv.RESULTS.successful
+
+
+def test_berman_reproduces_the_modes_but_not_the_elements():
+    # Berman's closed-form update (Eq. 38, with Wei's stiffness for k < n modes) fits the
+    # four measured modes with full matrices but (the paper's caveat) is not unique: its K
+    # is not the damaged chain's. The element update from the same modes is.
+    pm, truth, _, _ = _case("chain")
+    data = jv.MeasuredModes.from_model(truth.model(), range(8), range(4))
+    prior = pm.model()
+    bm = jv.berman_update(prior.M, data.shapes, data.omega, K_A=prior.K)
+    Mb, Kb, E = np.asarray(bm.M), np.asarray(bm.K), np.asarray(data.shapes)
+    E = E / np.sqrt(np.einsum("ik,ij,jk->k", E, Mb, E))
+    np.testing.assert_allclose(E.T @ Kb @ E, np.diag(np.asarray(data.omega) ** 2), atol=1e-8)
+    K_true = np.asarray(truth.model().K)
+    assert np.max(np.abs(Kb - K_true)) > 1e-2 * np.max(np.abs(K_true))
+    upd = jv.update_model(pm, data)
+    np.testing.assert_allclose(upd.model.K, K_true, rtol=0, atol=1e-8 * np.max(np.abs(K_true)))
+
+
+def test_noisy_modes_uncertainty_is_calibrated_under_vmap():
+    pm, truth, sensors, modes = _case("truss")
+    data = jv.MeasuredModes.from_model(truth.model(), sensors, modes)
+    keys = jax.random.split(jax.random.key(3), 100)
+
+    @jax.jit
+    @jax.vmap
+    def trial(key):
+        sol = jv.update_model(pm, data.noisy(key, 0.01, 0.01), throw=False)
+        return sol.theta[:5], sol.theta_std[:5], sol.result._value
+
+    theta, std, res = trial(keys)
+    assert np.all(np.asarray(res) == 0)
+    sd = np.std(theta, axis=0)
+    # Reported standard errors agree with the Monte Carlo scatter (within 30 %; the
+    # sampling error of a 100-trial std is about 7 %).
+    np.testing.assert_allclose(np.median(std, 0), sd, rtol=0.3)
+    np.testing.assert_allclose(np.mean(theta, 0), truth.theta[:5], atol=float(4 * sd.max() / 10))
+
+
+def test_bad_arguments():
+    pm = jv.parametrised_chain(3)
+    data = jv.MeasuredModes.from_model(pm.model(), [0, 2], [0, 1])
+    with pytest.raises(TypeError, match="`modes` must be jaxvib.MeasuredModes"):
+        jv.update_model(pm, (data.omega, data.shapes))
+    with pytest.raises(ValueError, match="No free parameter of `parametrised` enters M or K"):
+        jv.update_model(pm.with_free(["c1"]), data)
+    with pytest.raises(ValueError, match="`shapes` must be \\(p, k\\)"):
+        jv.MeasuredModes(data.omega, data.shapes[:, :1], [0, 2])
+    with pytest.raises(ValueError, match="`sensors` must be 2 integer DOF indices"):
+        jv.MeasuredModes(data.omega, data.shapes, [0.0, 2.0])
+    big = jv.MeasuredModes(data.omega, data.shapes, [0, 5])
+    with pytest.raises(ValueError, match="`modes.sensors` must be DOFs 0..2"):
+        jv.update_model(pm, big)
