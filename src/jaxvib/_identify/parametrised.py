@@ -6,12 +6,12 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _lstsq
+from .._lstsq import finite
 from .._model import StructuralModel
 from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
 from .._parametrised.assembled import ParametrisedModel
 from .._solution import RESULTS, Identification
-from . import _lstsq
-from ._regression import finite
 from ._rows import as_rows
 from .base import AbstractIdentifier, describe_failure
 
@@ -39,7 +39,10 @@ class ParametrisedLeastSquares(AbstractIdentifier):
 
     **Stats:** those of `ConfigurationSpace` plus `theta` (all q parameters, NaN where not
     determined), `theta_std` (standard errors from the equation-error residual, 0 for fixed
-    parameters; meaningful when the residual is noise), `determined` (bool per parameter).
+    parameters; meaningful when the residual is noise; also in `uncertainty["theta"]`),
+    `determined` (bool per parameter).
+
+    Not on the CLI (`cli_name = ""`): it needs the parametrised structure.
     """
 
     parametrised: ParametrisedModel
@@ -138,7 +141,9 @@ class ParametrisedLeastSquares(AbstractIdentifier):
         )
         stats = _lstsq.stats(sol, n_samples)
         stats.update(theta=theta, theta_std=theta_std, determined=determined)
-        return Identification(model=model, result=result, stats=stats)
+        return Identification(
+            model=model, result=result, stats=stats, uncertainty={"theta": theta_std}
+        )
 
     def explain(self, data, solution: Identification) -> str:
         pm = self.parametrised
