@@ -77,8 +77,10 @@ from ._study import (  # noqa: E402
     use_host_devices as use_host_devices,
 )
 from ._updating import (  # noqa: E402
+    DamageLocalisation as DamageLocalisation,
     MeasuredModes as MeasuredModes,
     ModelUpdate as ModelUpdate,
+    localise_damage as localise_damage,
     lowest_modes as lowest_modes,
     update_model as update_model,
 )

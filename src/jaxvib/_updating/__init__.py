@@ -1,5 +1,6 @@
 from ._eigen import lowest_modes as lowest_modes
 from ._modes import MeasuredModes as MeasuredModes
+from .damage import DamageLocalisation as DamageLocalisation, localise_damage as localise_damage
 from .update import (
     ModelUpdate as ModelUpdate,
     explain_update as explain_update,
