@@ -21,6 +21,7 @@ class DamageLocalisation(eqx.Module):
     **Fields** (arrays over the free M/K parameters, named by `names`):
 
     - `names`: the parameter names.
+    - `reference_value`: the reference estimates.
     - `change`: damaged minus reference estimate.
     - `relative_change`: `change` divided by the reference estimate (-0.15 = 15 % loss).
     - `std`: standard error of `change`, sqrt(std_ref^2 + std_damaged^2) (the two
@@ -33,6 +34,7 @@ class DamageLocalisation(eqx.Module):
     """
 
     names: tuple[str, ...] = eqx.field(static=True)
+    reference_value: Float[Array, " f"]
     change: Float[Array, " f"]
     relative_change: Float[Array, " f"]
     std: Float[Array, " f"]
@@ -47,7 +49,7 @@ class DamageLocalisation(eqx.Module):
     def report(self) -> str:
         """A table of the parameters, their changes and confidence intervals (concrete)."""
         lines = [f"{'parameter':<10} {'change %':>9} {'interval %':>20}  flagged"]
-        ref = np.asarray(self.change) / np.asarray(self.relative_change)
+        ref = np.asarray(self.reference_value)
         for i, nm in enumerate(self.names):
             lo, hi = (100 * float(np.asarray(b)[i] / ref[i]) for b in (self.lower, self.upper))
             rc = 100 * float(self.relative_change[i])
@@ -105,6 +107,7 @@ def localise_damage(
     result = RESULTS.where(ref.result == RESULTS.successful, dam.result, ref.result)
     return DamageLocalisation(
         names=pm.free_names,
+        reference_value=tr,
         change=change,
         relative_change=change / tr,
         std=std,
