@@ -9,6 +9,11 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import systems as systems  # noqa: E402
+from ._exchange import (  # noqa: E402
+    from_control as from_control,
+    to_control as to_control,
+    to_scipy as to_scipy,
+)
 from ._excitation import (  # noqa: E402
     AbstractExcitation as AbstractExcitation,
     BangBang as BangBang,
@@ -17,6 +22,16 @@ from ._excitation import (  # noqa: E402
     Multisine as Multisine,
     Sampled as Sampled,
     SweptSine as SweptSine,
+)
+from ._formats import (  # noqa: E402
+    FrequencyResponse as FrequencyResponse,
+    load_frf as load_frf,
+    load_nodes as load_nodes,
+    load_results as load_results,
+    mode_table as mode_table,
+    save_frf as save_frf,
+    save_modes as save_modes,
+    save_results as save_results,
 )
 from ._harmonic import (  # noqa: E402
     HarmonicAmplitudes as HarmonicAmplitudes,
@@ -30,6 +45,7 @@ from ._identify import (  # noqa: E402
     ConfigurationSpace as ConfigurationSpace,
     FreeForced as FreeForced,
     Identifiability as Identifiability,
+    ParametrisedLeastSquares as ParametrisedLeastSquares,
     StateSpace as StateSpace,
     identifiability as identifiability,
     identify as identify,
@@ -45,7 +61,19 @@ from ._model import (  # noqa: E402
     StateSpaceModel as StateSpaceModel,
     StructuralModel as StructuralModel,
 )
-from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
+from ._parametrised import (  # noqa: E402
+    AbstractParametrisedModel as AbstractParametrisedModel,
+    ParametrisedModel as ParametrisedModel,
+    fe_beam as fe_beam,
+    parametrised_chain as parametrised_chain,
+    parametrised_truss as parametrised_truss,
+    shear_building as shear_building,
+)
+from ._record import (  # noqa: E402
+    RecordInfo as RecordInfo,
+    SteadyStateRecord as SteadyStateRecord,
+    TimeRecord as TimeRecord,
+)
 from ._simulate import (  # noqa: E402
     AbstractSimulator as AbstractSimulator,
     Diffrax as Diffrax,
@@ -66,6 +94,14 @@ from ._study import (  # noqa: E402
     monte_carlo as monte_carlo,
     sweep as sweep,
     use_host_devices as use_host_devices,
+)
+from ._updating import (  # noqa: E402
+    DamageLocalisation as DamageLocalisation,
+    MeasuredModes as MeasuredModes,
+    ModelUpdate as ModelUpdate,
+    localise_damage as localise_damage,
+    lowest_modes as lowest_modes,
+    update_model as update_model,
 )
 
 __version__ = "0.1.0"

@@ -10,4 +10,5 @@ from .base import (
 from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
 from .free_forced import FreeForced as FreeForced
+from .parametrised import ParametrisedLeastSquares as ParametrisedLeastSquares
 from .state_space import StateSpace as StateSpace
