@@ -129,6 +129,7 @@ def test_fit_picks_the_degree_of_a_polynomial():
     np.testing.assert_allclose(sf.coef, c, atol=1e-13)
 
 
+@pytest.mark.slow  # 40 s on 2 loaded cores
 def test_transforms(chain):
     model, rec, _, _ = chain
     base = jv.measure(rec, quantities=("a", "f"))

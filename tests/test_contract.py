@@ -15,6 +15,10 @@ from jaxvib._cli import main
 from jaxvib._identify import registry
 
 NAMES = sorted(IDENTIFIERS)
+# FreeForced's Gauss-Newton modal fit compiles slowly: its jit/vmap and Study cases took
+# over 30 s on two loaded cores.
+SLOW = {"free-forced"}
+SLOW_NAMES = [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in NAMES]
 
 
 def _records(data):
@@ -73,7 +77,7 @@ def test_exact_data_identified_with_declared_stats(name):
     assert identifier.min_samples(model.n, model.r) >= 2 * model.n
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", SLOW_NAMES)
 def test_jit_and_vmap_with_a_failing_member(name):
     identifier = IDENTIFIERS[name][0]()
     good, bad = exact_data(name), _dead_sensors(exact_data(name))
@@ -120,7 +124,7 @@ def test_grad_through_identification_matches_finite_differences(name):
     assert np.isfinite(g) and abs(g - fd) <= 1e-5 * max(1.0, abs(fd))
 
 
-@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("name", SLOW_NAMES)
 def test_study_and_monte_carlo(name):
     make, case_of = IDENTIFIERS[name]
     identifier, case = make(), case_of()

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from ._model import AbstractModel
+
 
 class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
     """Result codes of jaxvib, extending `optimistix.RESULTS`.
@@ -78,7 +80,7 @@ class Identification(eqx.Module):
       provides them, else `None`.
     """
 
-    model: Any
+    model: AbstractModel
     result: RESULTS
     stats: dict[str, Any]
     initial_conditions: Any = None
