@@ -32,7 +32,7 @@ t0 = time.perf_counter(); sol = comp(rec); jax.block_until_ready(sol); t = time.
 err = float(np.linalg.norm(np.asarray(sol.model.K) - K) / np.linalg.norm(K))
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 print(json.dumps({"n": n, "m": m, "seconds": t, "compile": tc, "peak_mb": peak / 1024,
-                  "data_mb": 4 * m * n * 8 / 2**20, "K_err": err, "ok": int(sol.result._value) == 0}))
+                  "data_mb": 4 * m * n * 8 / 2**20, "K_err": err, "ok": bool(sol.result == jv.RESULTS.successful)}))
 """
 
 

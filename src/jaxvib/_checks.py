@@ -35,7 +35,7 @@ def as_float(x, name: str, *, ndim: int | None = None):
     """Convert `x` to a float64 (or complex128) JAX array, checking its rank."""
     if x is None:
         raise ValueError(f"`{name}` is required but was None.")
-    if not concrete(x):
+    if isinstance(x, jax.core.Tracer):  # an array already (a list of tracers is converted)
         arr = x
     else:
         try:
