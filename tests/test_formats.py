@@ -226,6 +226,7 @@ def test_mat_v73_is_read_through_hdf5(tmp_path, record):
         fh["a"] = np.asarray(record.a).T / G
         units = fh.create_group("units")
         units["a"] = np.array([ord(c) for c in "g"], dtype=np.uint16)[:, None]
+        fh["dofs"] = np.zeros((1, 3))  # stands in for a cell array of references
     head = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Tue Dec 15 2026 HDF5 schema"
     with open(path, "r+b") as fh:
         fh.write(head.ljust(116) + b"\0" * 8 + b"\x00\x02" + b"IM")
@@ -233,6 +234,7 @@ def test_mat_v73_is_read_through_hdf5(tmp_path, record):
     np.testing.assert_allclose(back.a, record.a, rtol=1e-14)
     assert dict(back.info.file_units) == {"a": "g"}
     assert "MATLAB v7.3" in back.info.source
+    assert "variable `dofs`" in back.info.unmapped[0]
 
 
 def test_hdf5_written_by_h5py_with_units(tmp_path, record):

@@ -53,6 +53,11 @@ def read_record(path, *, matlab: bool = False):
             elif matlab and k == "units" and isinstance(obj, h5py.Group):
                 units.update({q: _text(obj[q][()]) for q in obj})
             elif k in ("dofs", "forces", "units"):
+                if matlab:  # cell arrays are object references in v7.3 files
+                    unmapped.append(
+                        f"variable `{k}` (a MATLAB v7.3 {type(obj).__name__.lower()}) is not "
+                        "read; save with -v7 to keep labels and units."
+                    )
                 continue
             else:
                 unmapped.append(f"{noun} `{k}` is not one of t, x, v, a, f, B; skipped.")
