@@ -85,6 +85,14 @@ def test_from_control_recovers_the_model(identified, discrete):
         assert rel_err(getattr(back, nm), getattr(model, nm)) < 1e-9, nm
 
 
+@pytest.mark.parametrize("dt", [None, 0.05])
+def test_from_scipy_system_recovers_the_model(identified, dt):
+    model = identified[1]
+    back = jv.from_control(jv.to_scipy(model, outputs=("x", "v"), dt=dt))
+    for nm in ("MinvK", "MinvC", "D1"):
+        assert rel_err(getattr(back, nm), getattr(model, nm)) < 1e-9, nm
+
+
 def test_from_control_accepts_any_realization_with_displacement_outputs():
     ref = jv.StateSpaceModel.from_structural(TRUTH)
     A, B, C, D = (np.asarray(getattr(jv.to_scipy(TRUTH), k)) for k in "ABCD")
