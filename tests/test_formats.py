@@ -557,6 +557,35 @@ def test_frf_round_trip_and_pyuff_written_frf(tmp_path):
     np.testing.assert_allclose(acc.omega, w, rtol=1e-5)  # %13.5e even-spacing header
 
 
+def test_bad_frf_files_name_dataset_and_field(tmp_path, record):
+    jv.save_record(tmp_path / "time.uff", record)
+    with pytest.raises(jv.RecordFileError, match=r"no dataset 58 FRFs.*dataset 1 .*time response"):
+        jv.load_frf(tmp_path / "time.uff")
+    w = np.linspace(1.0, 2.0, 5)
+    sets = [
+        pyuff.prepare_58(
+            binary=0,
+            func_type=4,
+            rsp_node=1,
+            rsp_dir=1,
+            ref_node=1,
+            ref_dir=1,
+            data=np.ones(5, complex),
+            x=w,
+            abscissa_spacing=1,
+            abscissa_spec_data_type=18,
+            abscissa_axis_units_lab="Hz",
+            ordinate_spec_data_type=spec,
+            ordinate_axis_units_lab=unit,
+            orddenom_spec_data_type=13,
+        )
+        for spec, unit in ((8, "m"), (12, "m/s^2"))
+    ]
+    _pyuff_write(tmp_path / "mixed.uff", sets)
+    with pytest.raises(jv.RecordFileError, match=r"`ordinate_spec_data_type`: the file mixes"):
+        jv.load_frf(tmp_path / "mixed.uff")
+
+
 def test_nodes_from_15_and_2411(tmp_path):
     _pyuff_write(
         tmp_path / "n.uff",
