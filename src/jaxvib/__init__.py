@@ -45,6 +45,7 @@ from ._identify import (  # noqa: E402
     ConfigurationSpace as ConfigurationSpace,
     FreeForced as FreeForced,
     Identifiability as Identifiability,
+    ParametrisedLeastSquares as ParametrisedLeastSquares,
     StateSpace as StateSpace,
     identifiability as identifiability,
     identify as identify,
@@ -59,6 +60,14 @@ from ._model import (  # noqa: E402
     AbstractModel as AbstractModel,
     StateSpaceModel as StateSpaceModel,
     StructuralModel as StructuralModel,
+)
+from ._parametrised import (  # noqa: E402
+    AbstractParametrisedModel as AbstractParametrisedModel,
+    ParametrisedModel as ParametrisedModel,
+    fe_beam as fe_beam,
+    parametrised_chain as parametrised_chain,
+    parametrised_truss as parametrised_truss,
+    shear_building as shear_building,
 )
 from ._record import (  # noqa: E402
     RecordInfo as RecordInfo,
@@ -85,6 +94,14 @@ from ._study import (  # noqa: E402
     monte_carlo as monte_carlo,
     sweep as sweep,
     use_host_devices as use_host_devices,
+)
+from ._updating import (  # noqa: E402
+    DamageLocalisation as DamageLocalisation,
+    MeasuredModes as MeasuredModes,
+    ModelUpdate as ModelUpdate,
+    localise_damage as localise_damage,
+    lowest_modes as lowest_modes,
+    update_model as update_model,
 )
 
 __version__ = "0.1.0"
