@@ -27,6 +27,10 @@ SECTIONS = {
     "_harmonic": "Harmonic steady state",
     "_modal": "Modes and free-forced identification",
     "_study": "Monte Carlo studies",
+    "_parametrised": "Physically parametrised models",
+    "_updating": "Model updating and damage localisation",
+    "_uncertainty": "Uncertainty",
+    "_design": "Excitation design",
 }
 ORDER = list(dict.fromkeys(SECTIONS.values()))
 _LINK = re.compile(r"\[([^\]]+)\]\((?!https?://|#)([^)]+)\)")

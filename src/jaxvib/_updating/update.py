@@ -126,8 +126,8 @@ def update_model(
       fixed unless the data say more.
     - `modes`: [`jaxvib.MeasuredModes`][] (frequencies, shapes at sensor DOFs, standard
       errors).
-    - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
-      [`jaxvib.l_curve`][] or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
+    - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it by an L-curve
+      (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
     - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
       = 1e-9 on log theta).
