@@ -37,8 +37,12 @@ def test_docs_build_strict(tmp_path):
         assert f'id="jaxvib.{name}"' in api, name
     assert 'href="#jaxvib.TimeRecord"' in api  # a docstring cross-reference, resolved
     for nb in sorted((ROOT / "notebooks").glob("*.ipynb")):
-        page = tmp_path / "site" / "notebooks" / nb.stem / "index.html"
-        assert "<img" in page.read_text(), f"{nb.name} shows no figure"
+        page = (tmp_path / "site" / "notebooks" / nb.stem / "index.html").read_text()
+        if "plt." in nb.read_text() or "plotting." in nb.read_text():
+            assert "<img" in page, (
+                f"{nb.name} plots but keeps no figure: run "
+                f"`python tools/execute_notebooks.py notebooks/{nb.name}` and commit it"
+            )
     guides = sorted((tmp_path / "site" / "guides").iterdir())
     assert any("quick-start" in g.name for g in guides)
 
