@@ -226,6 +226,7 @@ def test_mat_v73_is_read_through_hdf5(tmp_path, record):
         fh["a"] = np.asarray(record.a).T / G
         units = fh.create_group("units")
         units["a"] = np.array([ord(c) for c in "g"], dtype=np.uint16)[:, None]
+        fh["dofs"] = np.zeros((1, 3))  # stands in for a cell array of references
     head = b"MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Tue Dec 15 2026 HDF5 schema"
     with open(path, "r+b") as fh:
         fh.write(head.ljust(116) + b"\0" * 8 + b"\x00\x02" + b"IM")
@@ -233,6 +234,7 @@ def test_mat_v73_is_read_through_hdf5(tmp_path, record):
     np.testing.assert_allclose(back.a, record.a, rtol=1e-14)
     assert dict(back.info.file_units) == {"a": "g"}
     assert "MATLAB v7.3" in back.info.source
+    assert "variable `dofs`" in back.info.unmapped[0]
 
 
 def test_hdf5_written_by_h5py_with_units(tmp_path, record):
@@ -553,6 +555,35 @@ def test_frf_round_trip_and_pyuff_written_frf(tmp_path):
     assert dict(acc.info.file_units) == {"H": "g (numerator)"}
     assert rel_err(acc.H[:, :, 0], -(w**2)[:, None] * H[:, :, 0]) < 1e-9
     np.testing.assert_allclose(acc.omega, w, rtol=1e-5)  # %13.5e even-spacing header
+
+
+def test_bad_frf_files_name_dataset_and_field(tmp_path, record):
+    jv.save_record(tmp_path / "time.uff", record)
+    with pytest.raises(jv.RecordFileError, match=r"no dataset 58 FRFs.*dataset 1 .*time response"):
+        jv.load_frf(tmp_path / "time.uff")
+    w = np.linspace(1.0, 2.0, 5)
+    sets = [
+        pyuff.prepare_58(
+            binary=0,
+            func_type=4,
+            rsp_node=1,
+            rsp_dir=1,
+            ref_node=1,
+            ref_dir=1,
+            data=np.ones(5, complex),
+            x=w,
+            abscissa_spacing=1,
+            abscissa_spec_data_type=18,
+            abscissa_axis_units_lab="Hz",
+            ordinate_spec_data_type=spec,
+            ordinate_axis_units_lab=unit,
+            orddenom_spec_data_type=13,
+        )
+        for spec, unit in ((8, "m"), (12, "m/s^2"))
+    ]
+    _pyuff_write(tmp_path / "mixed.uff", sets)
+    with pytest.raises(jv.RecordFileError, match=r"`ordinate_spec_data_type`: the file mixes"):
+        jv.load_frf(tmp_path / "mixed.uff")
 
 
 def test_nodes_from_15_and_2411(tmp_path):
