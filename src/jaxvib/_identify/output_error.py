@@ -425,10 +425,13 @@ class OutputError(AbstractIdentifier):
         rms = channel_rms(params)
         total = jnp.sum(count)
         # Noise std: residual RMS with the degrees of freedom of the fit removed.
+        # Floored at 1e-13 of the signal: exact (or dead) channels would divide by zero.
         noise_std = (
             sig
             if self.noise is not None
-            else rms * jnp.sqrt(total / jnp.maximum(total - Q, 1.0))
+            else jnp.maximum(
+                rms * jnp.sqrt(total / jnp.maximum(total - Q, 1.0)), 1e-13 * sig_signal
+            )
         )
         J = jax.jacfwd(residuals)(params, noise_std)
         fisher = J.T @ J
