@@ -114,6 +114,8 @@ def test_more_noise_widens_the_bound_and_known_state_narrows_it():
     np.testing.assert_allclose(b.frequency_std, 2 * a.frequency_std, rtol=1e-10)
     assert np.all(np.asarray(c.frequency_std) <= np.asarray(a.frequency_std) * (1 + 1e-12))
     assert len(c.names) == len(a.names) - 6
+    lo, hi = a.intervals(0.95)["frequencies"]
+    np.testing.assert_allclose((hi - lo) / 2, 1.959963984540054 * a.frequency_std, rtol=1e-9)
 
 
 def test_structural_and_parametrised_structures():

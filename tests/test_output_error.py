@@ -83,6 +83,14 @@ def _tri(e):
     return jnp.diag(e + jnp.concatenate([e[1:], jnp.zeros(1)])) + off + off.T
 
 
+def test_levenberg_marquardt_option_from_a_poor_start():
+    model = _chain(B=np.eye(3)[:, 2:])
+    rec = jv.measure(_white_record(model, key=2), quantities=("a", "f"))
+    oe = jv.OutputError(initial=_perturbed(model, 1.25), solver=jv.levenberg_marquardt())
+    sol = jv.identify(rec, oe)
+    assert _worst(state_space_errors(sol.model, model)) < EIGHT_DIGITS
+
+
 def test_fewer_sensors_with_a_parametrised_structure():
     truth = np.concatenate([K_EL, C_EL])
     model = _chain(B=np.eye(3)[:, 2:])
