@@ -62,11 +62,25 @@ IDENTIFY_METHODS = {
 
 def _cmd_identify(args) -> int:
     import json
+    import os
 
     import numpy as np
 
     from . import IdentificationError, identify, load_record
 
+    if args.json:
+        # Checked before the (possibly long) identification, so a typo costs nothing.
+        folder = os.path.dirname(os.path.abspath(args.json))
+        if os.path.isdir(args.json) or not os.path.isdir(folder):
+            why = (
+                "is a directory" if os.path.isdir(args.json) else f"folder {folder} does not exist"
+            )
+            print(
+                f"jaxvib identify: error: --json {args.json}: {why}; give a file path in an "
+                "existing folder.",
+                file=sys.stderr,
+            )
+            return 2
     try:
         make, names, required = IDENTIFY_METHODS[args.method]
         identifier = make(args)
@@ -120,8 +134,14 @@ def _cmd_identify(args) -> int:
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
         }
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=2)
+        try:
+            with open(args.json, "w") as fh:
+                json.dump(out, fh, indent=2)
+        except OSError as e:
+            print(
+                f"jaxvib identify: error: --json {args.json}: cannot write ({e}).", file=sys.stderr
+            )
+            return 2
         print(f"wrote {args.json}")
     return 0
 

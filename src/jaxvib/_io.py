@@ -1,8 +1,11 @@
 """Reading and writing measured time records (`.npz` and `.csv`)."""
 
 import csv
+import io
 import os
 import re
+import zipfile
+import zlib
 
 import numpy as np
 
@@ -21,18 +24,38 @@ def _fail(path, msg):
     raise RecordFileError(f"{os.fspath(path)}: {msg}")
 
 
+def _real(path, name, val) -> np.ndarray:
+    """`val` as a float64 array, or a RecordFileError naming the field (complex, text or
+    object data are refused rather than silently cast)."""
+    arr = np.asarray(val)
+    if np.issubdtype(arr.dtype, np.complexfloating):
+        _fail(
+            path,
+            f"`{name}` is complex (dtype {arr.dtype}); records hold real measured signals. "
+            "Save the real part (or the magnitude) instead.",
+        )
+    if arr.dtype == np.bool_ or not (
+        np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)
+    ):
+        _fail(path, f"`{name}` must hold real numbers, got dtype {arr.dtype}.")
+    return arr.astype(np.float64)
+
+
 def _build(path, fields: dict, require) -> TimeRecord:
     missing = [q for q in ("t", *require) if fields.get(q) is None]
     if missing:
         _fail(path, f"missing field(s) {', '.join(missing)} (need t, {', '.join(require)}).")
-    t = np.asarray(fields["t"], dtype=float)
+    fields = {k: (None if v is None else _real(path, k, v)) for k, v in fields.items()}
+    t = fields["t"]
     if t.ndim != 1:
         _fail(path, f"`t` must be one-dimensional, got shape {t.shape}.")
     for q in (*_QUANTITIES, "t"):
         val = fields.get(q)
         if val is None:
             continue
-        arr = np.asarray(val, dtype=float)
+        arr = val
+        if arr.ndim not in (1, 2) and q != "t":
+            _fail(path, f"`{q}` must be a (samples, channels) array, got shape {arr.shape}.")
         if arr.shape[:1] != t.shape:
             _fail(
                 path,
@@ -42,6 +65,10 @@ def _build(path, fields: dict, require) -> TimeRecord:
         bad = np.argwhere(~np.isfinite(arr))
         if bad.size:
             _fail(path, f"`{q}` contains NaN or inf (first at sample {int(bad[0][0]) + 1}).")
+    if t.shape[0] < 2:
+        _fail(path, f"`t` holds {t.shape[0]} sample(s); a record needs at least 2.")
+    if fields.get("B") is not None and not np.all(np.isfinite(fields["B"])):
+        _fail(path, "`B` contains NaN or inf.")
     d = np.diff(t)
     if np.any(d <= 0):
         j = int(np.flatnonzero(d <= 0)[0])
@@ -56,21 +83,64 @@ def _build(path, fields: dict, require) -> TimeRecord:
         _fail(path, str(e))
 
 
+# Everything numpy's and zipfile's readers raise on a damaged, truncated or foreign file.
+_NPZ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+
+
 def _load_npz(path, require):
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            fields = {k: np.asarray(z[k]) for k in z.files}
-    except (OSError, ValueError) as e:
-        _fail(path, f"cannot read as .npz ({e}).")
+    if os.path.getsize(path) == 0:
+        _fail(path, "empty file (0 bytes); expected an .npz archive with arrays t, x, v, a, f.")
+    fields = {}
+    # Our own file handle: numpy leaks the one it opens when the archive is damaged.
+    with open(path, "rb") as fh:
+        try:
+            z = np.load(fh, allow_pickle=False)
+        except _NPZ_ERRORS as e:
+            _fail(path, f"cannot read as .npz ({type(e).__name__}: {e}); is it truncated?")
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            _fail(path, "not an .npz archive (a single .npy array?); save with numpy.savez.")
+        with z:
+            for k in z.files:
+                try:
+                    fields[k] = np.asarray(z[k])
+                except _NPZ_ERRORS as e:
+                    _fail(
+                        path,
+                        f"array `{k}` cannot be read ({type(e).__name__}: {e}); the file is "
+                        "truncated or damaged.",
+                    )
     unknown = sorted(set(fields) - {"t", "B", *_QUANTITIES})
     if unknown:
         _fail(path, f"unknown array(s) {', '.join(unknown)}; expected t, x, v, a, f, B.")
     return fields
 
 
+def _decode(path) -> str:
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as e:
+        _fail(path, f"cannot read ({type(e).__name__}: {e}).")
+    try:
+        return raw.decode("utf-8-sig")  # also strips a UTF-8 byte-order mark
+    except UnicodeDecodeError:
+        # Numbers are ASCII; only comments may carry other characters. Latin-1 decodes any
+        # byte, so a comment written by a Windows tool (e.g. "°C") does not block the read.
+        return raw.decode("latin-1")
+
+
 def _load_csv(path, require):
-    with open(path, newline="") as fh:
-        rows = [r for r in csv.reader(fh) if r and not r[0].lstrip().startswith("#")]
+    text = _decode(path)
+    if "\0" in text:
+        _fail(path, "contains NUL bytes: a binary file, not CSV text.")
+    try:
+        rows = [
+            r
+            for r in csv.reader(io.StringIO(text, newline=""))
+            if r and not r[0].lstrip().startswith("#")
+        ]
+    except csv.Error as e:
+        _fail(path, f"malformed CSV ({e}).")
     if not rows:
         _fail(path, "empty file; expected a header row t, x1..xn, v1..vn, a1..an, f1..fr.")
     header = [h.strip() for h in rows[0]]
@@ -82,10 +152,17 @@ def _load_csv(path, require):
                 f"row {i + 2} has {len(r)} values but the header has {len(header)} "
                 "columns (unequal lengths).",
             )
-    try:
-        data = np.array([[float(c) if c.strip() else np.nan for c in r] for r in body], float)
-    except ValueError as e:
-        _fail(path, f"non-numeric value ({e}).")
+    data = np.empty((len(body), len(header)))
+    for i, r in enumerate(body):
+        for j, c in enumerate(r):
+            try:
+                data[i, j] = float(c) if c.strip() else np.nan
+            except ValueError:
+                _fail(
+                    path,
+                    f"row {i + 2}, column {header[j]!r}: non-numeric value {c.strip()!r} "
+                    "(complex numbers and text are not allowed).",
+                )
     data = data.reshape(len(body), len(header))
     cols = {}
     fields: dict = {}
@@ -150,11 +227,15 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
     **Arguments:** `path`; `require`: quantities that must be present.
 
     Raises `RecordFileError` (a `ValueError`) naming the file and the problem: missing
-    fields, NaN or inf, unequal lengths, non-increasing times.
+    fields, NaN or inf, complex or text data, unequal lengths, non-increasing times, and
+    damaged files (truncated or empty archives, directories, binary data). CSV text may
+    start with a UTF-8 byte-order mark; comments may be UTF-8 or Latin-1.
     """
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if not os.path.exists(path):
         _fail(path, "no such file.")
+    if os.path.isdir(path):
+        _fail(path, "is a directory, not a record file.")
     if ext == ".npz":
         fields = _load_npz(path, require)
     elif ext == ".csv":
