@@ -122,3 +122,99 @@ def test_csv_with_bom_and_latin1_comment_read(tmp_path):
     p = tmp_path / "latin1.csv"
     p.write_bytes("# Temperatur 23 °C, Prüfstand\n".encode("latin-1") + body.encode())
     np.testing.assert_array_equal(jv.load_record(p).t, [0.0, 1.0])
+
+
+# ---------------------------------------------------------------- 8: study store
+_CHAIN = jv.systems.spring_mass_chain(2)
+
+
+def _study(level=0.01):
+    import jax.numpy as jnp
+
+    return jv.Study(
+        model=_CHAIN,
+        excitation=jv.BangBang(jnp.ones(2), np.array([0.3, 0.7]), np.array([0.0, 1.0])),
+        ts=jnp.linspace(0.0, 40.0, 81),
+        noise=jv.GaussianNoise(relative=level),
+        identifier=jv.ConfigurationSpace(),
+        simulator=jv.ZeroOrderHold(),
+    )
+
+
+def _mc(path=None, level=0.01, **kw):
+    import jax
+
+    return jv.monte_carlo(
+        _study(level), trials=12, chunk_size=4, key=jax.random.key(3), path=path,
+        progress=False, **kw
+    )
+
+
+@pytest.fixture(scope="module")
+def fresh():
+    return _mc()
+
+
+def _assert_same(a, b):
+    np.testing.assert_array_equal(a.result, b.result)
+    np.testing.assert_array_equal(a.errors["K"], b.errors["K"])
+    np.testing.assert_array_equal(a.eigenvalues, b.eigenvalues)
+
+
+def _damage(f, how):
+    if how == "truncated":
+        f.write_bytes(f.read_bytes()[:100])
+    else:
+        with np.load(f) as z:
+            flat = {k: z[k] for k in z.files}
+        if how == "missing_key":
+            del flat["error__K"]
+        elif how == "one_row":
+            flat = {k: (v[:1] if v.ndim and not k.startswith("__") else v) for k, v in flat.items()}
+        elif how == "wrong_shape":
+            flat["estimate__K"] = flat["estimate__K"][:, :1]
+        elif how == "no_hash":
+            del flat["__settings_hash__"]
+        np.savez(f, **flat)
+
+
+@pytest.mark.parametrize("how", ["truncated", "missing_key", "one_row", "wrong_shape", "no_hash"])
+def test_damaged_chunk_is_recomputed_with_a_warning(tmp_path, fresh, how):
+    _mc(tmp_path)
+    _damage(tmp_path / "chunk_000001.npz", how)
+    with pytest.warns(jv.StoreWarning, match="chunk_000001"):
+        res = _mc(tmp_path)
+    assert res.complete and res.result.shape == (12,)
+    _assert_same(res, fresh)
+    assert (tmp_path / "chunk_000001.npz.bad").exists()
+
+
+def test_chunk_of_another_study_is_refused(tmp_path):
+    _mc(tmp_path / "a")
+    _mc(tmp_path / "b", level=0.05, max_chunks=1)
+    (tmp_path / "b" / "chunk_000001.npz").write_bytes(
+        (tmp_path / "a" / "chunk_000001.npz").read_bytes()
+    )
+    with pytest.raises(ValueError, match="different study"):
+        _mc(tmp_path / "b", level=0.05)
+
+
+def test_missing_meta_does_not_resume_another_studys_chunks(tmp_path):
+    _mc(tmp_path, level=0.01)
+    (tmp_path / "meta.json").unlink()
+    with pytest.raises(ValueError, match="different study"):
+        _mc(tmp_path, level=0.05)
+
+
+def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monkeypatch):
+    _mc(tmp_path)
+    (tmp_path / "meta.json").write_text("{not json")
+    calls = []
+    from jaxvib._study import _monte_carlo
+
+    real = _monte_carlo.run_chunk
+    monkeypatch.setattr(_monte_carlo, "run_chunk", lambda *a: calls.append(1) or real(*a))
+    with pytest.warns(jv.StoreWarning, match="meta.json"):
+        res = _mc(tmp_path)
+    assert calls == []  # every chunk carries its own hash: all reused
+    _assert_same(res, fresh)

@@ -60,6 +60,7 @@ from ._solution import (  # noqa: E402
 )
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
+    StoreWarning as StoreWarning,
     Study as Study,
     Sweep as Sweep,
     monte_carlo as monte_carlo,

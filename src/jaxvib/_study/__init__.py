@@ -8,3 +8,4 @@ from ._monte_carlo import (
     sweep as sweep,
 )
 from ._settings import Study as Study
+from ._store import StoreWarning as StoreWarning

@@ -159,6 +159,16 @@ def _flatten(out: dict) -> dict:
     return flat
 
 
+def _chunk_spec(point: Point) -> dict:
+    """The keys of a stored chunk (`_flatten`) and the shape of one trial's entry."""
+    spec = {"eigenvalues": np.shape(point.true_eigenvalues)}
+    spec.update({k: () for k in ("result", "rank", "condition_number")})
+    for nm, v in point.truth.items():
+        spec[f"error__{nm}"] = ()
+        spec[f"estimate__{nm}"] = np.shape(v)
+    return spec
+
+
 def _run_point(
     study,
     point,
@@ -208,6 +218,7 @@ def _run_point(
                 "settings": {k: str(v) for k, v in settings.items()},
                 "format": FORMAT,
             },
+            spec=_chunk_spec(point),
         )
     if method == "wishart":
         # The exact sampler reads sigma from `compressed`; dropping the noise model (a static
@@ -219,7 +230,7 @@ def _run_point(
     try:
         for c in range(n_chunks):
             start, stop = c * chunk_size, min(trials, (c + 1) * chunk_size)
-            flat = None if store is None else store.load(c)
+            flat = None if store is None else store.load(c, start, stop)
             if flat is None:
                 if max_chunks is not None and computed >= max_chunks:
                     break
@@ -231,7 +242,7 @@ def _run_point(
                 flat = {k: v[: stop - start] for k, v in _flatten(out).items()}
                 computed += 1
                 if store is not None:
-                    store.save(c, flat)
+                    store.save(c, flat, start, stop)
                 bar.update(stop - start, time.perf_counter() - t0)
             else:
                 bar.update(stop - start, 0.0)
