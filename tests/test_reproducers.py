@@ -145,8 +145,13 @@ def _mc(path=None, level=0.01, **kw):
     import jax
 
     return jv.monte_carlo(
-        _study(level), trials=12, chunk_size=4, key=jax.random.key(3), path=path,
-        progress=False, **kw
+        _study(level),
+        trials=12,
+        chunk_size=4,
+        key=jax.random.key(3),
+        path=path,
+        progress=False,
+        **kw,
     )
 
 

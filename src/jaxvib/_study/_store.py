@@ -127,7 +127,7 @@ class ChunkStore:
                 return None
             count = None if start is None else stop - start
             for k, shape in self.spec.items():
-                want = ((flat[k].shape[:1] if count is None else (count,))) + tuple(shape)
+                want = (flat[k].shape[:1] if count is None else (count,)) + tuple(shape)
                 if flat[k].shape != want:
                     self._set_aside(f, f"`{k}` has shape {flat[k].shape}, expected {want}")
                     return None
