@@ -223,3 +223,65 @@ def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monke
         res = _mc(tmp_path)
     assert calls == []  # every chunk carries its own hash: all reused
     _assert_same(res, fresh)
+
+
+# ---------------------------------------------------------------- 4, 5: bounded simulation
+_K2 = np.array([[2.0, -1.0], [-1.0, 1.0]])
+
+
+def test_tiny_mass_diffrax_is_a_quick_clear_error_not_a_hang():
+    import time
+
+    import jax.numpy as jnp
+
+    m = jv.StructuralModel(1e-12 * jnp.eye(2), 0.01 * _K2, _K2)
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="ZeroOrderHold") as e:
+        jv.simulate(m, jv.Harmonic(jnp.ones(2), 0.5), jnp.linspace(0, 60, 601))
+    assert "rad/s" in str(e.value) and "DOF 1" in str(e.value)
+    assert time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("mass", [1.0, 1e-6, 1e-12])
+def test_zero_order_hold_discretisation_at_extreme_scales(mass):
+    # Against a 60-digit matrix exponential (mpmath): JAX's default expm returned NaN here.
+    mp = pytest.importorskip("mpmath")
+    import jax.numpy as jnp
+
+    from jaxvib._simulate import _discretise
+
+    mp.mp.dps = 60
+    A, Bss = (
+        np.asarray(q) for q in jv.StructuralModel(mass * jnp.eye(2), 0.01 * _K2, _K2).state_space()
+    )
+    dt = 0.1
+    aug = np.zeros((6, 6))
+    aug[:4, :4], aug[:4, 4:] = A, Bss
+    ref = np.array(mp.expm(mp.matrix(aug * dt)).tolist(), dtype=float)
+    Phi, Gam = _discretise(jnp.asarray(A), jnp.asarray(Bss), dt)
+    tol = {1.0: 1e-14, 1e-6: 1e-11, 1e-12: 1e-5}[mass]
+    assert np.max(np.abs(Phi - ref[:4, :4])) <= tol * np.max(np.abs(ref[:4, :4]))
+    assert np.max(np.abs(Gam - ref[:4, 4:])) <= tol * np.max(np.abs(ref[:4, 4:]))
+
+
+def test_zero_order_hold_tiny_mass_record_matches_scipy():
+    import jax.numpy as jnp
+    import scipy.linalg as sl
+
+    m = jv.StructuralModel(1e-6 * jnp.eye(2), 1e-3 * _K2, _K2)
+    exc = jv.Multisine(jnp.array([[1.0, 0.5], [0.3, -1.0]]), jnp.array([0.3, 1.1]))
+    ts = jnp.linspace(0, 20, 401)
+    rec = jv.simulate(m, exc, ts, method=jv.ZeroOrderHold())
+    A, Bss = (np.asarray(q) for q in m.state_space())
+    dt = float(ts[1] - ts[0])
+    aug = np.zeros((6, 6))
+    aug[:4, :4], aug[:4, 4:] = A, Bss
+    E = sl.expm(aug * dt)
+    u = np.asarray(exc.sample(ts + dt / 2))
+    g, xs = np.zeros(4), []
+    for uj in u:
+        xs.append(g[:2])
+        g = E[:4, :4] @ g + E[:4, 4:] @ uj
+    xs = np.array(xs)
+    assert np.all(np.isfinite(rec.x))
+    assert np.max(np.abs(rec.x - xs)) <= 1e-8 * np.max(np.abs(xs))

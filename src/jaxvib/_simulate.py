@@ -124,6 +124,11 @@ def _field(t, y, args):
 _TERM = diffrax.ODETerm(_field)
 
 
+# Default upper bound on adaptive steps (about a minute of Dopri8 on a small model); a
+# larger need is an error that names the mode, not an hours-long run.
+STEP_BUDGET = 2**24
+
+
 def _default_max_steps(model, ts, jumps) -> int:
     # A generous bound: the samples and jumps (each forces a step) plus ~600 steps per cycle
     # of the fastest mode over the span; rounded up to a power of two so that similar
@@ -139,8 +144,24 @@ def _default_max_steps(model, ts, jumps) -> int:
         )
         wmax = float(np.max(np.abs(np.linalg.eigvals(A))))
         t = np.asarray(ts)
-        cycles = wmax * float(t[-1] - t[0]) / (2 * np.pi)
-        steps = base + int(600 * cycles)
+        span = float(t[-1] - t[0])
+        cycles = wmax * span / (2 * np.pi)
+        steps = base + 600 * cycles
+        if steps > STEP_BUDGET:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ratio = np.diag(K) / np.diag(M)
+            i = int(np.nanargmax(np.abs(ratio))) if np.any(np.isfinite(ratio)) else 0
+            raise ValueError(
+                f"simulate: the fastest eigenvalue of the model, |lambda| = {wmax:.4g} rad/s "
+                f"({wmax / (2 * np.pi):.4g} Hz; largest K[i,i]/M[i,i] = {ratio[i]:.3g} at DOF "
+                f"{i + 1}), makes {cycles:.3g} cycles over the {span:.4g} s record: about "
+                f"{steps:.3g} adaptive steps, beyond the budget of {STEP_BUDGET:.3g} "
+                "(a run of hours or more). Use simulator=ZeroOrderHold() (exact for piecewise-constant "
+                "forces; its cost does not grow with frequency), a shorter record, or rescale "
+                "units (e.g. masses in g, time in ms) so that the modes of interest are "
+                "moderate; Diffrax(max_steps=N) sets the budget explicitly."
+            )
+        steps = int(steps)
     else:
         steps = base + 2**20
     return 1 << (steps - 1).bit_length()
@@ -168,16 +189,60 @@ class ZeroOrderHold(AbstractSimulator):
         A, Bss = model.state_space()
         u = excitation.sample(ts + dt / 2)
         gs = _zoh_scan(A, Bss, dt, u, jnp.concatenate([x0, v0]))
+        if concrete(gs) and concrete(A) and not bool(jnp.all(jnp.isfinite(gs))):
+            scale = float(np.max(np.abs(np.linalg.eigvals(np.asarray(A)))) * float(dt))
+            grow = float(np.max(np.real(np.linalg.eigvals(np.asarray(A)))) * float(ts[-1] - ts[0]))
+            raise ValueError(
+                "ZeroOrderHold(): the simulated response is not finite (not a problem with "
+                f"any data): |eigenvalue| x dt = {scale:.3g} and max Re(eigenvalue) x "
+                f"duration = {grow:.3g}. "
+                + (
+                    "The model is unstable and the response overflows float64; shorten the "
+                    "record or check the sign of K and C."
+                    if grow > 700
+                    else "Rescale the model (e.g. masses in g instead of kg, or time in ms) "
+                    "so that |eigenvalue| x dt is moderate."
+                )
+            )
         return gs[:, :n], gs[:, n:], u
+
+
+# Scaling and squaring in float64 up to |A dt| of about 5.4 * 2**64 (JAX's default of 16
+# squarings returns NaN beyond about 3.5e5, e.g. a stiff or tiny-mass model).
+_MAX_SQUARINGS = 64
+
+
+def _discretise(A, Bss, dt):
+    """Phi = exp(A dt) and Gamma = int_0^dt exp(A s) ds Bss from one matrix exponential of
+    [[A, Bss], [0, 0]] dt.
+
+    A = [[0, I], [-M^-1 K, -M^-1 C]] is balanced first by the similarity
+    diag(I, w I) with w = sqrt(max |M^-1 K|) (velocities in units of w x displacement), and
+    the input columns are scaled to the norm of A: a stiff or tiny-mass model then costs a
+    few more squarings but keeps its accuracy (1e-7 relative against a 60-digit reference
+    at |A dt| = 1e10, where the unbalanced exponential is off by 1e-3 and JAX's default of
+    16 squarings returns NaN)."""
+    n2, r = Bss.shape
+    n = n2 // 2
+    w2 = jnp.max(jnp.abs(A[n:, :n])) if n2 % 2 == 0 else jnp.asarray(0.0)
+    w = jnp.sqrt(jnp.where(w2 > 0, w2, 1.0))
+    d = jnp.concatenate([jnp.ones(n), jnp.full(n2 - n, w)])
+    Ab = A / d[:, None] * d[None, :]
+    Bb = Bss / d[:, None]
+    na = jnp.max(jnp.sum(jnp.abs(Ab), axis=0))
+    nb = jnp.max(jnp.sum(jnp.abs(Bb), axis=0))
+    s = jnp.where((nb > 0) & (na > 0), na / jnp.where(nb > 0, nb, 1.0), 1.0)
+    aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(Ab)
+    aug = aug.at[:n2, n2:].set(Bb * s)
+    E = jsl.expm(aug * dt, max_squarings=_MAX_SQUARINGS)
+    Phi = E[:n2, :n2] * d[:, None] / d[None, :]
+    Gam = E[:n2, n2:] * (d[:, None] / s)
+    return Phi, Gam
 
 
 @jax.jit
 def _zoh_scan(A, Bss, dt, u, g0):
-    n2, r = Bss.shape
-    aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(A)
-    aug = aug.at[:n2, n2:].set(Bss)
-    E = jsl.expm(aug * dt)
-    Phi, Gam = E[:n2, :n2], E[:n2, n2:]
+    Phi, Gam = _discretise(A, Bss, dt)
 
     def step(g, uj):
         return Phi @ g + Gam @ uj, g
