@@ -285,3 +285,51 @@ def test_zero_order_hold_tiny_mass_record_matches_scipy():
     xs = np.array(xs)
     assert np.all(np.isfinite(rec.x))
     assert np.max(np.abs(rec.x - xs)) <= 1e-8 * np.max(np.abs(xs))
+
+
+# ---------------------------------------------------------------- 10: smaller ones
+def test_circulatory_natural_frequencies_use_k_not_its_symmetric_part():
+    K = np.array([[2.0, -1.5], [-0.5, 1.0]])
+    m = jv.StructuralModel(np.eye(2), K=K, symmetric=False)
+    want = np.sqrt(np.sort(np.linalg.eigvals(K).real))  # closed form: eig(M^-1 K), M = I
+    np.testing.assert_allclose(m.natural_frequencies(), want, rtol=1e-12)
+    sym = np.sqrt(np.linalg.eigvalsh((K + K.T) / 2))
+    assert np.max(np.abs(np.asarray(m.natural_frequencies()) - sym)) > 1e-3
+
+
+def test_indefinite_stiffness_reports_the_unstable_mode_as_nan():
+    m = jv.StructuralModel(np.eye(2), K=np.array([[1.0, 2.0], [2.0, 1.0]]))  # eig -1, 3
+    w = np.asarray(m.natural_frequencies())
+    assert np.isnan(w[0]) and w[1] == pytest.approx(np.sqrt(3.0), rel=1e-12)
+    # A rigid-body mode (zero up to round-off) is still 0, not NaN.
+    rigid = jv.StructuralModel(np.eye(2), K=np.array([[1.0, -1.0], [-1.0, 1.0]]))
+    np.testing.assert_allclose(rigid.natural_frequencies(), [0.0, np.sqrt(2.0)], atol=1e-7)
+
+
+@pytest.mark.parametrize("field", ["M", "K"])
+def test_empty_matrices_are_a_clear_error(field):
+    kw = {"M": np.eye(2), "K": np.eye(2)}
+    kw[field] = np.zeros((0, 0))
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        jv.StructuralModel(kw["M"], K=kw["K"])
+
+
+def test_steady_state_at_undamped_resonance_says_resonance():
+    import jax.numpy as jnp
+
+    m = jv.StructuralModel(np.eye(2), K=np.array([[2.0, -1.0], [-1.0, 1.0]]))
+    w = float(m.natural_frequencies()[0])
+    with pytest.raises(ValueError, match="resonance") as e:
+        jv.steady_state(m, jnp.array([0.3, w]), jnp.ones((2, 2)))
+    assert "omega[1]" in str(e.value) and "repair" not in str(e.value)
+
+
+def test_one_trial_has_nan_standard_errors_with_a_note():
+    import jax
+
+    res = jv.monte_carlo(_study(), trials=1, key=jax.random.key(0), progress=False)
+    d = res.summary["matrix_relative_error"]["K"]
+    assert d["count"] == 1 and np.isfinite(d["mean"])
+    for k in ("std", "mean_se", "std_se", "quantiles_se"):
+        assert np.all(np.isnan(d[k])), k
+    assert "one successful trial" in d["note"]

@@ -24,6 +24,15 @@ def _sort_eigenvalues(lam: Complex[Array, " k"]) -> Complex[Array, " k"]:
     return lam[order]
 
 
+def _frequencies(w2: Float[Array, " n"]) -> Float[Array, " n"]:
+    """sqrt of squared natural frequencies, ascending. Round-off below zero (rigid-body
+    modes) gives 0; a clearly negative eigenvalue (an indefinite K: a divergent, statically
+    unstable mode) gives NaN, so it cannot pass for a rigid-body mode."""
+    w2 = jnp.sort(w2)
+    tol = 1e-10 * jnp.max(jnp.abs(w2))
+    return jnp.where(w2 < -tol, jnp.nan, jnp.sqrt(jnp.clip(w2, 0.0)))
+
+
 def _state_matrix(MinvK, MinvC):
     n = MinvK.shape[0]
     return jnp.block([[jnp.zeros((n, n)), jnp.eye(n)], [-MinvK, -MinvC]])
@@ -87,6 +96,8 @@ class StructuralModel(AbstractModel):
         M = as_float(M, "M")
         check_square(M, "M")
         n = M.shape[0]
+        if n == 0:
+            raise ValueError("`M` is empty (0 x 0): a model needs at least one DOF.")
         if K is None:
             raise ValueError("`K` is required: pass the n x n stiffness matrix.")
         K = as_float(K, "K")
@@ -158,12 +169,19 @@ class StructuralModel(AbstractModel):
     def natural_frequencies(self) -> Float[Array, " n"]:
         """Undamped natural frequencies sqrt(eig(K, M)) in rad/s, ascending.
 
-        Through the symmetric-definite eigenproblem when M is positive definite; otherwise
-        (identified models) from the real parts of eig(M^-1 K), clipped at 0."""
-        w = self.modes()[0]
-        w2 = jnp.sort(jnp.linalg.eigvals(self.mass_solve(self.K)).real)
-        general = jnp.sqrt(jnp.clip(w2, 0.0))
-        return jnp.where(jnp.all(jnp.isfinite(w)), w, general)
+        Through the symmetric-definite eigenproblem when M is positive definite and K
+        symmetric; otherwise (circulatory `symmetric=False` models, identified models) from
+        the real parts of eig(M^-1 K), never from the symmetric part of K. An eigenvalue
+        clearly below zero (indefinite K: a divergent mode) gives NaN, not 0; rigid-body
+        modes (zero up to round-off) give 0."""
+        L = jnp.linalg.cholesky(self.M)
+        Kt = jsl.solve_triangular(L, jsl.solve_triangular(L, self.K, lower=True).T, lower=True)
+        w2_sym = _linalg.eigh((Kt + Kt.T) / 2)[0]
+        w2_gen = _linalg.eigvals(self.mass_solve(self.K)).real
+        scale = jnp.max(jnp.abs(self.K))
+        symmetric = jnp.max(jnp.abs(self.K - self.K.T)) <= 1e-10 * scale
+        use_sym = symmetric & jnp.all(jnp.isfinite(w2_sym))
+        return _frequencies(jnp.where(use_sym, w2_sym, w2_gen))
 
     @eqx.filter_jit
     def complex_modes(self) -> tuple[Complex[Array, " 2n"], Complex[Array, "2n 2n"]]:
@@ -196,6 +214,8 @@ class StateSpaceModel(AbstractModel):
         self.MinvK = as_float(MinvK, "MinvK")
         check_square(self.MinvK, "MinvK")
         n = self.MinvK.shape[0]
+        if n == 0:
+            raise ValueError("`MinvK` is empty (0 x 0): a model needs at least one DOF.")
         self.MinvC = as_float(MinvC, "MinvC")
         check_square(self.MinvC, "MinvC", n)
         D1 = as_float(D1, "D1")
@@ -217,6 +237,6 @@ class StateSpaceModel(AbstractModel):
 
     @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
-        """sqrt of the eigenvalues of M^-1 K (real parts, clipped at 0), ascending."""
-        w2 = jnp.sort(jnp.linalg.eigvals(self.MinvK).real)
-        return jnp.sqrt(jnp.clip(w2, 0.0))
+        """sqrt of the eigenvalues of M^-1 K (real parts), ascending; NaN for a clearly
+        negative one (a divergent mode), 0 for rigid-body modes."""
+        return _frequencies(_linalg.eigvals(self.MinvK).real)

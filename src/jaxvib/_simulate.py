@@ -367,6 +367,18 @@ def steady_state(
     if kind not in ("displacement", "acceleration"):
         raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
     A, Bc = _steady_amplitudes(model, omega, S, Cc, kind == "acceleration")
+    if concrete(A) and concrete(Bc):
+        bad = ~(
+            np.all(np.isfinite(np.asarray(A)), axis=1) & np.all(np.isfinite(np.asarray(Bc)), axis=1)
+        )
+        if np.any(bad):
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"steady_state: `omega[{k}]` = {float(omega[k])!r} rad/s is at a resonance of "
+                "the model: K - omega^2 M + j omega C is singular there (an undamped natural "
+                "frequency), so the steady-state amplitude is unbounded. Add damping (C), or "
+                "move the test frequency off the natural frequency."
+            )
     return SteadyStateRecord(
         omega=omega,
         force_sin=S,

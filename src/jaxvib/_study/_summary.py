@@ -9,7 +9,10 @@ def describe(x: np.ndarray, levels=QUANTILES) -> dict:
     r"""Mean, standard deviation and quantiles over axis 0 with their Monte Carlo standard
     errors: $s/\sqrt N$ for the mean; the delta method $\sqrt{(m_4 - s^4)/(4 s^2 N)}$ for
     the standard deviation; for a quantile p, half the distance between the order
-    statistics at $p \pm \sqrt{p(1-p)/N}$ (a distribution-free one-sigma interval)."""
+    statistics at $p \pm \sqrt{p(1-p)/N}$ (a distribution-free one-sigma interval).
+
+    With one value (N = 1) the spread is unknown: `std` and every standard error are NaN
+    (not 0), and `note` says so."""
     x = np.asarray(x, dtype=np.float64)
     N = x.shape[0]
     out = {"count": int(N), "levels": np.asarray(levels)}
@@ -37,6 +40,13 @@ def describe(x: np.ndarray, levels=QUANTILES) -> dict:
         quantiles=q,
         quantiles_se=(hi - lo) / 2,
     )
+    if N == 1:
+        for k in ("std", "mean_se", "std_se", "quantiles_se"):
+            out[k] = np.full(np.shape(out[k]), np.nan)
+        out["note"] = (
+            "one successful trial: its spread and every Monte Carlo standard error are "
+            "unknown (NaN); run more trials."
+        )
     return out
 
 
