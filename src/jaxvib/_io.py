@@ -84,7 +84,19 @@ def _build(path, fields: dict, require) -> TimeRecord:
 
 
 # Everything numpy's and zipfile's readers raise on a damaged, truncated or foreign file.
-_NPZ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+# (RuntimeError: a flag bit says "encrypted"; NotImplementedError: an unknown compression
+# method; MemoryError: a damaged header that asks for a huge array; all found by fuzzing.)
+_NPZ_ERRORS = (
+    OSError,
+    ValueError,
+    EOFError,
+    KeyError,
+    RuntimeError,
+    NotImplementedError,
+    MemoryError,
+    zipfile.BadZipFile,
+    zlib.error,
+)
 
 
 def _load_npz(path, require):

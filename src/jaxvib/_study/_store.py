@@ -35,7 +35,17 @@ def settings_hash(*parts) -> str:
 
 
 _HASH, _RANGE = "__settings_hash__", "__trials__"
-_READ_ERRORS = (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, zlib.error)
+_READ_ERRORS = (
+    OSError,
+    ValueError,
+    EOFError,
+    KeyError,
+    RuntimeError,
+    NotImplementedError,
+    MemoryError,
+    zipfile.BadZipFile,
+    zlib.error,
+)
 
 
 class StoreWarning(UserWarning):
