@@ -333,3 +333,78 @@ def test_one_trial_has_nan_standard_errors_with_a_note():
     for k in ("std", "mean_se", "std_se", "quantiles_se"):
         assert np.all(np.isnan(d[k])), k
     assert "one successful trial" in d["note"]
+
+
+# ---------------------------------------------------------------- 2: checks that survive jit
+def _three_dof_records():
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ts = jnp.linspace(0, 60, 601)
+    exc = jv.Multisine(
+        jnp.asarray(np.random.default_rng(0).normal(size=(3, 3))), jnp.array([0.3, 0.9, 1.7])
+    )
+    r1 = jv.simulate(jv.StructuralModel(M, 0.02 * K, K), exc, ts, method=jv.ZeroOrderHold())
+    m2 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, [1, 2, 0]])
+    r2 = jv.simulate(m2, exc, ts, method=jv.ZeroOrderHold())
+    return M, r1, r2
+
+
+def test_stacked_records_with_different_B_are_refused_by_identify():
+    _, r1, r2 = _three_dof_records()
+    for pair in ([r1, r2], [r2, r1]):
+        with pytest.raises(ValueError, match="record 1 has a different B"):
+            jv.identify(pair, jv.ConfigurationSpace())
+
+
+def test_stacked_records_with_different_B_under_jit_are_invalid_data():
+    import jax
+
+    _, r1, r2 = _three_dof_records()
+    fit = jax.jit(lambda a, b: jv.identify([a, b], jv.ConfigurationSpace(), throw=False).result)
+    assert fit(r1, r2) == jv.RESULTS.invalid_data
+    assert fit(r1, r1) == jv.RESULTS.successful
+
+
+def test_negative_known_mass_under_vmap_is_invalid_data():
+    import jax
+    import jax.numpy as jnp
+
+    M, r1, _ = _three_dof_records()
+    codes = jax.vmap(
+        lambda Mk: jv.identify(r1, jv.ConfigurationSpace(known_mass=Mk), throw=False).result._value
+    )(jnp.stack([jnp.asarray(M), -jnp.asarray(M)]))
+    assert int(codes[0]) == int(jv.RESULTS.successful._value)
+    assert int(codes[1]) == int(jv.RESULTS.invalid_data._value)
+
+
+def test_non_monotone_times_inside_jit_are_invalid_data():
+    import jax
+
+    _, r1, _ = _three_dof_records()
+
+    def reversed_times(rec):
+        bad = jv.TimeRecord(rec.t[::-1], rec.x, rec.v, rec.a, rec.f, rec.B)
+        return jv.identify(bad, jv.StateSpace(), throw=False).result
+
+    assert jax.jit(reversed_times)(r1) == jv.RESULTS.invalid_data
+
+
+def test_non_positive_frequency_inside_jit_is_invalid_data():
+    import jax
+    import jax.numpy as jnp
+
+    M, _, _ = _three_dof_records()
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ss = jv.steady_state(
+        jv.StructuralModel(M, 0.02 * K, K), jnp.array([0.3, 0.7, 1.1, 1.9]), jnp.eye(4, 3) + 0.1
+    )
+
+    def flipped(rec):
+        bad = jv.SteadyStateRecord(
+            -rec.omega, rec.force_sin, rec.force_cos, rec.response_sin, rec.response_cos, B=rec.B
+        )
+        return jv.identify(bad, jv.ConfigurationSpace(), throw=False).result
+
+    assert jax.jit(flipped)(ss) == jv.RESULTS.invalid_data

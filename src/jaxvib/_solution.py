@@ -34,6 +34,12 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    invalid_data = (
+        "The data or settings break a value requirement that could only be checked inside "
+        "jit/vmap: stacked records with different B, sample times not strictly increasing, "
+        "non-positive frequencies, negative weights, or a known_mass that is not symmetric "
+        "positive definite. Call identify outside the transform for a message naming it."
+    )
 
 
 class IdentificationError(ValueError):

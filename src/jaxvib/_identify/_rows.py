@@ -62,6 +62,74 @@ def _time_rows(rec: TimeRecord) -> Rows:
     return Rows(x=rec.x, v=rec.v, a=rec.a, f=rec.f, B=rec.B, w=w)
 
 
+def _records(data) -> list:
+    if isinstance(data, TimeRecord | SteadyStateRecord):
+        return [data]
+    if isinstance(data, Sequence) and not isinstance(data, str):
+        return [r for d in data for r in _records(d)]
+    return []
+
+
+_B_DIFFERS = (
+    "Records stacked in one regression must share B; use one B that covers every force "
+    "location (zero forces where a test does not drive)."
+)
+
+
+def check_values(data, stacked: bool = True) -> None:
+    """The value checks of the data, on concrete arrays, with messages naming the record and
+    the field. [`jaxvib.identify`][] runs these before its jitted fit (inside which the
+    values are not known); `values_ok` is the traced counterpart."""
+    recs = _records(data)
+    for i, rec in enumerate(recs):
+        where = f"record {i}: " if len(recs) > 1 else ""
+        if isinstance(rec, TimeRecord):
+            t = np.asarray(rec.t)
+            d = np.diff(t)
+            if np.any(~(d > 0)):
+                j = int(np.flatnonzero(~(d > 0))[0])
+                raise ValueError(
+                    f"{where}`t` must be strictly increasing; t[{j + 1}] = {t[j + 1]!r} follows "
+                    f"t[{j}] = {t[j]!r}. Sort the record or drop duplicates."
+                )
+            if rec.weights is not None and np.any(~(np.asarray(rec.weights) >= 0)):
+                raise ValueError(f"{where}`weights` must be non-negative and finite.")
+        else:
+            om = np.asarray(rec.omega)
+            if np.any(~(om > 0)):
+                k = int(np.flatnonzero(~(om > 0))[0])
+                raise ValueError(
+                    f"{where}`omega[{k}]` = {om[k]!r}: excitation frequencies must be positive "
+                    "(rad/s)."
+                )
+    if stacked:
+        Bs = [r.B for r in recs if r.B is not None]
+        if len({np.shape(b) for b in Bs}) == 1 and not all(
+            np.array_equal(np.asarray(b), np.asarray(Bs[0])) for b in Bs
+        ):
+            i = next(i for i, b in enumerate(Bs) if not np.array_equal(b, Bs[0]))
+            raise ValueError(f"record {i} has a different B from record 0. " + _B_DIFFERS)
+
+
+def values_ok(data, stacked: bool = True):
+    """Scalar bool (traceable): the conditions of `check_values` hold."""
+    ok = jnp.array(True)
+    recs = _records(data)
+    for rec in recs:
+        if isinstance(rec, TimeRecord):
+            ok = ok & jnp.all(jnp.diff(rec.t) > 0)
+            if rec.weights is not None:
+                ok = ok & jnp.all(rec.weights >= 0)
+        else:
+            ok = ok & jnp.all(rec.omega > 0)
+    if stacked:
+        Bs = [r.B for r in recs if r.B is not None]
+        if len({b.shape for b in Bs}) == 1:
+            for b in Bs[1:]:
+                ok = ok & jnp.all(b == Bs[0])
+    return ok
+
+
 def as_rows(data) -> Rows:
     """Stack one record, or a sequence of records (several tests in one regression)."""
     if isinstance(data, TimeRecord):
@@ -92,10 +160,7 @@ def as_rows(data) -> Rows:
                 )
             B = Bs[0]
             if is_concrete(*Bs) and not all(np.array_equal(b, B) for b in Bs):
-                raise ValueError(
-                    "Records stacked in one regression must share B; use one B that covers "
-                    "every force location (zero forces where a test does not drive)."
-                )
+                raise ValueError(_B_DIFFERS)
         return Rows(
             x=cat("x"),
             v=cat("v"),

@@ -3,10 +3,12 @@ import inspect
 from typing import TYPE_CHECKING, ClassVar
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
 from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, is_concrete
+from ._rows import check_values, values_ok
 
 if TYPE_CHECKING:
     from .._model import StructuralModel
@@ -37,12 +39,18 @@ class AbstractIdentifier(eqx.Module):
     - `gram_sufficient`: the estimate depends on the data only through the Gram matrix of
       the raw columns `[a v x f]` (then `monte_carlo` may use the exact Wishart path).
     - `stats_keys`: keys guaranteed in `Identification.stats`.
+    - `stacks_records`: a sequence of records is one regression, so they must share B
+      (False for identifiers whose records play different roles, e.g. free + forced).
+    - `settings_ok() -> bool array`: traceable value checks of the settings (e.g. a
+      `known_mass` that is positive definite) for when they are traced (vmap over
+      settings); a False gives `RESULTS.invalid_data`.
     """
 
     cli_name: ClassVar[str] = ""
     cli_requires: ClassVar[tuple[str, ...]] = ()
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = ()
+    stacks_records: ClassVar[bool] = True
 
     @abc.abstractmethod
     def fit(self, data) -> Identification:
@@ -64,6 +72,10 @@ class AbstractIdentifier(eqx.Module):
     def explain(self, data, solution: Identification) -> str:
         """Human-readable reason for a failed `solution` (called outside transforms)."""
         return describe_failure(solution, labels=None, who=type(self).__name__)
+
+    def settings_ok(self):
+        """Traceable value checks of the settings (default: none)."""
+        return jnp.array(True)
 
 
 def registry() -> dict[str, type[AbstractIdentifier]]:
@@ -118,6 +130,10 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
             "`identifier` must be a jaxvib identifier such as ConfigurationSpace() or "
             f"StateSpace(), got {type(identifier).__name__}."
         )
+    if is_concrete(data):
+        # Value checks need values: run them here, before the jitted fit, where they can
+        # name the record and field. Inside the fit they are a result code instead.
+        check_values(data, identifier.stacks_records)
     sol = eqx.filter_jit(_fit)(data, identifier)
     if throw:
         if is_concrete(sol.result._value):
@@ -129,7 +145,9 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
 
 
 def _fit(data, identifier):
-    return identifier.fit(data)
+    sol = identifier.fit(data)
+    ok = values_ok(data, identifier.stacks_records) & identifier.settings_ok()
+    return eqx.tree_at(lambda s: s.result, sol, RESULTS.where(ok, sol.result, RESULTS.invalid_data))
 
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):

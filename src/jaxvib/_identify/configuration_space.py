@@ -5,7 +5,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _lstsq
+from .. import _linalg, _lstsq
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
 from .._lstsq import finite
 from .._model import StructuralModel
@@ -58,6 +58,17 @@ class ConfigurationSpace(AbstractIdentifier):
         if self.symmetric:  # n equations per sample, n(n+1)/2 unknowns per matrix
             return math.ceil(blocks * (n * (n + 1) // 2) / n)
         return blocks * n
+
+    def settings_ok(self):
+        # Traced known_mass (vmap over masses): symmetric and positive definite, or the
+        # result is invalid_data (the concrete check in __check_init__ cannot run then).
+        if self.known_mass is None:
+            return jnp.array(True)
+        M = jnp.asarray(self.known_mass, dtype=jnp.float64)
+        scale = jnp.max(jnp.abs(M))
+        sym = jnp.max(jnp.abs(M - M.T)) <= 1e-10 * scale
+        lo = _linalg.eigh((M + M.T) / 2)[0][0]
+        return sym & (lo > 0) & jnp.all(jnp.isfinite(M))
 
     def __check_init__(self):
         if self.known_mass is not None:

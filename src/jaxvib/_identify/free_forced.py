@@ -102,6 +102,7 @@ class FreeForced(AbstractIdentifier):
     max_steps: int = eqx.field(static=True, default=100)
 
     cli_name: ClassVar[str] = "free-forced"
+    stacks_records: ClassVar[bool] = False
     cli_requires: ClassVar[tuple[str, ...]] = ("x",)
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = (
