@@ -408,3 +408,73 @@ def test_non_positive_frequency_inside_jit_is_invalid_data():
         return jv.identify(bad, jv.ConfigurationSpace(), throw=False).result
 
     assert jax.jit(flipped)(ss) == jv.RESULTS.invalid_data
+
+
+# ---------------------------------------------------------------- 7: memory on long records
+def test_blocked_symmetric_solve_matches_the_direct_one():
+    import jax
+    import jax.numpy as jnp
+
+    from jaxvib import _lstsq
+    from jaxvib._identify._rows import as_rows
+
+    m = jv.systems.spring_mass_chain(3)
+    exc = jv.Multisine(
+        jnp.asarray(np.random.default_rng(0).normal(size=(3, 4))), jnp.array([0.3, 0.9, 1.7, 2.3])
+    )
+    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 1001), method=jv.ZeroOrderHold())
+    noisy = jv.GaussianNoise(relative=1e-3)(rec, key=jax.random.key(0))
+    for km in (None, m.M):
+        cs = jv.ConfigurationSpace(symmetric=True, known_mass=km)
+        rows = as_rows(noisy)
+        Z, U, w, _ = cs._regression(rows)
+        a = _lstsq.solve(Z, U, w)
+        b = cs._solve_blocked(rows, block=128)  # 1001 samples: 8 blocks, the last padded
+        assert np.max(np.abs(a.P - b.P)) <= 1e-12 * np.max(np.abs(a.P))
+        assert int(a.rank) == int(b.rank)
+        np.testing.assert_allclose(b.residual_norm, a.residual_norm, rtol=1e-10)
+        np.testing.assert_allclose(b.singular_values, a.singular_values, rtol=1e-10)
+
+
+def test_long_symmetric_record_never_holds_the_whole_design(monkeypatch):
+    # 40,000 samples x 4 DOFs: the symmetric design would be 160,000 x 30 (38 MB). With the
+    # blocked path switched on at this size (by default it starts at 2**24 elements), the
+    # compiled fit's temporaries stay well below the design and a quarter of the direct
+    # path's (which holds the design and its QR copies).
+    import jax
+
+    from jaxvib import _lstsq
+
+    n, m = 4, 40_000
+    model = jv.systems.spring_mass_chain(n)
+    rng = np.random.default_rng(0)
+    x, v, f = (rng.standard_normal((m, n)) for _ in range(3))
+    M, C, K = (np.asarray(getattr(model, q)) for q in "MCK")
+    a = np.linalg.solve(M, (f - v @ C.T - x @ K.T).T).T
+    rec = jv.TimeRecord(t=np.arange(m) * 1e-3, x=x, v=v, a=a, f=f)
+
+    def compiled():
+        fn = jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(symmetric=True), throw=False))
+        return fn.lower(rec).compile()
+
+    direct = compiled().memory_analysis()
+    if direct is None:
+        pytest.skip("this backend reports no memory analysis")
+    monkeypatch.setattr(_lstsq, "BLOCKED_ABOVE", 2**20)
+    jax.clear_caches()  # the inner jit's trace is cached; the threshold is read at trace time
+    comp = compiled()
+    design_bytes = m * n * 3 * (n * (n + 1) // 2) * 8
+    temp = comp.memory_analysis().temp_size_in_bytes
+    assert temp < design_bytes / 2, (temp, design_bytes)
+    assert temp < direct.temp_size_in_bytes / 4, (temp, direct.temp_size_in_bytes)
+    sol = comp(rec)
+    assert sol.result == jv.RESULTS.successful
+    assert np.linalg.norm(np.asarray(sol.model.K) - K) <= 1e-10 * np.linalg.norm(K)
+
+
+def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
+    m = 2_000_000
+    t = np.arange(m) * 1e-3
+    rec = jv.TimeRecord(t=t, a=np.zeros((m, 1)), f=np.zeros((m, 1)))
+    with pytest.raises(ValueError, match="max_degree"):
+        jv.identify(rec, jv.Chebyshev())

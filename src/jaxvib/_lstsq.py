@@ -120,3 +120,75 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     norms = jnp.linalg.norm(F, axis=0)
     s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
     return jnp.sum(s > rcond * s[0])
+
+
+# Regressors with more elements than this are solved block by block (`solve_blocked`): a
+# symmetric design of a 2,000,000-sample, 8-DOF record would otherwise be 16e6 x 108.
+BLOCKED_ABOVE = 2**24
+BLOCK_ROWS = 4096
+
+
+def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None = None):
+    r"""`solve` for a regressor too large to hold: built and reduced block by block.
+
+    `arrays` is a tuple of row-aligned (m, k) arrays and `w` (m,) the row weights;
+    `make(*chunks, w_chunk) -> (Z_b, U_b, w_b)` builds the regression rows of one block of
+    `block` samples (padding rows carry zero weight). Two `lax.scan` passes: the column
+    norms (for the same equilibration as `solve`), then a streaming QR that keeps only the
+    (p + c) x (p + c) triangle $R$ of $[Z_s\ U]$, updated by the QR of $[R; \text{block}]$
+    (the same triangle as one QR of all rows, up to signs). The residual comes from the
+    triangle too: $\|Z_s P_s - U\|^2 = \|R_{11} P_s - R_{12}\|^2 + \|R_{22}\|^2$. Memory is
+    O(block x p + p^2), independent of m.
+    """
+    import jax
+
+    rcond = DEFAULT_RCOND if rcond is None else rcond
+    block = BLOCK_ROWS if block is None else block
+    m = w.shape[0]
+    nb = -(-m // block)
+    pad = nb * block - m
+
+    def chunked(a):
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]) if pad else a
+        return a.reshape((nb, block) + a.shape[1:])
+
+    xs = (tuple(chunked(a) for a in arrays), chunked(w))
+
+    def rows(x):
+        chunks, wc = x
+        Z, U, wr = make(*chunks, wc)
+        sw = jnp.sqrt(wr)[:, None]
+        return Z * sw, U * sw
+
+    Z0, U0 = jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))
+    p, c = Z0.shape[1], U0.shape[1]
+
+    def norms_step(acc, x):
+        Z, U = rows(x)
+        return (acc[0] + jnp.sum(Z**2, axis=0), acc[1] + jnp.sum(U**2)), None
+
+    (ss, uu), _ = jax.lax.scan(norms_step, (jnp.zeros(p), jnp.zeros(())), xs)
+    norms = jnp.sqrt(ss)
+    scale = jnp.where(norms > 0, norms, 1.0)
+
+    def qr_step(R, x):
+        Z, U = rows(x)
+        A = jnp.concatenate([Z / scale[None, :], U], axis=1)
+        return _linalg.qr_r(jnp.concatenate([R, A], axis=0)), None
+
+    R, _ = jax.lax.scan(qr_step, jnp.zeros((p + c, p + c)), xs)
+    R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
+    Ur, s, Vt = _linalg.svd(R11)
+    tol = rcond * s[0]
+    inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
+    Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
+    r2 = jnp.sum((R11 @ Ps - R12) ** 2) + jnp.sum(R22**2)
+    resid = jnp.sqrt(r2) / jnp.where(uu > 0, jnp.sqrt(uu), 1.0)
+    return LstsqSolution(
+        P=Ps / scale[:, None],
+        singular_values=s,
+        rank=jnp.sum(s > tol),
+        condition_number=s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny),
+        residual_norm=resid,
+        column_norms=norms,
+    )

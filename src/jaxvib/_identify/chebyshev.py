@@ -19,6 +19,10 @@ _FIELD = {"acceleration": "a", "velocity": "v", "displacement": "x"}
 # Singular values of the identified M^-1 K below this fraction of the largest count as
 # zero when Eqs. (20)-(21) are solved for the initial conditions (rigid-body modes).
 DEFAULT_IC_RCOND = 1e-8
+# Bounded work: the series fit holds the m x N basis and its QR factor (about three
+# copies); a larger need is refused with a message instead of exhausting memory.
+MAX_BASIS_GB = 3.0
+_BASIS_COPIES = 3
 
 
 class _Setup(eqx.Module):
@@ -193,6 +197,15 @@ class Chebyshev(AbstractIdentifier):
                 raise ValueError(
                     f"`degree` must be at least {need - 1} for quantity {q!r}, got {self.degree}."
                 )
+        gb = m * N_max * 8 * _BASIS_COPIES / 1e9
+        if gb > MAX_BASIS_GB:
+            raise ValueError(
+                f"Chebyshev: a series of up to {N_max} terms on {m} samples needs about "
+                f"{gb:.3g} GB (the {m} x {N_max} basis and its QR factor), more than "
+                f"MAX_BASIS_GB = {MAX_BASIS_GB:g}. A signal needs about "
+                "omega_max (t1 - t0) / 2 + 30 terms: give `max_degree` (or `degree`) near "
+                "that, downsample the record, or identify shorter segments."
+            )
         if N_max > m - 2:
             raise ValueError(
                 f"The series needs fewer terms than samples: degree {N_max - 1} with {m} "

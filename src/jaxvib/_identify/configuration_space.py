@@ -109,14 +109,36 @@ class ConfigurationSpace(AbstractIdentifier):
         labels = [f"{qn[nm]} at DOF {i + 1}" for nm in names for i in range(n)]
         return jnp.concatenate(blocks, axis=1), U, rows.w, labels
 
+    def _solve_blocked(self, rows: Rows, block: int | None = None):
+        n = rows.n
+        U = rows.forces()
+        blocks = [rows.a, rows.v, rows.x]
+        if self.known_mass is not None:
+            M = jnp.asarray(self.known_mass, dtype=jnp.float64)
+            if M.shape != (n, n):
+                raise ValueError(f"`known_mass` must be {n} x {n} to match the record.")
+            U = U - rows.a @ M.T
+            blocks = blocks[1:]
+
+        def make(*chunks):
+            *q, u, wc = chunks
+            return symmetric_design(q, n), u.reshape(-1, 1), jnp.repeat(wc, n)
+
+        return _lstsq.solve_blocked(make, (*blocks, U), rows.w, self.rcond, block)
+
     def fit(self, data) -> Identification:
         rows = as_rows(data)
         n = rows.n
-        Z, U, w, _ = self._regression(rows)
-        sol = _lstsq.solve(Z, U, w, self.rcond)
         nb = 2 if self.known_mass is not None else 3
+        npar = n * (n + 1) // 2
+        if self.symmetric and rows.m * n * nb * npar > _lstsq.BLOCKED_ABOVE:
+            # Long records: the (m n) x (nb n(n+1)/2) symmetric design is built and reduced
+            # block by block, never held whole.
+            sol = self._solve_blocked(rows)
+        else:
+            Z, U, w, _ = self._regression(rows)
+            sol = _lstsq.solve(Z, U, w, self.rcond)
         if self.symmetric:
-            npar = n * (n + 1) // 2
             mats = [symmetric_unpack(sol.P[b * npar : (b + 1) * npar, 0], n) for b in range(nb)]
         else:
             mats = [sol.P[b * n : (b + 1) * n].T for b in range(nb)]

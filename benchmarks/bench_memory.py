@@ -1,0 +1,104 @@
+"""Peak memory of every least-squares path on a long record (issue 18: memory-lean
+symmetric and Chebyshev paths).
+
+A 2,000,000-sample record of an 8-DOF spring-mass chain (exact rows: random x, v, f with
+the accelerations from the equation of motion, as in bench_scaling) is identified by
+each path in a fresh subprocess; the table gives the peak resident memory of that
+process (`ru_maxrss`, which includes the ~0.6 GB record itself and the JAX runtime), the
+wall time (compile + run) and the relative error of K or M^-1 K.
+"""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+
+CODE = """
+import json, resource, sys, time
+import jax, jax.numpy as jnp, numpy as np, jaxvib as jv
+path, m = sys.argv[1], int(sys.argv[2])
+n = 8
+model = jv.systems.spring_mass_chain(n)
+rng = np.random.default_rng(0)
+x, v, f = rng.standard_normal((m, n)), rng.standard_normal((m, n)), rng.standard_normal((m, n))
+M, C, K = (np.asarray(getattr(model, k)) for k in "MCK")
+a = np.linalg.solve(M, (f - v @ C.T - x @ K.T).T).T
+rec = jv.TimeRecord(t=np.arange(m) * 1e-3, x=x, v=v, a=a, f=f)
+del x, v, a, f
+ident = {
+    "configuration-space": jv.ConfigurationSpace(),
+    "configuration-space --symmetric": jv.ConfigurationSpace(symmetric=True),
+    "known_mass, symmetric": jv.ConfigurationSpace(symmetric=True, known_mass=M),
+    "state-space": jv.StateSpace(),
+}[path]
+t0 = time.perf_counter()
+try:
+    sol = jv.identify(rec, ident, throw=False)
+    jax.block_until_ready(sol)
+    if "state" in path:
+        ref = np.linalg.solve(M, K); est = np.asarray(sol.model.MinvK)
+    else:
+        ref = K; est = np.asarray(sol.model.K)
+    err = float(np.linalg.norm(est - ref) / np.linalg.norm(ref))
+    res = "successful" if int(sol.result._value) == 0 else "code %d" % int(sol.result._value)
+except Exception as e:  # reported, not hidden
+    err, res = float("nan"), type(e).__name__ + ": " + str(e)[:80]
+t = time.perf_counter() - t0
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+print(json.dumps({"path": path, "m": m, "seconds": t, "peak_gb": peak, "err": err, "result": res}))
+"""
+
+PATHS = (
+    "configuration-space",
+    "configuration-space --symmetric",
+    "known_mass, symmetric",
+    "state-space",
+)
+
+
+def _one(path, m):
+    env = dict(os.environ, PYTHONPATH=SRC, OMP_NUM_THREADS="1")
+    out = subprocess.run(
+        [sys.executable, "-c", CODE, path, str(m)], env=env, capture_output=True, text=True
+    )
+    if out.returncode != 0:
+        return {
+            "path": path,
+            "m": m,
+            "seconds": float("nan"),
+            "peak_gb": float("nan"),
+            "err": float("nan"),
+            "result": "crashed: " + out.stderr.strip()[-120:],
+        }
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def main(quick: bool = False) -> str:
+    m = 200_000 if quick else 2_000_000
+    rows = [_one(p, m) for p in PATHS]
+    lines = [
+        f"### Peak memory on a {m:,} x 8 record (each path in its own process)",
+        "",
+        "| path | result | peak RSS (GB) | time (s) | rel. error of K (M^-1 K) |",
+        "| --- | --- | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['path']} | {r['result']} | {r['peak_gb']:.2f} | {r['seconds']:.1f} | "
+            f"{r['err']:.2e} |"
+        )
+    lines.append("")
+    lines.append(
+        "Chebyshev is not in the table: its default degree grows as sqrt(9 m) (4,243 terms at "
+        "2e6 samples), so its basis alone would be 68 GB; it now refuses such a record with "
+        "a message (fixed `max_degree`, shorter or downsampled record) instead of a "
+        "RESOURCE_EXHAUSTED traceback."
+    )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    print(main(quick="--quick" in sys.argv))
