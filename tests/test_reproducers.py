@@ -478,3 +478,55 @@ def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
     rec = jv.TimeRecord(t=t, a=np.zeros((m, 1)), f=np.zeros((m, 1)))
     with pytest.raises(ValueError, match="max_degree"):
         jv.identify(rec, jv.Chebyshev())
+
+
+# ---------------------------------------------------------------- 9: modal
+def _free_2dof(noise=0.0):
+    import jax
+    import jax.numpy as jnp
+
+    t = jnp.linspace(0, 50, 501)
+    m = jv.systems.spring_mass_chain(2)
+    rec = jv.simulate(m, jv.Harmonic(jnp.zeros(2), 1.0), t, x0=jnp.array([1.0, 0.5]))
+    if noise:
+        rec = jv.GaussianNoise(relative=noise)(rec, key=jax.random.key(1))
+    return m, rec
+
+
+@pytest.mark.parametrize("fn", ["era", "fit_damped_modes"])
+def test_all_zero_signal_is_a_clear_error(fn):
+    t = np.linspace(0, 50, 501)
+    with pytest.raises(ValueError, match="identically zero"):
+        getattr(jv, fn)(jv.TimeRecord(t=t, x=np.zeros((501, 2))))
+
+
+def test_era_on_four_samples_is_a_clear_error():
+    with pytest.raises(ValueError, match="too few"):
+        jv.era(jv.TimeRecord(t=np.arange(4.0), x=np.ones((4, 2))))
+
+
+def test_era_on_white_noise_is_not_successful():
+    rng = np.random.default_rng(0)
+    rec = jv.TimeRecord(t=np.linspace(0, 50, 501), x=rng.standard_normal((501, 2)))
+    assert jv.era(rec).result == jv.RESULTS.no_modes
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-3, 0.05])
+def test_era_and_fit_still_find_real_modes(noise):
+    m, rec = _free_2dof(noise)
+    lam = np.asarray(m.eigenvalues())
+    true_w = np.sort(np.abs(lam.imag))[::2]
+    for sol in (jv.era(rec), jv.fit_damped_modes(rec, throw=False)):
+        assert sol.result == jv.RESULTS.successful
+        np.testing.assert_allclose(sol.value.omega, true_w, rtol=max(1e-8, 3 * noise))
+
+
+@pytest.mark.parametrize("n_modes", [3, 6])
+def test_too_many_modes_are_flagged_spurious(n_modes):
+    _, rec = _free_2dof()
+    sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=False)
+    assert sol.result == jv.RESULTS.spurious_modes
+    c = np.asarray(sol.stats["mode_contributions"])
+    assert np.sum(c > 1e-6) == 2  # the two real modes carry the signal
+    with pytest.raises(jv.IdentificationError, match="fewer modes"):
+        jv.fit_damped_modes(rec, n_modes=n_modes)

@@ -210,6 +210,7 @@ class ZeroOrderHold(AbstractSimulator):
 # Scaling and squaring in float64 up to |A dt| of about 5.4 * 2**64 (JAX's default of 16
 # squarings returns NaN beyond about 3.5e5, e.g. a stiff or tiny-mass model).
 _MAX_SQUARINGS = 64
+_EXTREME = 1e3
 
 
 def _discretise(A, Bss, dt):
@@ -224,14 +225,17 @@ def _discretise(A, Bss, dt):
     16 squarings returns NaN)."""
     n2, r = Bss.shape
     n = n2 // 2
+    # Only at extreme scales (|A dt| or |B dt| above _EXTREME): ordinary models keep d = 1
+    # and s = 1, for which the scalings below are exact, so their results are unchanged.
+    norm1 = lambda X: jnp.max(jnp.sum(jnp.abs(X), axis=0))  # noqa: E731
+    extreme = (norm1(A) * jnp.abs(dt) > _EXTREME) | (norm1(Bss) * jnp.abs(dt) > _EXTREME)
     w2 = jnp.max(jnp.abs(A[n:, :n])) if n2 % 2 == 0 else jnp.asarray(0.0)
-    w = jnp.sqrt(jnp.where(w2 > 0, w2, 1.0))
+    w = jnp.where(extreme, jnp.sqrt(jnp.where(w2 > 0, w2, 1.0)), 1.0)
     d = jnp.concatenate([jnp.ones(n), jnp.full(n2 - n, w)])
     Ab = A / d[:, None] * d[None, :]
     Bb = Bss / d[:, None]
-    na = jnp.max(jnp.sum(jnp.abs(Ab), axis=0))
-    nb = jnp.max(jnp.sum(jnp.abs(Bb), axis=0))
-    s = jnp.where((nb > 0) & (na > 0), na / jnp.where(nb > 0, nb, 1.0), 1.0)
+    na, nb = norm1(Ab), norm1(Bb)
+    s = jnp.where(extreme & (nb > 0) & (na > 0), na / jnp.where(nb > 0, nb, 1.0), 1.0)
     aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(Ab)
     aug = aug.at[:n2, n2:].set(Bb * s)
     E = jsl.expm(aug * dt, max_squarings=_MAX_SQUARINGS)

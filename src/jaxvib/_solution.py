@@ -34,6 +34,15 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    no_modes = (
+        "No modal content found: the Hankel singular values show no drop between a signal "
+        "and a noise subspace (white noise, or a signal that is zero). Check the channel and "
+        "the trigger of the free response, or pass `order=` if you know it."
+    )
+    spurious_modes = (
+        "Some fitted modes do not belong to the signal: they contribute almost nothing "
+        "(below 1e-6 of the data) or decay within one sample. Fit fewer modes (`n_modes`)."
+    )
     invalid_data = (
         "The data or settings break a value requirement that could only be checked inside "
         "jit/vmap: stacked records with different B, sample times not strictly increasing, "

@@ -1,8 +1,10 @@
 """The samples a modal fit works on: times from the record's start, one quantity, weights."""
 
 import jax.numpy as jnp
+import numpy as np
 
 from .._record import TimeRecord
+from .._solution import is_concrete
 
 
 def free_response(record: TimeRecord, quantity: str | None, who: str):
@@ -15,5 +17,11 @@ def free_response(record: TimeRecord, quantity: str | None, who: str):
         raise ValueError(f"`quantity` must be 'x', 'v' or 'a', got {quantity!r}.")
     record.require(quantity, who=who)
     X = getattr(record, quantity)
+    if is_concrete(X) and not np.any(np.asarray(X)):
+        raise ValueError(
+            f"{who}: `{quantity}` is identically zero, so there are no modes to find; record "
+            "a free response after a non-zero initial condition or an impulse, or choose "
+            "another `quantity`."
+        )
     w = jnp.ones(record.m) if record.weights is None else record.weights
     return record.t - record.t[0], X, w

@@ -71,14 +71,23 @@ def _amplitudes(tau, X, w, alpha, omega):
     return C, S, jnp.linalg.norm((X - fitted) * sw) / jnp.linalg.norm(X * sw)
 
 
-def _order_from_singular_values(s) -> int:
+# A signal subspace ends at a drop of at least this factor between consecutive singular
+# values; white noise shows drops of a few percent, the noisiest usable records
+# (20 % noise) about 3.7.
+MIN_GAP = 1.5
+
+
+def _order_from_singular_values(s) -> tuple[int, bool]:
     # The largest drop between consecutive singular values ends the signal subspace; a
-    # damped oscillatory mode takes two, so the order is rounded up to even.
+    # damped oscillatory mode takes two, so the order is rounded up to even. Also returns
+    # whether the drop is clear (at least MIN_GAP).
     s = np.asarray(s)
     s = s[s > 0]
+    if s.shape[0] < 2:
+        return 2, False
     gaps = np.log(s[:-1] / s[1:])
     order = int(np.argmax(gaps)) + 1
-    return order + order % 2
+    return order + order % 2, bool(gaps.max() >= np.log(MIN_GAP))
 
 
 def era(
@@ -147,8 +156,12 @@ def era(
     if rows is None:
         rows = max(2, min(m // 3, math.ceil(100 / p)))
     cols = m - rows - 1
-    if cols < 1 or rows < 1:
-        raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
+    if cols < 1 or rows < 1 or min(rows * p, cols * r) < 2:
+        raise ValueError(
+            f"era: {m} samples are too few for a Hankel matrix ({rows} block rows, {cols} "
+            "columns; at least 2 singular values are needed): record at least "
+            f"{rows + 1 + -(-2 // r)} samples, or pass a smaller `rows`."
+        )
     U, s, Vt, H1 = _factor(Y, rows, cols)
     if order is None:
         if isinstance(s, jax.core.Tracer):
@@ -156,7 +169,9 @@ def era(
                 "era chooses the order from the singular values only outside jit/vmap: pass "
                 "`order=` (fit_damped_modes: `n_modes=` or an explicit `initial`)."
             )
-        order = _order_from_singular_values(s)
+        order, clear = _order_from_singular_values(s)
+    else:
+        clear = True
     if order < 2 or order % 2 or order > s.shape[0]:
         raise ValueError(
             f"`order` must be even, >= 2 and at most rows*p = {s.shape[0]}; got {order}. "
@@ -173,5 +188,9 @@ def era(
     if record is not None:
         C, S, stats["residual_norm"] = _amplitudes(tau, X, w, alpha, omega)
     ok = jnp.all(jnp.isfinite(alpha)) & jnp.all(jnp.isfinite(omega))
+    if record is not None:
+        ok = ok & jnp.isfinite(stats["residual_norm"])
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
+    # No signal (zero singular values) or no clear signal subspace (automatic order).
+    result = RESULTS.where((s[0] > 0) & clear, result, RESULTS.no_modes)
     return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)

@@ -7,7 +7,7 @@ import lineax as lx
 import optimistix as optx
 
 from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
-from ._basis import amplitudes, project
+from ._basis import amplitudes, basis, project
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
 from .era import era
@@ -149,6 +149,22 @@ def optx_error(sol):
     )
 
 
+# A fitted mode whose part of the fitted signal is below this fraction of the data, or
+# that decays by e within one sample interval, is not a mode of the signal.
+_SPURIOUS_RTOL = 1e-6
+
+
+def _contributions(tau, X, w, alpha, omega, C, S):
+    """Norm of each mode's part of the fitted signal, relative to the data (weighted)."""
+    Phi = basis(tau, alpha, omega)
+    k = alpha.shape[0]
+    sw = jnp.sqrt(w)[:, None, None]
+    parts = Phi[:, :k, None] * C.T[None] + Phi[:, k:, None] * S.T[None]  # (m, k, p)
+    norm = jnp.sqrt(jnp.sum((parts * sw) ** 2, axis=(0, 2)))
+    xn = jnp.linalg.norm(X * sw[:, :, 0])
+    return norm / jnp.where(xn > 0, xn, 1.0)
+
+
 @eqx.filter_jit
 def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     scale = jnp.max(jnp.abs(omega0))
@@ -173,9 +189,16 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & (pivot > _BASIS_RCOND)
     )
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
+    contrib = _contributions(tau, X, w, alpha, omega, C, S)
+    dt = jnp.min(jnp.diff(tau)) if tau.shape[0] > 1 else jnp.asarray(jnp.inf)
+    spurious = (contrib < _SPURIOUS_RTOL) | (alpha * dt > 1.0)
+    result = RESULTS.where(
+        (result == RESULTS.successful) & jnp.any(spurious), RESULTS.spurious_modes, result
+    )
     stats = {
         "iterations": res.stats["num_steps"],
         "residual_norm": resid,
         "basis_pivot_ratio": pivot,
+        "mode_contributions": contrib,
     }
     return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
