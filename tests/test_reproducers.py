@@ -530,3 +530,31 @@ def test_too_many_modes_are_flagged_spurious(n_modes):
     assert np.sum(c > 1e-6) == 2  # the two real modes carry the signal
     with pytest.raises(jv.IdentificationError, match="fewer modes"):
         jv.fit_damped_modes(rec, n_modes=n_modes)
+
+
+@pytest.mark.parametrize("scale", [1e155, 1e-155])
+@pytest.mark.parametrize(
+    "ident", [jv.ConfigurationSpace(), jv.ConfigurationSpace(symmetric=True), jv.StateSpace()]
+)
+def test_data_at_extreme_scales_identify_not_unexcited(scale, ident):
+    # The regression is scale-free: 1e155 squares to inf in a naive norm, which made every
+    # column look zero ("DOFs 1, 2, 3 are not excited").
+    M, r, _ = _three_dof_records()
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    big = jv.TimeRecord(r.t, r.x * scale, r.v * scale, r.a * scale, r.f * scale, r.B)
+    sol = jv.identify(big, ident)
+    if isinstance(ident, jv.StateSpace):
+        est, ref = sol.model.MinvK, np.linalg.solve(M, K)
+    else:
+        est, ref = sol.model.K, K
+    assert np.linalg.norm(np.asarray(est) - ref) <= 1e-10 * np.linalg.norm(ref)
+
+
+def test_unexcited_dofs_is_scale_free():
+    from jaxvib._identify._diagnose import unexcited_dofs
+    from jaxvib._identify._rows import Rows
+
+    x = np.ones((5, 3)) * 1e155
+    x[:, 1] = 0.0
+    rows = Rows(x=x, v=x, a=x, f=None, B=None, w=np.ones(5))
+    assert unexcited_dofs(rows) == [1]

@@ -20,6 +20,15 @@ STATS_KEYS = (
 )
 
 
+def norm(X, axis=None):
+    """`jnp.linalg.norm` (2-norm of vectors or columns, Frobenius otherwise) without
+    overflow or underflow: data scaled by 1e155 square to inf in the naive sum."""
+    big = jnp.max(jnp.abs(X), axis=axis, keepdims=True)
+    safe = jnp.where((big > 0) & jnp.isfinite(big), big, 1.0)
+    out = jnp.sqrt(jnp.sum((X / safe) ** 2, axis=axis, keepdims=True)) * safe
+    return jnp.squeeze(out, axis=axis) if axis is not None else out.reshape(())
+
+
 class LstsqSolution(eqx.Module):
     """Solution of Z P = U, with the regressor's singular values (after column scaling)."""
 
@@ -50,7 +59,7 @@ def solve(
     if w is not None:
         sw = jnp.sqrt(w)[:, None]
         Z, U = Z * sw, U * sw
-    norms = jnp.linalg.norm(Z, axis=0)
+    norms = norm(Z, axis=0)
     scale = jnp.where(norms > 0, norms, 1.0)
     Zs = Z / scale[None, :]
     m, p = Zs.shape
@@ -66,7 +75,8 @@ def solve(
     P = Ps / scale[:, None]
     rank = jnp.sum(s > tol)
     cond = s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny)
-    resid = jnp.linalg.norm(Z @ P - U) / jnp.where(jnp.linalg.norm(U) > 0, jnp.linalg.norm(U), 1.0)
+    nu = norm(U)
+    resid = norm(Zs @ Ps - U) / jnp.where(nu > 0, nu, 1.0)
     return LstsqSolution(
         P=P,
         singular_values=s,
@@ -117,7 +127,7 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     rcond = DEFAULT_RCOND if rcond is None else rcond
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
-    norms = jnp.linalg.norm(F, axis=0)
+    norms = norm(F, axis=0)
     s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
     return jnp.sum(s > rcond * s[0])
 
@@ -163,12 +173,21 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
     Z0, U0 = jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))
     p, c = Z0.shape[1], U0.shape[1]
 
+    def update(big, ssq, X, axis):
+        # Running sum of squares as big^2 * ssq (LAPACK's dnrm2 idea): no overflow.
+        nb = jnp.maximum(big, jnp.max(jnp.abs(X), axis=axis))
+        safe = jnp.where(nb > 0, nb, 1.0)
+        div = safe if axis is None else jnp.expand_dims(safe, axis)
+        ssq = ssq * (big / safe) ** 2 + jnp.sum((X / div) ** 2, axis=axis)
+        return nb, ssq
+
     def norms_step(acc, x):
         Z, U = rows(x)
-        return (acc[0] + jnp.sum(Z**2, axis=0), acc[1] + jnp.sum(U**2)), None
+        return (*update(acc[0], acc[1], Z, 0), *update(acc[2], acc[3], U, None)), None
 
-    (ss, uu), _ = jax.lax.scan(norms_step, (jnp.zeros(p), jnp.zeros(())), xs)
-    norms = jnp.sqrt(ss)
+    zero = (jnp.zeros(p), jnp.zeros(p), jnp.zeros(()), jnp.zeros(()))
+    (zb, zs, ub, us), _ = jax.lax.scan(norms_step, zero, xs)
+    norms = zb * jnp.sqrt(zs)
     scale = jnp.where(norms > 0, norms, 1.0)
 
     def qr_step(R, x):
@@ -182,8 +201,9 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
     tol = rcond * s[0]
     inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
     Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
-    r2 = jnp.sum((R11 @ Ps - R12) ** 2) + jnp.sum(R22**2)
-    resid = jnp.sqrt(r2) / jnp.where(uu > 0, jnp.sqrt(uu), 1.0)
+    r = jnp.hypot(norm(R11 @ Ps - R12), norm(R22))
+    nu = ub * jnp.sqrt(us)
+    resid = r / jnp.where(nu > 0, nu, 1.0)
     return LstsqSolution(
         P=Ps / scale[:, None],
         singular_values=s,

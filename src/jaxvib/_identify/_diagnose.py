@@ -6,18 +6,26 @@ import numpy as np
 from .._solution import RESULTS
 
 
+def _colnorm(X, axis=0):
+    """Column 2-norms without overflow (data scaled by 1e155 square to inf)."""
+    X = np.asarray(X, dtype=float)
+    big = np.max(np.abs(X), axis=axis, keepdims=True) if X.size else np.ones((1,) * X.ndim)
+    safe = np.where((big > 0) & np.isfinite(big), big, 1.0)
+    return np.squeeze(np.sqrt(np.sum((X / safe) ** 2, axis=axis, keepdims=True)) * safe, axis)
+
+
 def unexcited_dofs(rows, quantities=("x", "v", "a"), tol=1e-12) -> list[int]:
     """DOFs (0-based) whose measured response is identically zero."""
     norms = []
     for q in quantities:
         val = getattr(rows, q)
         if val is not None:
-            norms.append(
-                np.linalg.norm(np.asarray(val) * np.sqrt(np.asarray(rows.w))[:, None], axis=0)
-            )
+            norms.append(_colnorm(np.asarray(val) * np.sqrt(np.asarray(rows.w))[:, None]))
     if not norms:
         return []
-    total = np.sum(norms, axis=0)
+    norms = np.asarray(norms)
+    big = max(float(np.max(norms)), 1e-300) if np.all(np.isfinite(norms)) else 1.0
+    total = np.sum(norms / big, axis=0)
     return [int(i) for i in np.flatnonzero(total <= tol * max(total.max(), 1e-300))]
 
 
@@ -26,7 +34,7 @@ def dependent_channels(F, w=None, tol=1e-8) -> list[tuple[int, int]]:
     F = np.asarray(F)
     if w is not None:
         F = F * np.sqrt(np.asarray(w))[:, None]
-    nrm = np.linalg.norm(F, axis=0)
+    nrm = _colnorm(F)
     pairs = []
     for i in range(F.shape[1]):
         for j in range(i + 1, F.shape[1]):
@@ -40,14 +48,14 @@ def dependent_channels(F, w=None, tol=1e-8) -> list[tuple[int, int]]:
 
 def zero_channels(F) -> list[int]:
     F = np.asarray(F)
-    return [int(i) for i in np.flatnonzero(np.linalg.norm(F, axis=0) == 0)]
+    return [int(i) for i in np.flatnonzero(_colnorm(F) == 0)]
 
 
 def null_space_labels(Z, labels, rank: int, top: int = 6) -> list[str]:
     """Unknowns that the data leave undetermined (largest weights in the null space of the
     column-scaled regressor Z)."""
     Z = np.asarray(Z)
-    nrm = np.linalg.norm(Z, axis=0)
+    nrm = _colnorm(Z)
     _, _, Vt = np.linalg.svd(Z / np.where(nrm > 0, nrm, 1.0), full_matrices=False)
     null = Vt[rank:]
     if null.size == 0:
@@ -125,7 +133,7 @@ def explain_regression(
         )
     if needs_forces is not None and F is not None:
         U = F @ np.asarray(rows.B).T
-        s = np.linalg.svd(U / np.maximum(np.linalg.norm(U, axis=0), 1e-300), compute_uv=False)
+        s = np.linalg.svd(U / np.maximum(_colnorm(U), 1e-300), compute_uv=False)
         given = int(np.sum(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
         if given < needs_forces:
             msg.append(
@@ -163,7 +171,7 @@ def _explain_steady_forces(F, w, msg: list[str]) -> bool:
             f"Force channels {', '.join(str(z + 1) for z in zeros)} have zero amplitude at "
             "every frequency."
         )
-    nrm = np.linalg.norm(F, axis=0)
+    nrm = _colnorm(F)
     s = np.linalg.svd(F / np.where(nrm > 0, nrm, 1.0)[None, :], compute_uv=False)
     rank = int(np.sum(s > 1e-10 * s[0])) if s.size and s[0] > 0 else 0
     if rank >= r:
