@@ -129,6 +129,7 @@ def test_fit_picks_the_degree_of_a_polynomial():
     np.testing.assert_allclose(sf.coef, c, atol=1e-13)
 
 
+@pytest.mark.slow  # 40 s on 2 loaded cores
 def test_transforms(chain):
     model, rec, _, _ = chain
     base = jv.measure(rec, quantities=("a", "f"))
@@ -169,7 +170,7 @@ def test_structural_errors(chain):
     with pytest.raises(ValueError, match="quantity"):
         jv.Chebyshev(quantity="jerk")
     with pytest.raises(ValueError, match="needs `v`"):
-        jv.identify(acc, jv.Chebyshev(quantity="velocity"))
+        jv.identify(acc, jv.Chebyshev(quantity="v"))
     with pytest.raises(ValueError, match="fewer terms than samples"):
         jv.identify(acc, jv.Chebyshev(degree=5000))
     with pytest.raises(TypeError, match="one TimeRecord"):

@@ -508,7 +508,9 @@ def test_era_on_four_samples_is_a_clear_error():
 def test_era_on_white_noise_is_not_successful():
     rng = np.random.default_rng(0)
     rec = jv.TimeRecord(t=np.linspace(0, 50, 501), x=rng.standard_normal((501, 2)))
-    assert jv.era(rec).result == jv.RESULTS.no_modes
+    assert jv.era(rec, throw=False).result == jv.RESULTS.no_modes
+    with pytest.raises(jv.IdentificationError, match="No modal content"):
+        jv.era(rec)
 
 
 @pytest.mark.parametrize("noise", [0.0, 1e-3, 0.05])

@@ -159,9 +159,9 @@ class StructuralModel(AbstractModel):
         r"""Undamped modes: `(omega, E)` with $E^T M E = I$ and
         $E^T K E = \mathrm{diag}(\omega^2)$ (Eqs. 34-35), omega ascending in rad/s.
         Rigid-body modes have omega = 0."""
-        L = jnp.linalg.cholesky(self.M)
+        L = _linalg.cholesky(self.M)
         Kt = jsl.solve_triangular(L, jsl.solve_triangular(L, self.K, lower=True).T, lower=True)
-        w2, V = jnp.linalg.eigh((Kt + Kt.T) / 2)
+        w2, V = _linalg.eigh((Kt + Kt.T) / 2)
         E = jsl.solve_triangular(L.T, V, lower=False)
         return jnp.sqrt(jnp.clip(w2, 0.0)), E
 
@@ -188,7 +188,7 @@ class StructuralModel(AbstractModel):
         """Damped eigenvalues and state-space eigenvectors [a; lambda a] (Eq. 56), sorted as
         `eigenvalues()`. Eigenvectors are scaled to unit 2-norm."""
         A, _ = self.state_space()
-        lam, V = jnp.linalg.eig(A)
+        lam, V = _linalg.eig(A)
         order = jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
         return lam[order], V[:, order]
 

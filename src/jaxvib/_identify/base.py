@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
-from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, is_concrete
+from .._checks import concrete
+from .._solution import RESULTS, Identification, IdentificationError, error_if_failed, message
 from ._rows import check_values, values_ok
 
 if TYPE_CHECKING:
@@ -130,14 +131,14 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
             "`identifier` must be a jaxvib identifier such as ConfigurationSpace() or "
             f"StateSpace(), got {type(identifier).__name__}."
         )
-    if is_concrete(data):
+    if concrete(data):
         # Value checks need values: run them here, before the jitted fit, where they can
         # name the record and field. Inside the fit they are a result code instead.
         check_values(data, identifier.stacks_records)
     sol = eqx.filter_jit(_fit)(data, identifier)
     if throw:
-        if is_concrete(sol.result._value):
-            if not bool(np.all(np.asarray(sol.result._value) == RESULTS.successful._value)):
+        if concrete(sol.result):
+            if not bool(np.all(np.asarray(sol.result == RESULTS.successful))):
                 raise IdentificationError(identifier.explain(data, sol))
         else:
             sol = error_if_failed(sol, sol.result)
@@ -152,8 +153,7 @@ def _fit(data, identifier):
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):
     """Explain a least-squares failure from the stats, naming the DOFs/unknowns involved."""
-    code = int(np.max(np.asarray(solution.result._value)))
-    base = RESULTS._index_to_message[code]
+    base = message(solution.result)
     st = {k: np.asarray(v) for k, v in solution.stats.items()}
     lines = [f"{who}: {base}"]
     if "rank" in st and "unknowns" in st:

@@ -3,8 +3,8 @@
 import jax.numpy as jnp
 import numpy as np
 
+from .._checks import concrete
 from .._record import TimeRecord
-from .._solution import is_concrete
 
 
 def free_response(record: TimeRecord, quantity: str | None, who: str):
@@ -17,7 +17,7 @@ def free_response(record: TimeRecord, quantity: str | None, who: str):
         raise ValueError(f"`quantity` must be 'x', 'v' or 'a', got {quantity!r}.")
     record.require(quantity, who=who)
     X = getattr(record, quantity)
-    if is_concrete(X) and not np.any(np.asarray(X)):
+    if concrete(X) and not np.any(np.asarray(X)):
         raise ValueError(
             f"{who}: `{quantity}` is identically zero, so there are no modes to find; record "
             "a free response after a non-zero initial condition or an impulse, or choose "
