@@ -140,7 +140,7 @@ def test_vmap_equals_a_loop(data):
 
 def _identified(scale, model, amps, omegas, ts):
     m = jv.StructuralModel(model.M, model.C, scale * model.K, check=False)
-    rec = jv.simulate(m, jv.Multisine(amps, omegas), ts, method=jv.ZeroOrderHold())
+    rec = jv.simulate(m, jv.Multisine(amps, omegas), ts, simulator=jv.ZeroOrderHold())
     return jv.identify(rec, jv.ConfigurationSpace(), throw=False).model
 
 

@@ -271,7 +271,7 @@ def test_zero_order_hold_tiny_mass_record_matches_scipy():
     m = jv.StructuralModel(1e-6 * jnp.eye(2), 1e-3 * _K2, _K2)
     exc = jv.Multisine(jnp.array([[1.0, 0.5], [0.3, -1.0]]), jnp.array([0.3, 1.1]))
     ts = jnp.linspace(0, 20, 401)
-    rec = jv.simulate(m, exc, ts, method=jv.ZeroOrderHold())
+    rec = jv.simulate(m, exc, ts, simulator=jv.ZeroOrderHold())
     A, Bss = (np.asarray(q) for q in m.state_space())
     dt = float(ts[1] - ts[0])
     aug = np.zeros((6, 6))
@@ -345,9 +345,9 @@ def _three_dof_records():
     exc = jv.Multisine(
         jnp.asarray(np.random.default_rng(0).normal(size=(3, 3))), jnp.array([0.3, 0.9, 1.7])
     )
-    r1 = jv.simulate(jv.StructuralModel(M, 0.02 * K, K), exc, ts, method=jv.ZeroOrderHold())
+    r1 = jv.simulate(jv.StructuralModel(M, 0.02 * K, K), exc, ts, simulator=jv.ZeroOrderHold())
     m2 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, [1, 2, 0]])
-    r2 = jv.simulate(m2, exc, ts, method=jv.ZeroOrderHold())
+    r2 = jv.simulate(m2, exc, ts, simulator=jv.ZeroOrderHold())
     return M, r1, r2
 
 
@@ -422,7 +422,7 @@ def test_blocked_symmetric_solve_matches_the_direct_one():
     exc = jv.Multisine(
         jnp.asarray(np.random.default_rng(0).normal(size=(3, 4))), jnp.array([0.3, 0.9, 1.7, 2.3])
     )
-    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 1001), method=jv.ZeroOrderHold())
+    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 1001), simulator=jv.ZeroOrderHold())
     noisy = jv.GaussianNoise(relative=1e-3)(rec, key=jax.random.key(0))
     for km in (None, m.M):
         cs = jv.ConfigurationSpace(symmetric=True, known_mass=km)
