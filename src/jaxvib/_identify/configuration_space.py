@@ -5,7 +5,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _lstsq
+from .. import _linalg, _lstsq
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
 from .._lstsq import finite
 from .._model import StructuralModel
@@ -59,6 +59,17 @@ class ConfigurationSpace(AbstractIdentifier):
             return math.ceil(blocks * (n * (n + 1) // 2) / n)
         return blocks * n
 
+    def settings_ok(self):
+        # Traced known_mass (vmap over masses): symmetric and positive definite, or the
+        # result is invalid_data (the concrete check in __check_init__ cannot run then).
+        if self.known_mass is None:
+            return jnp.array(True)
+        M = jnp.asarray(self.known_mass, dtype=jnp.float64)
+        scale = jnp.max(jnp.abs(M))
+        sym = jnp.max(jnp.abs(M - M.T)) <= 1e-10 * scale
+        lo = _linalg.eigh((M + M.T) / 2)[0][0]
+        return sym & (lo > 0) & jnp.all(jnp.isfinite(M))
+
     def __check_init__(self):
         if self.known_mass is not None:
             M = as_float(self.known_mass, "known_mass")
@@ -98,14 +109,36 @@ class ConfigurationSpace(AbstractIdentifier):
         labels = [f"{qn[nm]} at DOF {i + 1}" for nm in names for i in range(n)]
         return jnp.concatenate(blocks, axis=1), U, rows.w, labels
 
+    def _solve_blocked(self, rows: Rows, block: int | None = None):
+        n = rows.n
+        U = rows.forces()
+        blocks = [rows.a, rows.v, rows.x]
+        if self.known_mass is not None:
+            M = jnp.asarray(self.known_mass, dtype=jnp.float64)
+            if M.shape != (n, n):
+                raise ValueError(f"`known_mass` must be {n} x {n} to match the record.")
+            U = U - rows.a @ M.T
+            blocks = blocks[1:]
+
+        def make(*chunks):
+            *q, u, wc = chunks
+            return symmetric_design(q, n), u.reshape(-1, 1), jnp.repeat(wc, n)
+
+        return _lstsq.solve_blocked(make, (*blocks, U), rows.w, self.rcond, block)
+
     def fit(self, data) -> Identification:
         rows = as_rows(data)
         n = rows.n
-        Z, U, w, _ = self._regression(rows)
-        sol = _lstsq.solve(Z, U, w, self.rcond)
         nb = 2 if self.known_mass is not None else 3
+        npar = n * (n + 1) // 2
+        if self.symmetric and rows.m * n * nb * npar > _lstsq.BLOCKED_ABOVE:
+            # Long records: the (m n) x (nb n(n+1)/2) symmetric design is built and reduced
+            # block by block, never held whole.
+            sol = self._solve_blocked(rows)
+        else:
+            Z, U, w, _ = self._regression(rows)
+            sol = _lstsq.solve(Z, U, w, self.rcond)
         if self.symmetric:
-            npar = n * (n + 1) // 2
             mats = [symmetric_unpack(sol.P[b * npar : (b + 1) * npar, 0], n) for b in range(nb)]
         else:
             mats = [sol.P[b * n : (b + 1) * n].T for b in range(nb)]
