@@ -29,7 +29,7 @@ def _frequencies(w2: Float[Array, " n"]) -> Float[Array, " n"]:
     modes) gives 0; a clearly negative eigenvalue (an indefinite K: a divergent, statically
     unstable mode) gives NaN, so it cannot pass for a rigid-body mode."""
     w2 = jnp.sort(w2)
-    tol = 1e-10 * jnp.max(jnp.abs(w2))
+    tol = 1e-6 * jnp.max(jnp.abs(w2))
     return jnp.where(w2 < -tol, jnp.nan, jnp.sqrt(jnp.clip(w2, 0.0)))
 
 
