@@ -265,5 +265,7 @@ IDENTIFIERS = {
     "state-space": (jv.StateSpace, exact_full_case),
     "chebyshev": (jv.Chebyshev, exact_acceleration_case),
     "free-forced": (jv.FreeForced, exact_free_forced_case),
+    "output-error": (jv.OutputError, exact_full_case),
+    "subspace": (jv.Subspace, exact_full_case),
     "toy-ridge": (RidgeConfigurationSpace, exact_full_case),  # tests/_toy_identifier.py
 }

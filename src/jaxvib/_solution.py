@@ -89,10 +89,10 @@ class Identification(eqx.Module):
     - `result`: a [`jaxvib.RESULTS`][] code.
     - `stats`: diagnostics: `residual_norm`, `rank`, `unknowns` (columns of the regressor),
       `condition_number`, `n_samples` and identifier-specific entries.
-    - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev),
-      else `None`.
-    - `uncertainty`: standard errors or covariances of the estimates where the identifier
-      provides them, else `None`.
+    - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev,
+      OutputError), else `None`.
+    - `uncertainty`: standard errors and covariances where the identifier provides them
+      (a [`jaxvib.Uncertainty`][] for OutputError), else `None`.
     """
 
     model: AbstractModel
