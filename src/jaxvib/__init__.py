@@ -46,9 +46,13 @@ from ._identify import (  # noqa: E402
     FreeForced as FreeForced,
     Identifiability as Identifiability,
     ParametrisedLeastSquares as ParametrisedLeastSquares,
+    OutputError as OutputError,
+    RealisationModel as RealisationModel,
     StateSpace as StateSpace,
+    Subspace as Subspace,
     identifiability as identifiability,
     identify as identify,
+    levenberg_marquardt as levenberg_marquardt,
 )
 from ._io import (  # noqa: E402
     RecordFileError as RecordFileError,
@@ -87,6 +91,7 @@ from ._solution import (  # noqa: E402
     Identification as Identification,
     IdentificationError as IdentificationError,
 )
+from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     Study as Study,
@@ -107,9 +112,22 @@ from ._updating import (  # noqa: E402
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402
     DampedModes as DampedModes,
+    FRFEstimate as FRFEstimate,
     ModalFit as ModalFit,
+    ModePairing as ModePairing,
+    StabilisationDiagram as StabilisationDiagram,
+    StabilityCriteria as StabilityCriteria,
     berman_update as berman_update,
     era as era,
     fit_damped_modes as fit_damped_modes,
+    frf_estimate as frf_estimate,
+    mac as mac,
+    mode_complexity as mode_complexity,
+    mpc as mpc,
+    nrmse_fit as nrmse_fit,
+    pair_modes as pair_modes,
+    predict as predict,
+    real_modes as real_modes,
     spectral_peaks as spectral_peaks,
+    stabilisation_diagram as stabilisation_diagram,
 )

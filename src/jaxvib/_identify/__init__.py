@@ -11,4 +11,6 @@ from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
 from .free_forced import FreeForced as FreeForced
 from .parametrised import ParametrisedLeastSquares as ParametrisedLeastSquares
+from .output_error import OutputError as OutputError, levenberg_marquardt as levenberg_marquardt
 from .state_space import StateSpace as StateSpace
+from .subspace import RealisationModel as RealisationModel, Subspace as Subspace
