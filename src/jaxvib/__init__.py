@@ -92,6 +92,19 @@ from ._solution import (  # noqa: E402
     IdentificationError as IdentificationError,
 )
 from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
+from ._design import (  # noqa: E402
+    AOptimal as AOptimal,
+    DOptimal as DOptimal,
+    EOptimal as EOptimal,
+    ExcitationDesign as ExcitationDesign,
+    ForcePeak as ForcePeak,
+    ForceRMS as ForceRMS,
+    MultisineFamily as MultisineFamily,
+    SweptSineFamily as SweptSineFamily,
+    TotalPower as TotalPower,
+    design_excitation as design_excitation,
+    excitation_criterion as excitation_criterion,
+)
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     Study as Study,
