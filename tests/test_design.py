@@ -1,0 +1,150 @@
+"""design_excitation: gradients, criteria against independent evaluations, and designs that
+beat the standard excitations on the Cramér-Rao bound at equal force RMS."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvib as jv
+
+SIGMA = np.array([2e-3, 3e-3, 1e-3])  # absolute acceleration noise std per channel
+M_SAMPLES, DT = 200, 0.05
+TS = jnp.arange(M_SAMPLES) * DT
+T = M_SAMPLES * DT
+OMEGAS = 2 * jnp.pi * jnp.arange(1, 21) / T  # harmonics of the record, up to 12.6 rad/s
+
+
+def _chain():
+    # As tests/test_cramer_rao.py: non-proportionally damped 3-DOF chain, force on mass 3;
+    # modes at 2.5, 6.8 and 9.2 rad/s.
+    return jv.systems.spring_mass_chain(
+        3, m=[1.0, 1.5, 0.8], k=[40.0, 30.0, 25.0], c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:]
+    )
+
+
+def _criterion(params, family, criterion, model=None):
+    return jv.excitation_criterion(
+        _chain() if model is None else model,
+        family.excitation(params),
+        TS,
+        noise=SIGMA,
+        criterion=criterion,
+        constraint=jv.ForceRMS(1.0),
+    )
+
+
+@pytest.mark.parametrize(
+    "criterion",
+    [jv.AOptimal(), jv.DOptimal(), jv.EOptimal(("frequencies",)), jv.AOptimal("MinvK")],
+    ids=["A", "D", "E", "A-MinvK"],
+)
+def test_gradient_matches_finite_differences(criterion):
+    fam = jv.MultisineFamily(OMEGAS)
+    params = fam.init(jax.random.key(1))
+    g = jax.grad(_criterion)(params, fam, criterion)
+    rng = np.random.default_rng(2)
+    direction = jax.tree.map(lambda a: jnp.asarray(rng.normal(size=a.shape)), params)
+    h = 1e-5
+    plus = jax.tree.map(lambda a, d: a + h * d, params, direction)
+    minus = jax.tree.map(lambda a, d: a - h * d, params, direction)
+    fd = (_criterion(plus, fam, criterion) - _criterion(minus, fam, criterion)) / (2 * h)
+    ad = sum(jnp.vdot(a, d) for a, d in zip(jax.tree.leaves(g), jax.tree.leaves(direction)))
+    assert float(ad) == pytest.approx(float(fd), rel=1e-5)
+    assert abs(float(ad)) > 0
+
+
+def test_criteria_against_the_bound():
+    """D = -log det F and A = sum of squared relative standard errors of cramer_rao."""
+    model = _chain()
+    fam = jv.MultisineFamily(OMEGAS)
+    exc = fam.excitation(fam.schroeder())
+    u = exc.sample(TS + DT / 2)
+    u = u / np.sqrt(np.mean(np.asarray(u) ** 2))
+    crb = jv.cramer_rao(model, u, TS, noise=SIGMA)
+    sign, logdet = np.linalg.slogdet(np.asarray(crb.fisher))
+    assert sign > 0
+    d = jv.excitation_criterion(model, exc, TS, noise=SIGMA, criterion=jv.DOptimal(),
+                                constraint=jv.ForceRMS(1.0))
+    assert float(d) == pytest.approx(-logdet, rel=1e-9)
+    a = jv.excitation_criterion(model, exc, TS, noise=SIGMA, constraint=jv.ForceRMS(1.0))
+    expect = np.sum((crb.frequency_std / crb.frequencies) ** 2) + np.sum(
+        (crb.damping_std / crb.damping_ratios) ** 2
+    )
+    assert float(a) == pytest.approx(float(expect), rel=1e-9)
+    # Absolute noise: twice the force RMS halves every standard error.
+    a2 = jv.excitation_criterion(model, exc, TS, noise=SIGMA, constraint=jv.ForceRMS(2.0))
+    assert float(a2) == pytest.approx(float(a) / 4, rel=1e-9)
+
+
+def _standard_excitations():
+    key = jax.random.key(7)
+    fam = jv.MultisineFamily(OMEGAS)
+    return {
+        "bang-bang 1 rad/s": jv.BangBang([1.0], 1.0),
+        "bang-bang 2.5 rad/s": jv.BangBang([1.0], 2.5),
+        "swept sine 0.5-12.6 rad/s": jv.SweptSine([1.0], 0.5, 12.6, T),
+        "random": np.asarray(jax.random.normal(key, (M_SAMPLES, 1))),
+        "Schroeder multisine": fam.excitation(fam.schroeder()),
+    }
+
+
+def test_designed_excitation_beats_the_standard_ones_on_the_bound():
+    model = _chain()
+    fam = jv.MultisineFamily(OMEGAS)
+    design = jv.design_excitation(
+        model, TS, fam, noise=SIGMA, constraint=jv.ForceRMS(1.0), starts=2,
+        key=jax.random.key(0), init=fam.schroeder(), max_steps=60,
+    )
+    # The constraint holds exactly for the returned excitation's held samples.
+    u = design.excitation.sample(TS + DT / 2)
+    assert float(jnp.sqrt(jnp.mean(u**2))) == pytest.approx(1.0, rel=1e-12)
+    value = jv.excitation_criterion(model, design.excitation, TS, noise=SIGMA)
+    assert float(value) == pytest.approx(float(design.value), rel=1e-9)
+    assert design.start_values.shape == (3,)
+    assert float(design.value) == pytest.approx(float(jnp.min(design.start_values)))
+    assert np.all(np.asarray(design.start_values) <= np.asarray(design.stats["initial_values"]))
+    for name, exc in _standard_excitations().items():
+        other = jv.excitation_criterion(model, exc, TS, noise=SIGMA,
+                                        constraint=jv.ForceRMS(1.0))
+        assert float(design.value) < 0.9 * float(other), name
+
+
+def test_constraints_scale_exactly():
+    u = jnp.asarray(np.random.default_rng(0).normal(size=(50, 2)))
+    s = jv.ForceRMS(jnp.array([1.0, 3.0])).scale(u)
+    rms = np.sqrt(np.mean((u * s[None, :]) ** 2, axis=0))
+    np.testing.assert_allclose(rms, [1.0, 3.0], rtol=1e-12)
+    s = jv.ForcePeak(2.0).scale(u)
+    np.testing.assert_allclose(np.max(np.abs(u * s[None, :]), axis=0), [2.0, 2.0], rtol=1e-12)
+    s = jv.TotalPower(5.0).scale(u)
+    power = jnp.sum(jnp.mean((u * s[None, :]) ** 2, axis=0))
+    assert float(power) == pytest.approx(5.0, rel=1e-12)
+
+
+def test_robust_criterion_is_the_mean_over_prior_models():
+    fam = jv.MultisineFamily(OMEGAS)
+    params = fam.schroeder()
+    stiff = jv.systems.spring_mass_chain(
+        3, m=[1.0, 1.5, 0.8], k=[44.0, 33.0, 27.5], c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:]
+    )
+    both = _criterion(params, fam, jv.AOptimal(), model=[_chain(), stiff])
+    one = _criterion(params, fam, jv.AOptimal())
+    two = _criterion(params, fam, jv.AOptimal(), model=stiff)
+    assert float(both) == pytest.approx((float(one) + float(two)) / 2, rel=1e-10)
+
+
+def test_bad_arguments():
+    model = _chain()
+    fam = jv.MultisineFamily(OMEGAS)
+    with pytest.raises(TypeError, match="`family`"):
+        jv.design_excitation(model, TS, "multisine", noise=SIGMA, key=jax.random.key(0))
+    with pytest.raises(ValueError, match="`starts`"):
+        jv.design_excitation(model, TS, fam, noise=SIGMA, starts=0, key=jax.random.key(0))
+    with pytest.raises(ValueError, match="Unknown quantity 'K'"):
+        jv.excitation_criterion(model, fam.excitation(fam.schroeder()), TS, noise=SIGMA,
+                                criterion=jv.AOptimal("K"))
+    with pytest.raises(ValueError, match="`rms`"):
+        jv.ForceRMS(-1.0)
+    with pytest.raises(ValueError, match="`omegas`"):
+        jv.MultisineFamily([-1.0, 2.0])
