@@ -1,11 +1,15 @@
 """Result codes and the result type shared by every identifier."""
 
+import warnings
 from typing import Any
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
+import jax.numpy as jnp
+import numpy as np
 import optimistix as optx
+
+from ._model import AbstractModel
 
 
 class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
@@ -18,7 +22,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
 
     rank_deficient = (
         "The least-squares regressor is rank deficient: the data do not determine every "
-        "unknown. Add independent excitations, excite every DOF, or give `known_mass`."
+        "unknown. Add independent excitations or excite every DOF (ConfigurationSpace: "
+        "or give `known_mass`)."
     )
     not_enough_samples = "Fewer samples (rows) than unknowns: lengthen the record or sample faster."
     dependent_excitations = (
@@ -34,6 +39,19 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    realization_failed = (
+        "ERA's realization has non-finite poles: the Hankel matrix has fewer significant "
+        "singular values than the order asks for. Lower `order` or lengthen the record."
+    )
+    modes_not_independent = (
+        "The measured modal matrix is singular or ill-conditioned: the free response does "
+        "not show every mode independently. Start it from an impulse or initial state that "
+        "moves every mode, and measure every DOF."
+    )
+    mode_not_forced = (
+        "A mode does not respond to the forced excitation, so its modal mass (scale) is "
+        "undetermined: force it at another location or with other frequency content."
+    )
 
 
 class IdentificationError(ValueError):
@@ -43,8 +61,11 @@ class IdentificationError(ValueError):
     """
 
 
+_MODEL_FIELDS = ("M", "C", "K", "B")
+
+
 class Identification(eqx.Module):
-    """The result of [`jaxvib.identify`][].
+    """The result of [`jaxvib.identify`][] (and of [`jaxvib.berman_update`][]).
 
     **Fields:**
 
@@ -59,20 +80,62 @@ class Identification(eqx.Module):
       (a [`jaxvib.Uncertainty`][] for OutputError), else `None`.
     """
 
-    model: Any
+    model: AbstractModel
     result: RESULTS
     stats: dict[str, Any]
     initial_conditions: Any = None
     uncertainty: Any = None
 
+    def __getattr__(self, name):
+        # `berman_update` returned a bare StructuralModel before: `upd.M` keeps working
+        # for one release (deprecated; use `upd.model.M`).
+        if name in _MODEL_FIELDS:
+            warnings.warn(
+                f"Accessing `.{name}` on a solution is deprecated; use `.model.{name}`.",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            return getattr(self.model, name)
+        raise AttributeError(name)
 
-def is_concrete(*xs) -> bool:
-    """True when none of the leaves of `xs` is a JAX tracer (we are not under a transform)."""
-    return not any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(xs))
+
+def failure(result: RESULTS) -> RESULTS:
+    """The first failing element of a concrete (possibly batched) result, as a scalar
+    item; `RESULTS.successful` when every element succeeded."""
+    ok = np.atleast_1d(np.asarray(result == RESULTS.successful))
+    if ok.all():
+        return RESULTS.successful
+    i = int(np.flatnonzero(~ok.ravel())[0])
+    return jax.tree_util.tree_map(lambda v: jnp.ravel(jnp.asarray(v))[i], result)
+
+
+def message(result: RESULTS) -> str:
+    """The message of `failure(result)` (concrete results only)."""
+    return RESULTS[failure(result)]
+
+
+def code(result: RESULTS) -> jax.Array:
+    """The integer code of a result (0 = successful), for per-trial arrays such as
+    `MonteCarloResult.result`. The one place that reads the enumeration's integer."""
+    return result._value
+
+
+def code_names() -> dict[int, str]:
+    """{integer code: item name} of every RESULTS item (for summaries of codes)."""
+    return {int(code(item)): name for name, item in RESULTS._name_to_item.items()}
+
+
+def raise_if_failed(solution, who: str, hint: str = ""):
+    """The `throw=True` behaviour of a solution with a `result`: outside transforms raise
+    `IdentificationError` ("who: message hint"); under jit an equinox runtime error."""
+    result = solution.result
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(result)):
+        return error_if_failed(solution, result)
+    if not bool(np.all(np.asarray(result == RESULTS.successful))):
+        raise IdentificationError(f"{who}: {message(result)}" + (f" {hint}" if hint else ""))
+    return solution
 
 
 def error_if_failed(x, result: RESULTS):
     """Raise the message of `result` at run time (jit-safe) unless it is successful."""
-    return eqxi.branched_error_if(
-        x, result != RESULTS.successful, result._value, RESULTS._index_to_message
-    )
+    return result.error_if(x, result != RESULTS.successful)

@@ -1,5 +1,6 @@
 """The result types of the modal fitters: damped modes and a fit solution."""
 
+import warnings
 from typing import Any
 
 import equinox as eqx
@@ -33,13 +34,33 @@ class DampedModes(eqx.Module):
         """Number of modes."""
         return self.omega.shape[-1]
 
-    def eigenvalues(self) -> Complex[Array, " k"]:
-        """lambda_i = -alpha_i + j omega_i (one of each conjugate pair), ascending omega."""
+    def eigenvalues(self) -> Complex[Array, " 2k"]:
+        """The 2k eigenvalues -alpha_i -+ j omega_i, as models report them
+        (`AbstractModel.eigenvalues`): ascending damped frequency, conjugates adjacent
+        (negative imaginary part first). `eigenvalues()[1::2]` is one per pair."""
+        lam = self._upper()
+        both = jnp.stack([jnp.conj(lam), lam], axis=-1)
+        return both.reshape(*lam.shape[:-1], 2 * lam.shape[-1])
+
+    def _upper(self) -> Complex[Array, " k"]:
+        # lambda_i = -alpha_i + j omega_i: the pole of Eq. (57) of each mode.
         return -self.alpha + 1j * self.omega
+
+    def damping_ratios(self) -> Float[Array, " 2k"]:
+        """Damping ratios zeta = -Re(lambda)/|lambda| in the order of `eigenvalues()` (2k,
+        each mode's twice), as models report them; `damping_ratios()[1::2]` is one per
+        mode."""
+        lam = self.eigenvalues()
+        return -lam.real / jnp.abs(lam)
 
     @property
     def zeta(self) -> Float[Array, " k"]:
-        """Damping ratios zeta_i = alpha_i / |lambda_i|."""
+        """Deprecated: one ratio per mode; use `damping_ratios()[1::2]`."""
+        warnings.warn(
+            "DampedModes.zeta is deprecated; use DampedModes.damping_ratios()[1::2].",
+            DeprecationWarning,
+            stacklevel=2,
+        )
         return self.alpha / jnp.sqrt(self.alpha**2 + self.omega**2)
 
     def natural_frequencies(self) -> Float[Array, " k"]:
@@ -55,14 +76,26 @@ class DampedModes(eqx.Module):
 
     def response(self, t: Float[Array, " m"]) -> Float[Array, "m p"]:
         """Eq. (58) evaluated at times `t` (measured from the fitted record's start)."""
-        return 2 * jnp.real(
-            jnp.exp(t[:, None] * self.eigenvalues()[None, :]) @ self.mode_shapes().T
-        )
+        return 2 * jnp.real(jnp.exp(t[:, None] * self._upper()[None, :]) @ self.mode_shapes().T)
+
+
+_MODES_ATTRIBUTES = (
+    "alpha",
+    "omega",
+    "C",
+    "S",
+    "k",
+    "eigenvalues",
+    "damping_ratios",
+    "natural_frequencies",
+    "mode_shapes",
+    "response",
+)
 
 
 class ModalFit(eqx.Module):
-    """The result of [`jaxvib.fit_damped_modes`][] and [`jaxvib.era`][], shaped like
-    `optimistix.Solution`.
+    """The result of [`jaxvib.fit_damped_modes`][], [`jaxvib.era`][] and
+    [`jaxvib.spectral_peaks`][], shaped like `optimistix.Solution`.
 
     **Fields:**
 
@@ -71,8 +104,23 @@ class ModalFit(eqx.Module):
       converge, or converged onto a degenerate basis).
     - `stats`: `iterations`, `residual_norm` (relative, ||x - fit|| / ||x||), and
       method-specific entries (ERA: `singular_values`, `order`, `stable`).
+
+    Every modal result has `result` and `stats` (and `value`), like
+    [`jaxvib.Identification`][] (`model`).
     """
 
     value: DampedModes
     result: RESULTS
     stats: dict[str, Any]
+
+    def __getattr__(self, name):
+        # `spectral_peaks` returned bare DampedModes before: `peaks.omega` keeps working
+        # for one release (deprecated; use `peaks.value.omega`).
+        if name in _MODES_ATTRIBUTES:
+            warnings.warn(
+                f"Accessing `.{name}` on a ModalFit is deprecated; use `.value.{name}`.",
+                DeprecationWarning,
+                stacklevel=2,
+            )
+            return getattr(self.value, name)
+        raise AttributeError(name)

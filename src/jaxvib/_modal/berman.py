@@ -2,11 +2,15 @@
 
 import jax.numpy as jnp
 
-from .._checks import as_float, check_square
+from .. import _linalg
+from .._checks import UNSET, as_float, check_square, renamed
 from .._model import StructuralModel
+from .._solution import RESULTS, Identification, raise_if_failed
 
 
-def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
+def berman_update(
+    known_mass=UNSET, modes=None, omega=None, *, K_A=None, throw: bool = True, M_A=UNSET
+) -> Identification:
     r"""Berman's "nearest neighbour" mass update, Eq. (38), and the matching stiffness.
 
     The measured modes E are normalised to the a priori mass, $e_i^T M_A e_i = 1$ (Eq. 36);
@@ -26,23 +30,32 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
 
     **Arguments:**
 
-    - `M_A`: (n, n) a priori mass matrix.
+    - `known_mass`: (n, n) a priori mass matrix $M_A$ (`M_A=` is the deprecated spelling).
     - `modes`: (n, k) measured real mode shapes (columns, any scaling).
     - `omega`: (k,) measured natural frequencies (rad/s).
     - `K_A`: (n, n) a priori stiffness, needed when k < n.
+    - `throw`: raise when the update is not finite (measured modes that are dependent or
+      M_A-orthogonal to nothing: `modes_not_independent`); with `throw=False` the code is
+      in `result`.
 
-    **Returns:** an (unchecked) [`jaxvib.StructuralModel`][] with the updated M and K.
+    **Returns:** a [`jaxvib.Identification`][] whose `model` is an (unchecked)
+    [`jaxvib.StructuralModel`][] with the updated M and K; `stats`: `mass_change`
+    ($\|\Delta M\|_F / \|M_A\|_F$). (`upd.M`, `upd.K` keep working for one release, with
+    a DeprecationWarning: use `upd.model.M`.)
 
     **Example:**
 
     ```python
     truth, prior = jaxvib.systems.example1(), jaxvib.systems.example1_prior()
     w, E = truth.modes()
-    jaxvib.berman_update(prior.M, E, w).M    # [[96.67, 6.67], [6.67, 206.67]]
+    jaxvib.berman_update(prior.M, E, w).model.M    # [[96.67, 6.67], [6.67, 206.67]]
     ```
     """
-    M_A = as_float(M_A, "M_A")
-    check_square(M_A, "M_A")
+    M_A = renamed(known_mass, M_A, new="known_mass", old="M_A", where="berman_update")
+    if M_A is None or modes is None or omega is None:
+        raise TypeError("berman_update needs `known_mass`, `modes` and `omega`.")
+    M_A = as_float(M_A, "known_mass")
+    check_square(M_A, "known_mass")
     n = M_A.shape[0]
     E = as_float(modes, "modes")
     if E.ndim != 2 or E.shape[0] != n:
@@ -61,7 +74,7 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
     ma = E.T @ M_A @ E
     G = M_A @ E
     # m_a^-1 (I - m_a) m_a^-1 by two solves (m_a is symmetric).
-    core = jnp.linalg.solve(ma, jnp.linalg.solve(ma, jnp.eye(k) - ma).T)
+    core = _linalg.solve(ma, _linalg.solve(ma, jnp.eye(k) - ma).T)
     M = M_A + G @ core @ G.T
     M = (M + M.T) / 2
     ME = M @ E
@@ -71,4 +84,9 @@ def berman_update(M_A, modes, omega, *, K_A=None) -> StructuralModel:
         check_square(K_A, "K_A", n)
         P = ME @ E.T  # M E E^T
         K = K_A - P @ K_A - K_A @ P.T + P @ K_A @ P.T + K
-    return StructuralModel(M=M, K=(K + K.T) / 2, check=False)
+    model = StructuralModel(M=M, K=(K + K.T) / 2, check=False)
+    ok = jnp.all(jnp.isfinite(M)) & jnp.all(jnp.isfinite(K))
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.modes_not_independent)
+    stats = {"mass_change": jnp.linalg.norm(M - M_A) / jnp.linalg.norm(M_A)}
+    sol = Identification(model=model, result=result, stats=stats)
+    return raise_if_failed(sol, "berman_update") if throw else sol

@@ -3,12 +3,13 @@
 import math
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _linalg
+from .._checks import concrete
 from .._record import TimeRecord
-from .._solution import RESULTS
+from .._solution import RESULTS, raise_if_failed
 from ._basis import amplitudes, basis
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
@@ -31,7 +32,7 @@ def _poles(U, s, Vt, H1, order: int, dt):
     Un, Vn = U[:, :order], Vt[:order].T
     isq = 1 / jnp.sqrt(s[:order])
     A = isq[:, None] * (Un.T @ H1 @ Vn) * isq[None, :]
-    z = jnp.linalg.eigvals(A)
+    z = _linalg.eigvals(A)
     lam = jnp.log(z) / dt
     # Keep one of each conjugate pair: the half with the largest imaginary parts.
     lam = lam[jnp.argsort(-lam.imag)][: order // 2]
@@ -41,7 +42,7 @@ def _poles(U, s, Vt, H1, order: int, dt):
 
 @eqx.filter_jit
 def _factor(Y, rows: int, cols: int):
-    U, s, Vt = jnp.linalg.svd(_hankel(Y, rows, cols, 0), full_matrices=False)
+    U, s, Vt = _linalg.svd(_hankel(Y, rows, cols, 0))
     return U, s, Vt, _hankel(Y, rows, cols, 1)
 
 
@@ -89,6 +90,7 @@ def era(
     rows: int | None = None,
     quantity: str | None = None,
     stabilisation: int = 2,
+    throw: bool = True,
 ) -> ModalFit:
     r"""Modal parameters by the Eigensystem Realization Algorithm (Juang and Pappa, Ref. 5).
 
@@ -110,6 +112,9 @@ def era(
     - `quantity`: which measured quantity of a record (`"x"` default, `"v"`, `"a"`).
     - `stabilisation`: also realize orders N + 2, ..., N + 2 `stabilisation` and mark the
       modes whose frequency (1%) and damping ratio (5% relative) persist at every one.
+    - `throw`: raise on failure (`IdentificationError` outside jit, an equinox runtime
+      error inside); with `throw=False` the code is in `result` (`nonfinite_data`,
+      `realization_failed`).
 
     **Returns:** a [`jaxvib.ModalFit`][] with the `DampedModes` (amplitudes only for records)
     and `stats`: `singular_values` (normalised by the largest), `order`, `stable` (k,) bool,
@@ -119,7 +124,7 @@ def era(
 
     ```python
     sol = jaxvib.era(record)            # order from the singular values
-    sol.value.omega, sol.value.zeta, sol.stats["stable"]
+    sol.value.omega, sol.value.damping_ratios(), sol.stats["stable"]
     ```
     """
     record = None
@@ -128,7 +133,7 @@ def era(
         tau, X, w = free_response(data, quantity, "era")
         Y = X[:, :, None]
         step = data.t[1] - data.t[0]
-        if not isinstance(step, jax.core.Tracer):
+        if concrete(step):
             d = np.diff(np.asarray(data.t))
             if not np.allclose(d, d[0], rtol=1e-9, atol=0):
                 raise ValueError("era needs uniformly sampled data: resample the record.")
@@ -151,7 +156,7 @@ def era(
         raise ValueError(f"The record is too short for a Hankel matrix with {rows} block rows.")
     U, s, Vt, H1 = _factor(Y, rows, cols)
     if order is None:
-        if isinstance(s, jax.core.Tracer):
+        if not concrete(s):
             raise ValueError(
                 "era chooses the order from the singular values only outside jit/vmap: pass "
                 "`order=` (fit_damped_modes: `n_modes=` or an explicit `initial`)."
@@ -173,5 +178,7 @@ def era(
     if record is not None:
         C, S, stats["residual_norm"] = _amplitudes(tau, X, w, alpha, omega)
     ok = jnp.all(jnp.isfinite(alpha)) & jnp.all(jnp.isfinite(omega))
-    result = RESULTS.where(ok, RESULTS.successful, RESULTS.nonfinite_data)
-    return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
+    result = RESULTS.where(ok, RESULTS.successful, RESULTS.realization_failed)
+    result = RESULTS.where(jnp.all(jnp.isfinite(Y)), result, RESULTS.nonfinite_data)
+    sol = ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
+    return raise_if_failed(sol, "era") if throw else sol
