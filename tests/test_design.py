@@ -49,7 +49,8 @@ def test_gradient_matches_finite_differences(criterion):
     plus = jax.tree.map(lambda a, d: a + h * d, params, direction)
     minus = jax.tree.map(lambda a, d: a - h * d, params, direction)
     fd = (_criterion(plus, fam, criterion) - _criterion(minus, fam, criterion)) / (2 * h)
-    ad = sum(jnp.vdot(a, d) for a, d in zip(jax.tree.leaves(g), jax.tree.leaves(direction)))
+    pairs = zip(jax.tree.leaves(g), jax.tree.leaves(direction), strict=True)
+    ad = sum(jnp.vdot(a, d) for a, d in pairs)
     assert float(ad) == pytest.approx(float(fd), rel=1e-5)
     assert abs(float(ad)) > 0
 
@@ -64,8 +65,9 @@ def test_criteria_against_the_bound():
     crb = jv.cramer_rao(model, u, TS, noise=SIGMA)
     sign, logdet = np.linalg.slogdet(np.asarray(crb.fisher))
     assert sign > 0
-    d = jv.excitation_criterion(model, exc, TS, noise=SIGMA, criterion=jv.DOptimal(),
-                                constraint=jv.ForceRMS(1.0))
+    d = jv.excitation_criterion(
+        model, exc, TS, noise=SIGMA, criterion=jv.DOptimal(), constraint=jv.ForceRMS(1.0)
+    )
     assert float(d) == pytest.approx(-logdet, rel=1e-9)
     a = jv.excitation_criterion(model, exc, TS, noise=SIGMA, constraint=jv.ForceRMS(1.0))
     expect = np.sum((crb.frequency_std / crb.frequencies) ** 2) + np.sum(
@@ -93,8 +95,15 @@ def test_designed_excitation_beats_the_standard_ones_on_the_bound():
     model = _chain()
     fam = jv.MultisineFamily(OMEGAS)
     design = jv.design_excitation(
-        model, TS, fam, noise=SIGMA, constraint=jv.ForceRMS(1.0), starts=2,
-        key=jax.random.key(0), init=fam.schroeder(), max_steps=60,
+        model,
+        TS,
+        fam,
+        noise=SIGMA,
+        constraint=jv.ForceRMS(1.0),
+        starts=2,
+        key=jax.random.key(0),
+        init=fam.schroeder(),
+        max_steps=60,
     )
     # The constraint holds exactly for the returned excitation's held samples.
     u = design.excitation.sample(TS + DT / 2)
@@ -105,8 +114,7 @@ def test_designed_excitation_beats_the_standard_ones_on_the_bound():
     assert float(design.value) == pytest.approx(float(jnp.min(design.start_values)))
     assert np.all(np.asarray(design.start_values) <= np.asarray(design.stats["initial_values"]))
     for name, exc in _standard_excitations().items():
-        other = jv.excitation_criterion(model, exc, TS, noise=SIGMA,
-                                        constraint=jv.ForceRMS(1.0))
+        other = jv.excitation_criterion(model, exc, TS, noise=SIGMA, constraint=jv.ForceRMS(1.0))
         assert float(design.value) < 0.9 * float(other), name
 
 
@@ -142,8 +150,9 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="`starts`"):
         jv.design_excitation(model, TS, fam, noise=SIGMA, starts=0, key=jax.random.key(0))
     with pytest.raises(ValueError, match="Unknown quantity 'K'"):
-        jv.excitation_criterion(model, fam.excitation(fam.schroeder()), TS, noise=SIGMA,
-                                criterion=jv.AOptimal("K"))
+        jv.excitation_criterion(
+            model, fam.excitation(fam.schroeder()), TS, noise=SIGMA, criterion=jv.AOptimal("K")
+        )
     with pytest.raises(ValueError, match="`rms`"):
         jv.ForceRMS(-1.0)
     with pytest.raises(ValueError, match="`omegas`"):

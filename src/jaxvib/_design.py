@@ -47,12 +47,10 @@ class AbstractExcitationFamily(eqx.Module):
     """
 
     @abc.abstractmethod
-    def init(self, key: PRNGKeyArray) -> Any:
-        ...
+    def init(self, key: PRNGKeyArray) -> Any: ...
 
     @abc.abstractmethod
-    def excitation(self, params) -> Any:
-        ...
+    def excitation(self, params) -> Any: ...
 
 
 class MultisineFamily(AbstractExcitationFamily):
@@ -95,9 +93,7 @@ class MultisineFamily(AbstractExcitationFamily):
         L = self.omegas.shape[0]
         ell = jnp.arange(1, L + 1)
         base = -jnp.pi * ell * (ell - 1) / L
-        shift = 2 * jnp.pi * jnp.arange(self.channels)[:, None] * ell[None, :] / (
-            L * self.channels
-        )
+        shift = 2 * jnp.pi * jnp.arange(self.channels)[:, None] * ell[None, :] / (L * self.channels)
         return {"amplitudes": jnp.ones((self.channels, L)), "phases": base[None, :] + shift}
 
     def excitation(self, params):
@@ -128,8 +124,10 @@ class SweptSineFamily(AbstractExcitationFamily):
         self.channels = int(channels)
 
     def init(self, key):
-        return {"ends": jax.random.normal(key, (2, self.channels)),
-                "phases": jnp.zeros(self.channels)}
+        return {
+            "ends": jax.random.normal(key, (2, self.channels)),
+            "phases": jnp.zeros(self.channels),
+        }
 
     def excitation(self, params):
         w = self.low + (self.high - self.low) * jax.nn.sigmoid(params["ends"])
@@ -143,8 +141,7 @@ class AbstractConstraint(eqx.Module):
     """Scales held force samples u (m, r) onto the constraint: `scale(u)` -> (r,) factors."""
 
     @abc.abstractmethod
-    def scale(self, u) -> Array:
-        ...
+    def scale(self, u) -> Array: ...
 
 
 def _per_channel(value, name):
@@ -208,8 +205,7 @@ class AbstractCriterion(eqx.Module):
     positive: ClassVar[bool]
 
     @abc.abstractmethod
-    def __call__(self, crb, cov_q) -> Array:
-        ...
+    def __call__(self, crb, cov_q) -> Array: ...
 
 
 def _check_quantities(quantities):
@@ -387,8 +383,7 @@ def excitation_criterion(
         u = u[:, None] if u.ndim == 1 else u
     if constraint is not None:
         u = u * constraint.scale(u)[None, :]
-    problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure,
-                       initial_state)
+    problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure, initial_state)
     models, robust = _stack_models(model)
     return _criterion_jit(models, u, problem, criterion, robust)
 
@@ -518,8 +513,7 @@ def design_excitation(
         raise ValueError(f"`starts` must be a positive int, got {starts!r}.")
     ts = as_float(ts, "ts", ndim=1)
     models, robust = _stack_models(model)
-    problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure,
-                       initial_state)
+    problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure, initial_state)
     params0 = jax.vmap(family.init)(jax.random.split(key, starts))
     if init is not None:
         params0 = jax.tree.map(
@@ -545,8 +539,7 @@ def design_excitation(
         value=finals[best],
         start_values=finals,
         result=result,
-        stats={"initial_values": initial, "steps": steps, "best_start": best,
-               "starts": total},
+        stats={"initial_values": initial, "steps": steps, "best_start": best, "starts": total},
     )
 
 
@@ -568,8 +561,12 @@ def _optimise(models, params0, problem, family, criterion, constraint, solver, m
 
     def run(p0):
         sol = optx.minimise(scaled, solver, p0, max_steps=max_steps, throw=False)
-        return (sol.value, objective(sol.value, None), RESULTS.promote(sol.result),
-                sol.stats["num_steps"])
+        return (
+            sol.value,
+            objective(sol.value, None),
+            RESULTS.promote(sol.result),
+            sol.stats["num_steps"],
+        )
 
     initial = jax.vmap(lambda p: objective(p, None))(params0)
     values, finals, results, steps = jax.vmap(run)(params0)
