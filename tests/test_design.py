@@ -157,3 +157,61 @@ def test_bad_arguments():
         jv.ForceRMS(-1.0)
     with pytest.raises(ValueError, match="`omegas`"):
         jv.MultisineFamily([-1.0, 2.0])
+
+
+@pytest.mark.slow
+def test_monte_carlo_output_error_confirms_the_designed_excitation():
+    """OutputError on noisy records: the designed multisine's mean squared relative errors
+    of the natural frequencies and damping ratios are below those of a random force and of
+    the Schroeder multisine (beyond the Monte Carlo standard errors), and near the bound."""
+    model = _chain()
+    fam = jv.MultisineFamily(OMEGAS)
+    design = jv.design_excitation(
+        model,
+        TS,
+        fam,
+        noise=SIGMA,
+        starts=1,
+        key=jax.random.key(0),
+        init=fam.schroeder(),
+        max_steps=60,
+    )
+    rms1 = jv.ForceRMS(1.0)
+    candidates = {
+        "designed": design.excitation.sample(TS + DT / 2),
+        "random": _standard_excitations()["random"],
+        "Schroeder": fam.excitation(fam.schroeder()).sample(TS + DT / 2),
+    }
+    # The bound's quantities: per complex pair |lambda| and -Re(lambda)/|lambda|.
+    lam0 = model.eigenvalues()[1::2]
+    w0, z0 = jnp.abs(lam0), -lam0.real / jnp.abs(lam0)
+    trials = 32
+    keys = jax.random.split(jax.random.key(11), trials)
+    mc, mc_se, bound = {}, {}, {}
+    for name, u in candidates.items():
+        u = jnp.asarray(u)
+        u = u * rms1.scale(u)[None, :]
+        bound[name] = float(jv.excitation_criterion(model, u, TS, noise=SIGMA))
+        clean = jv.simulate(
+            model, jv.Sampled(TS, u, interpolation="zoh"), TS, simulator=jv.ZeroOrderHold()
+        )
+
+        @jax.jit
+        @jax.vmap
+        def run(key, clean=clean, u=u):
+            a = clean.a + jnp.asarray(SIGMA)[None, :] * jax.random.normal(key, clean.a.shape)
+            rec = jv.TimeRecord(TS, a=a, f=u, B=model.B)
+            sol = jv.identify(rec, jv.OutputError(noise=SIGMA), throw=False)
+            lam = sol.model.eigenvalues()[1::2]
+            w, z = jnp.abs(lam), -lam.real / jnp.abs(lam)
+            return sol.result._value, jnp.sum((w / w0 - 1) ** 2) + jnp.sum((z / z0 - 1) ** 2)
+
+        codes, sq = run(keys)
+        assert np.all(np.asarray(codes) == jv.RESULTS.successful._value), name
+        sq = np.asarray(sq)
+        mc[name], mc_se[name] = sq.mean(), sq.std(ddof=1) / np.sqrt(trials)
+        # An efficient estimator at this low noise: the Monte Carlo mean is at the bound.
+        assert abs(mc[name] - bound[name]) < 3 * mc_se[name] + 0.1 * bound[name], (name, mc, bound)
+    for name in ("random", "Schroeder"):
+        gap = mc[name] - mc["designed"]
+        assert gap > 2 * np.hypot(mc_se[name], mc_se["designed"]), (name, mc, mc_se)
