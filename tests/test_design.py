@@ -215,3 +215,29 @@ def test_monte_carlo_output_error_confirms_the_designed_excitation():
     for name in ("random", "Schroeder"):
         gap = mc[name] - mc["designed"]
         assert gap > 2 * np.hypot(mc_se[name], mc_se["designed"]), (name, mc, mc_se)
+
+
+def test_robust_design_over_prior_models():
+    """The design over two plausible chains lowers the mean criterion from its start and
+    reports it exactly; a D-optimal design runs through the same vmapped path."""
+    stiff = jv.systems.spring_mass_chain(
+        3, m=[1.0, 1.5, 0.8], k=[44.0, 33.0, 27.5], c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:]
+    )
+    prior = [_chain(), stiff]
+    fam = jv.MultisineFamily(OMEGAS)
+    for criterion in (jv.AOptimal(), jv.DOptimal()):
+        design = jv.design_excitation(
+            prior,
+            TS,
+            fam,
+            noise=SIGMA,
+            criterion=criterion,
+            starts=1,
+            key=jax.random.key(3),
+            max_steps=15,
+        )
+        mean = jv.excitation_criterion(
+            prior, design.excitation, TS, noise=SIGMA, criterion=criterion
+        )
+        assert float(mean) == pytest.approx(float(design.value), rel=1e-9)
+        assert float(design.value) < float(design.stats["initial_values"][0])
