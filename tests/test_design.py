@@ -159,7 +159,7 @@ def test_bad_arguments():
         jv.MultisineFamily([-1.0, 2.0])
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # 3 x 32 OutputError fits: ~230 s on the loaded 2-core machine
 def test_monte_carlo_output_error_confirms_the_designed_excitation():
     """OutputError on noisy records: the designed multisine's mean squared relative errors
     of the natural frequencies and damping ratios are below those of a random force and of
@@ -217,6 +217,7 @@ def test_monte_carlo_output_error_confirms_the_designed_excitation():
         assert gap > 2 * np.hypot(mc_se[name], mc_se["designed"]), (name, mc, mc_se)
 
 
+@pytest.mark.slow  # two designs, each compiled: ~110 s on the loaded 2-core machine
 def test_robust_design_over_prior_models():
     """The design over two plausible chains lowers the mean criterion from its start and
     reports it exactly; a D-optimal design runs through the same vmapped path."""
