@@ -41,6 +41,12 @@ def _timed(fn):
     return out, time.perf_counter() - w0, time.process_time() - c0
 
 
+def _result(result) -> str:
+    if result == jv.RESULTS.successful:
+        return "successful"
+    return str(result).split("<", 1)[-1].split(".", 1)[0] + " (the best point found is kept)"
+
+
 def main(quick: bool = False) -> str:
     m = 200 if quick else 400
     starts = 2 if quick else 4
@@ -83,7 +89,7 @@ def main(quick: bool = False) -> str:
         designs[label] = d
         lines.append(
             f"| {label} | {w1:.1f} / {c1:.1f} | {w2:.1f} / {c2:.1f} | "
-            f"{np.asarray(d.stats['steps']).tolist()} | {d.result} |"
+            f"{np.asarray(d.stats['steps']).tolist()} | {_result(d.result)} |"
         )
     standard = {
         "bang-bang 1 rad/s": jv.BangBang([1.0], 1.0),

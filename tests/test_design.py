@@ -242,3 +242,19 @@ def test_robust_design_over_prior_models():
         )
         assert float(mean) == pytest.approx(float(design.value), rel=1e-9)
         assert float(design.value) < float(design.stats["initial_values"][0])
+
+
+def test_swept_sine_family_gradient_matches_finite_differences():
+    fam = jv.SweptSineFamily((0.5, 12.6), T)
+    params = {"ends": jnp.array([[-0.4], [0.7]]), "phases": jnp.array([0.3])}
+    exc = fam.excitation(params)
+    assert 0.5 < float(exc.omega0[0]) < float(exc.omega1[0]) < 12.6
+    g = jax.grad(_criterion)(params, fam, jv.AOptimal())
+    h = 1e-5
+    for leaf, idx in (("ends", (0, 0)), ("ends", (1, 0)), ("phases", (0,))):
+        plus = {**params, leaf: params[leaf].at[idx].add(h)}
+        minus = {**params, leaf: params[leaf].at[idx].add(-h)}
+        fd = (_criterion(plus, fam, jv.AOptimal()) - _criterion(minus, fam, jv.AOptimal())) / (
+            2 * h
+        )
+        assert float(g[leaf][idx]) == pytest.approx(float(fd), rel=1e-5), (leaf, idx)
