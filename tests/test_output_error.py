@@ -7,9 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import EIGHT_DIGITS, rel_err, state_space_errors
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, rel_err, state_space_errors
 from jaxvib._identify._output_model import make_sensors, make_structure, predict
 
 DT = 0.05
@@ -83,6 +83,14 @@ def _tri(e):
     return jnp.diag(e + jnp.concatenate([e[1:], jnp.zeros(1)])) + off + off.T
 
 
+def test_levenberg_marquardt_option_from_a_poor_start():
+    model = _chain(B=np.eye(3)[:, 2:])
+    rec = jv.measure(_white_record(model, key=2), quantities=("a", "f"))
+    oe = jv.OutputError(initial=_perturbed(model, 1.25), solver=jv.levenberg_marquardt())
+    sol = jv.identify(rec, oe)
+    assert _worst(state_space_errors(sol.model, model)) < EIGHT_DIGITS
+
+
 def test_fewer_sensors_with_a_parametrised_structure():
     truth = np.concatenate([K_EL, C_EL])
     model = _chain(B=np.eye(3)[:, 2:])
@@ -132,7 +140,7 @@ def test_jacobian_matches_finite_differences():
         h = 1e-5 * max(abs(p0n[k]), 1e-2)
         e = np.zeros_like(p0n)
         e[k] = h
-        F = lambda s: np.asarray(f(p0n + s * e))
+        F = lambda s, e=e: np.asarray(f(p0n + s * e))
         fd = (8 * (F(1) - F(-1)) - (F(2) - F(-2))) / (12 * h)  # fourth-order central
         assert np.max(np.abs(J[:, k] - fd)) <= 1e-6 * np.max(np.abs(J[:, k])) + 1e-12
 
@@ -153,6 +161,7 @@ def test_bad_structures_are_clear_errors():
         jv.TimeRecord(t=rec.t, a=rec.a.at[3, 0].set(np.nan), f=rec.f, B=rec.B)
 
 
+@pytest.mark.slow
 def test_monte_carlo_unbiased_where_least_squares_is_not_and_bound_is_reported():
     # x, v, a with 2 % output noise: equation-error least squares is biased (noise in its
     # regressors), output error is not, and its reported standard errors match the spread.
@@ -211,3 +220,23 @@ def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
     se = data["standard_errors"]
     assert set(se["matrices"]) == {"MinvK", "MinvC", "D1"}
     assert len(se["modal_frequency_std"]) == 3 and all(s >= 0 for s in se["modal_frequency_std"])
+
+
+@pytest.mark.slow
+def test_study_runs_output_error_vmapped():
+    # Study(identifier=OutputError()) runs its vmapped explicit Monte Carlo path.
+    model = jv.systems.spring_mass_chain(2, B=np.eye(2)[:, 1:])
+    ts = jnp.arange(200) * 1.0
+    study = jv.Study(
+        model=model,
+        excitation=jv.Sampled(ts, jax.random.normal(jax.random.key(3), (200, 1)), "zoh"),
+        ts=ts,
+        noise=jv.GaussianNoise(relative=1e-3, on=("a",)),
+        identifier=jv.OutputError(),
+        simulator=jv.ZeroOrderHold(),
+    )
+    res = jv.monte_carlo(study, trials=3, key=jax.random.key(0), progress=False)
+    assert res.method == "explicit"
+    assert set(res.errors) == {"MinvK", "MinvC", "D1"}
+    assert np.all(res.result == jv.RESULTS.successful._value)
+    assert np.all(res.errors["MinvK"] < 1e-2)

@@ -156,9 +156,9 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "standard_errors": errors,
             "units": None if records[0].info is None else dict(records[0].info.units),
             "dofs": None if records[0].info is None else list(records[0].info.dofs),
-            "standard_errors": errors,
         }
         if args.forced:
             out["forced"] = str(args.forced)

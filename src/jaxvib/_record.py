@@ -83,12 +83,12 @@ class TimeRecord(eqx.Module):
       when r = n.
     - `weights`: optional (m,) non-negative per-sample weights for the regression (0/1
       weights let records of different lengths share one shape, so sweeps can vmap).
-    - `info`: optional [`jaxvib.RecordInfo`][] from a file reader (units, DOF labels, what
-      could not be mapped); static metadata, ignored by the numerics.
     - `missing`: `"reject"` (default: NaN anywhere is an error) or `"allow"`: NaN in `x`,
       `v`, `a` marks a missing sample (sensor dropout) of that channel. Only identifiers
       that skip missing samples ([`jaxvib.OutputError`][]) accept such records; the
       least-squares identifiers report `nonfinite_data`. Forces must always be complete.
+    - `info`: optional [`jaxvib.RecordInfo`][] from a file reader (units, DOF labels, what
+      could not be mapped); static metadata, ignored by the numerics.
 
     All arrays are converted to float64; shapes are checked when the record is built.
     """
@@ -100,8 +100,8 @@ class TimeRecord(eqx.Module):
     f: Float[Array, "m r"] | None
     B: Float[Array, "n r"] | None
     weights: Float[Array, " m"] | None
-    info: RecordInfo | None = eqx.field(static=True)
     missing: str = eqx.field(static=True)
+    info: RecordInfo | None = eqx.field(static=True)
 
     def __init__(
         self,
@@ -112,8 +112,8 @@ class TimeRecord(eqx.Module):
         f=None,
         B=None,
         weights=None,
-        info=None,
         missing: str = "reject",
+        info=None,
     ):
         if missing not in ("reject", "allow"):
             raise ValueError(f"`missing` must be 'reject' or 'allow', got {missing!r}.")
@@ -237,12 +237,12 @@ class TimeRecord(eqx.Module):
             f=self.f,
             B=None if self.B is None else self.B[idx],
             weights=self.weights,
+            missing=self.missing,
             info=None
             if self.info is None
             else dataclasses.replace(self.info, dofs=tuple(self.info.dofs[i] for i in idx))
             if len(self.info.dofs) == self.n
             else self.info,
-            missing=self.missing,
         )
 
 
