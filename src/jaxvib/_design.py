@@ -177,7 +177,10 @@ class ForcePeak(AbstractConstraint):
 
 class TotalPower(AbstractConstraint):
     """The mean squared force summed over the channels equals `power` (N^2); the split
-    between the channels is free (part of the design)."""
+    between the channels is free (part of the design). With one channel per candidate
+    force location (the model's B) this is force placement as a relaxed weighting: the
+    design shares the power between the locations (a location left with no power makes
+    its column of D1 unidentifiable, so the state-space bound keeps every channel on)."""
 
     power: Array
 
