@@ -36,7 +36,13 @@ def _criterion(params, family, criterion, model=None):
 
 @pytest.mark.parametrize(
     "criterion",
-    [jv.AOptimal(), jv.DOptimal(), jv.EOptimal(("frequencies",)), jv.AOptimal("MinvK")],
+    [
+        # the first case compiles the shared path: ~35 s on the loaded 2-core machine
+        pytest.param(jv.AOptimal(), marks=pytest.mark.slow),
+        jv.DOptimal(),
+        jv.EOptimal(("frequencies",)),
+        jv.AOptimal("MinvK"),
+    ],
     ids=["A", "D", "E", "A-MinvK"],
 )
 def test_gradient_matches_finite_differences(criterion):
@@ -55,6 +61,7 @@ def test_gradient_matches_finite_differences(criterion):
     assert abs(float(ad)) > 0
 
 
+@pytest.mark.slow  # ~36 s on the loaded 2-core machine
 def test_criteria_against_the_bound():
     """D = -log det F and A = sum of squared relative standard errors of cramer_rao."""
     model = _chain()
@@ -91,6 +98,7 @@ def _standard_excitations():
     }
 
 
+@pytest.mark.slow  # ~35 s on the loaded 2-core machine
 def test_designed_excitation_beats_the_standard_ones_on_the_bound():
     model = _chain()
     fam = jv.MultisineFamily(OMEGAS)
