@@ -474,8 +474,13 @@ class OutputError(AbstractIdentifier):
         code = int(np.max(np.asarray(solution.result._value)))
         lines = [f"OutputError: {RESULTS._index_to_message[code]}"]
         unc = solution.uncertainty
-        if unc is not None and "rank" in st and int(st["rank"]) < int(st["unknowns"]):
-            F = np.asarray(unc.fisher)
+        F = None if unc is None else np.asarray(unc.fisher)
+        if (
+            F is not None
+            and np.all(np.isfinite(F))
+            and "rank" in st
+            and int(st["rank"]) < int(st["unknowns"])
+        ):
             dd = np.sqrt(np.clip(np.diag(F), 1e-300, None))
             w, V = np.linalg.eigh(F / np.outer(dd, dd))
             v = V[:, 0]
