@@ -433,7 +433,9 @@ class OutputError(AbstractIdentifier):
                 rms * jnp.sqrt(total / jnp.maximum(total - Q, 1.0)), 1e-13 * sig_signal
             )
         )
-        J = jax.jacfwd(residuals)(params, noise_std)
+        # The uncertainty is not differentiated (grad flows through the estimate only):
+        # its delta-method Jacobians would need second derivatives of eigenvectors.
+        J = jax.jacfwd(residuals)(jax.lax.stop_gradient(params), jax.lax.stop_gradient(noise_std))
         fisher = J.T @ J
         _, Fs = scaled_inverse(fisher)
         w = _linalg.eigh(Fs)[0]
@@ -445,7 +447,7 @@ class OutputError(AbstractIdentifier):
             d.finite & jnp.all(jnp.isfinite(params)), result, RESULTS.nonfinite_data
         )
         names = S.names + (state_names(n, K) if est_g0 else ())
-        unc = build(S, theta, fisher, names, noise_std)
+        unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
             "iterations": steps,
