@@ -94,6 +94,7 @@ from ._solution import (  # noqa: E402
 from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
+    StoreWarning as StoreWarning,
     Study as Study,
     Sweep as Sweep,
     monte_carlo as monte_carlo,

@@ -20,6 +20,15 @@ STATS_KEYS = (
 )
 
 
+def norm(X, axis=None):
+    """`jnp.linalg.norm` (2-norm of vectors or columns, Frobenius otherwise) without
+    overflow or underflow: data scaled by 1e155 square to inf in the naive sum."""
+    big = jnp.max(jnp.abs(X), axis=axis, keepdims=True)
+    safe = jnp.where((big > 0) & jnp.isfinite(big), big, 1.0)
+    out = jnp.sqrt(jnp.sum((X / safe) ** 2, axis=axis, keepdims=True)) * safe
+    return jnp.squeeze(out, axis=axis) if axis is not None else out.reshape(())
+
+
 class LstsqSolution(eqx.Module):
     """Solution of Z P = U, with the regressor's singular values (after column scaling)."""
 
@@ -50,7 +59,7 @@ def solve(
     if w is not None:
         sw = jnp.sqrt(w)[:, None]
         Z, U = Z * sw, U * sw
-    norms = jnp.linalg.norm(Z, axis=0)
+    norms = norm(Z, axis=0)
     scale = jnp.where(norms > 0, norms, 1.0)
     Zs = Z / scale[None, :]
     m, p = Zs.shape
@@ -66,7 +75,8 @@ def solve(
     P = Ps / scale[:, None]
     rank = jnp.sum(s > tol)
     cond = s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny)
-    resid = jnp.linalg.norm(Z @ P - U) / jnp.where(jnp.linalg.norm(U) > 0, jnp.linalg.norm(U), 1.0)
+    nu = norm(U)
+    resid = norm(Zs @ Ps - U) / jnp.where(nu > 0, nu, 1.0)
     return LstsqSolution(
         P=P,
         singular_values=s,
@@ -117,6 +127,88 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     rcond = DEFAULT_RCOND if rcond is None else rcond
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
-    norms = jnp.linalg.norm(F, axis=0)
+    norms = norm(F, axis=0)
     s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
     return jnp.sum(s > rcond * s[0])
+
+
+# Regressors with more elements than this are solved block by block (`solve_blocked`): a
+# symmetric design of a 2,000,000-sample, 8-DOF record would otherwise be 16e6 x 108.
+BLOCKED_ABOVE = 2**24
+BLOCK_ROWS = 4096
+
+
+def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None = None):
+    r"""`solve` for a regressor too large to hold: built and reduced block by block.
+
+    `arrays` is a tuple of row-aligned (m, k) arrays and `w` (m,) the row weights;
+    `make(*chunks, w_chunk) -> (Z_b, U_b, w_b)` builds the regression rows of one block of
+    `block` samples (padding rows carry zero weight). Two `lax.scan` passes: the column
+    norms (for the same equilibration as `solve`), then a streaming QR that keeps only the
+    (p + c) x (p + c) triangle $R$ of $[Z_s\ U]$, updated by the QR of $[R; \text{block}]$
+    (the same triangle as one QR of all rows, up to signs). The residual comes from the
+    triangle too: $\|Z_s P_s - U\|^2 = \|R_{11} P_s - R_{12}\|^2 + \|R_{22}\|^2$. Memory is
+    O(block x p + p^2), independent of m.
+    """
+    import jax
+
+    rcond = DEFAULT_RCOND if rcond is None else rcond
+    block = BLOCK_ROWS if block is None else block
+    m = w.shape[0]
+    nb = -(-m // block)
+    pad = nb * block - m
+
+    def chunked(a):
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]) if pad else a
+        return a.reshape((nb, block) + a.shape[1:])
+
+    xs = (tuple(chunked(a) for a in arrays), chunked(w))
+
+    def rows(x):
+        chunks, wc = x
+        Z, U, wr = make(*chunks, wc)
+        sw = jnp.sqrt(wr)[:, None]
+        return Z * sw, U * sw
+
+    Z0, U0 = jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))
+    p, c = Z0.shape[1], U0.shape[1]
+
+    def update(big, ssq, X, axis):
+        # Running sum of squares as big^2 * ssq (LAPACK's dnrm2 idea): no overflow.
+        nb = jnp.maximum(big, jnp.max(jnp.abs(X), axis=axis))
+        safe = jnp.where(nb > 0, nb, 1.0)
+        div = safe if axis is None else jnp.expand_dims(safe, axis)
+        ssq = ssq * (big / safe) ** 2 + jnp.sum((X / div) ** 2, axis=axis)
+        return nb, ssq
+
+    def norms_step(acc, x):
+        Z, U = rows(x)
+        return (*update(acc[0], acc[1], Z, 0), *update(acc[2], acc[3], U, None)), None
+
+    zero = (jnp.zeros(p), jnp.zeros(p), jnp.zeros(()), jnp.zeros(()))
+    (zb, zs, ub, us), _ = jax.lax.scan(norms_step, zero, xs)
+    norms = zb * jnp.sqrt(zs)
+    scale = jnp.where(norms > 0, norms, 1.0)
+
+    def qr_step(R, x):
+        Z, U = rows(x)
+        A = jnp.concatenate([Z / scale[None, :], U], axis=1)
+        return _linalg.qr_r(jnp.concatenate([R, A], axis=0)), None
+
+    R, _ = jax.lax.scan(qr_step, jnp.zeros((p + c, p + c)), xs)
+    R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
+    Ur, s, Vt = _linalg.svd(R11)
+    tol = rcond * s[0]
+    inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
+    Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
+    r = jnp.hypot(norm(R11 @ Ps - R12), norm(R22))
+    nu = ub * jnp.sqrt(us)
+    resid = r / jnp.where(nu > 0, nu, 1.0)
+    return LstsqSolution(
+        P=Ps / scale[:, None],
+        singular_values=s,
+        rank=jnp.sum(s > tol),
+        condition_number=s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny),
+        residual_norm=resid,
+        column_norms=norms,
+    )

@@ -136,6 +136,7 @@ class FreeForced(AbstractIdentifier):
         return self.known_mass
 
     cli_name: ClassVar[str] = "free-forced"
+    stacks_records: ClassVar[bool] = False
     cli_requires: ClassVar[tuple[str, ...]] = ("x",)
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = (

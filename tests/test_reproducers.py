@@ -1,0 +1,562 @@
+"""Issue 18's reproducers (items 2, 4-10) as regression tests: each now gives a clear error,
+a non-success result code, or (where the input is valid) the right answer."""
+
+import io
+import zipfile
+
+import numpy as np
+import pytest
+
+import jaxvib as jv
+from jaxvib._cli import main
+
+
+# ---------------------------------------------------------------- 6: record files and CLI
+def _good_arrays(m=41, n=2):
+    t = np.linspace(0.0, 4.0, m)
+    x = np.sin(np.outer(t, np.arange(1, n + 1)))
+    return {"t": t, "x": x, "v": x, "a": x, "f": x}
+
+
+def _write_bad(tmp_path, kind):
+    """One damaged or unusual file per kind; returns its path."""
+    good = tmp_path / "good.npz"
+    np.savez(good, **_good_arrays())
+    raw = good.read_bytes()
+    if kind == "truncated_npz":
+        p = tmp_path / "trunc.npz"
+        p.write_bytes(raw[: len(raw) // 2])
+    elif kind == "empty_npz":
+        p = tmp_path / "empty.npz"
+        p.write_bytes(b"")
+    elif kind == "no_arrays_npz":
+        p = tmp_path / "none.npz"
+        np.savez(p)
+    elif kind == "truncated_member_npz":
+        # A valid zip whose x.npy member is cut short (EOFError / ValueError in numpy).
+        buf = io.BytesIO()
+        np.save(buf, _good_arrays()["x"])
+        p = tmp_path / "member.npz"
+        with zipfile.ZipFile(p, "w") as z:
+            for k, v in _good_arrays().items():
+                b = io.BytesIO()
+                np.save(b, v)
+                z.writestr(f"{k}.npy", b.getvalue() if k != "x" else buf.getvalue()[:90])
+    elif kind == "directory_csv":
+        p = tmp_path / "x.csv"
+        p.mkdir()
+    elif kind == "complex_npz":
+        p = tmp_path / "cplx.npz"
+        a = _good_arrays()
+        a["x"] = a["x"] + 1j
+        np.savez(p, **a)
+    elif kind == "complex_csv":
+        p = tmp_path / "cplx.csv"
+        p.write_text("t,x1,v1,a1,f1\n0,1+2j,1,1,1\n1,2,2,2,2\n")
+    elif kind == "binary_csv":
+        p = tmp_path / "bin.csv"
+        p.write_bytes(raw)
+    elif kind == "npy_as_npz":
+        p = tmp_path / "one.npz"
+        with open(p, "wb") as fh:
+            np.save(fh, np.zeros(3))
+    elif kind == "text_npz":
+        p = tmp_path / "text.npz"
+        a = _good_arrays()
+        a["x"] = np.array([["a", "b"]] * 41)
+        np.savez(p, **a)
+    else:
+        raise AssertionError(kind)
+    return p
+
+
+BAD_FILES = [
+    "truncated_npz",
+    "empty_npz",
+    "no_arrays_npz",
+    "truncated_member_npz",
+    "directory_csv",
+    "complex_npz",
+    "complex_csv",
+    "binary_csv",
+    "npy_as_npz",
+    "text_npz",
+]
+
+
+@pytest.mark.parametrize("kind", BAD_FILES)
+def test_every_reader_error_is_a_record_file_error(tmp_path, kind):
+    p = _write_bad(tmp_path, kind)
+    with pytest.raises(jv.RecordFileError) as e:
+        jv.load_record(p)
+    assert p.name in str(e.value)
+
+
+@pytest.mark.parametrize("kind", BAD_FILES)
+def test_cli_exit_code_2_on_bad_files(tmp_path, capsys, kind):
+    p = _write_bad(tmp_path, kind)
+    assert main(["identify", str(p), "--method", "configuration-space"]) == 2
+    err = capsys.readouterr().err
+    assert p.name in err and "Traceback" not in err
+
+
+def test_record_file_error_names_the_field(tmp_path):
+    p = _write_bad(tmp_path, "complex_npz")
+    with pytest.raises(jv.RecordFileError, match="`x` is complex"):
+        jv.load_record(p)
+
+
+def test_cli_json_into_missing_directory_exit_2(tmp_path, capsys):
+    p = tmp_path / "rec.npz"
+    np.savez(p, **_good_arrays())
+    out = tmp_path / "missing" / "out.json"
+    assert main(["identify", str(p), "--method", "configuration-space", "--json", str(out)]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_csv_with_bom_and_latin1_comment_read(tmp_path):
+    body = "t,x1,v1,a1,f1\n0,1,1,1,1\n1,2,2,2,2\n"
+    p = tmp_path / "bom.csv"
+    p.write_bytes(b"\xef\xbb\xbf" + body.encode())
+    np.testing.assert_array_equal(jv.load_record(p).x, [[1.0], [2.0]])
+    p = tmp_path / "latin1.csv"
+    p.write_bytes("# Temperatur 23 °C, Prüfstand\n".encode("latin-1") + body.encode())
+    np.testing.assert_array_equal(jv.load_record(p).t, [0.0, 1.0])
+
+
+# ---------------------------------------------------------------- 8: study store
+_CHAIN = jv.systems.spring_mass_chain(2)
+
+
+def _study(level=0.01):
+    import jax.numpy as jnp
+
+    return jv.Study(
+        model=_CHAIN,
+        excitation=jv.BangBang(jnp.ones(2), np.array([0.3, 0.7]), np.array([0.0, 1.0])),
+        ts=jnp.linspace(0.0, 40.0, 81),
+        noise=jv.GaussianNoise(relative=level),
+        identifier=jv.ConfigurationSpace(),
+        simulator=jv.ZeroOrderHold(),
+    )
+
+
+def _mc(path=None, level=0.01, **kw):
+    import jax
+
+    return jv.monte_carlo(
+        _study(level),
+        trials=12,
+        chunk_size=4,
+        key=jax.random.key(3),
+        path=path,
+        progress=False,
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def fresh():
+    return _mc()
+
+
+def _assert_same(a, b):
+    np.testing.assert_array_equal(a.result, b.result)
+    np.testing.assert_array_equal(a.errors["K"], b.errors["K"])
+    np.testing.assert_array_equal(a.eigenvalues, b.eigenvalues)
+
+
+def _damage(f, how):
+    if how == "truncated":
+        f.write_bytes(f.read_bytes()[:100])
+    else:
+        with np.load(f) as z:
+            flat = {k: z[k] for k in z.files}
+        if how == "missing_key":
+            del flat["error__K"]
+        elif how == "one_row":
+            flat = {k: (v[:1] if v.ndim and not k.startswith("__") else v) for k, v in flat.items()}
+        elif how == "wrong_shape":
+            flat["estimate__K"] = flat["estimate__K"][:, :1]
+        elif how == "no_hash":
+            del flat["__settings_hash__"]
+        np.savez(f, **flat)
+
+
+@pytest.mark.parametrize("how", ["truncated", "missing_key", "one_row", "wrong_shape", "no_hash"])
+def test_damaged_chunk_is_recomputed_with_a_warning(tmp_path, fresh, how):
+    _mc(tmp_path)
+    _damage(tmp_path / "chunk_000001.npz", how)
+    with pytest.warns(jv.StoreWarning, match="chunk_000001"):
+        res = _mc(tmp_path)
+    assert res.complete and res.result.shape == (12,)
+    _assert_same(res, fresh)
+    assert (tmp_path / "chunk_000001.npz.bad").exists()
+
+
+def test_chunk_of_another_study_is_refused(tmp_path):
+    _mc(tmp_path / "a")
+    _mc(tmp_path / "b", level=0.05, max_chunks=1)
+    (tmp_path / "b" / "chunk_000001.npz").write_bytes(
+        (tmp_path / "a" / "chunk_000001.npz").read_bytes()
+    )
+    with pytest.raises(ValueError, match="different study"):
+        _mc(tmp_path / "b", level=0.05)
+
+
+def test_missing_meta_does_not_resume_another_studys_chunks(tmp_path):
+    _mc(tmp_path, level=0.01)
+    (tmp_path / "meta.json").unlink()
+    with pytest.raises(ValueError, match="different study"):
+        _mc(tmp_path, level=0.05)
+
+
+def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monkeypatch):
+    _mc(tmp_path)
+    (tmp_path / "meta.json").write_text("{not json")
+    calls = []
+    from jaxvib._study import _monte_carlo
+
+    real = _monte_carlo.run_chunk
+    monkeypatch.setattr(_monte_carlo, "run_chunk", lambda *a: calls.append(1) or real(*a))
+    with pytest.warns(jv.StoreWarning, match="meta.json"):
+        res = _mc(tmp_path)
+    assert calls == []  # every chunk carries its own hash: all reused
+    _assert_same(res, fresh)
+
+
+# ---------------------------------------------------------------- 4, 5: bounded simulation
+_K2 = np.array([[2.0, -1.0], [-1.0, 1.0]])
+
+
+def test_tiny_mass_diffrax_is_a_quick_clear_error_not_a_hang():
+    import time
+
+    import jax.numpy as jnp
+
+    m = jv.StructuralModel(1e-12 * jnp.eye(2), 0.01 * _K2, _K2)
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match="ZeroOrderHold") as e:
+        jv.simulate(m, jv.Harmonic(jnp.ones(2), 0.5), jnp.linspace(0, 60, 601))
+    assert "rad/s" in str(e.value) and "DOF 1" in str(e.value)
+    assert time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("mass", [1.0, 1e-6, 1e-12])
+def test_zero_order_hold_discretisation_at_extreme_scales(mass):
+    # Against a 60-digit matrix exponential (mpmath): JAX's default expm returned NaN here.
+    mp = pytest.importorskip("mpmath")
+    import jax.numpy as jnp
+
+    from jaxvib._simulate import _discretise
+
+    mp.mp.dps = 60
+    A, Bss = (
+        np.asarray(q) for q in jv.StructuralModel(mass * jnp.eye(2), 0.01 * _K2, _K2).state_space()
+    )
+    dt = 0.1
+    aug = np.zeros((6, 6))
+    aug[:4, :4], aug[:4, 4:] = A, Bss
+    ref = np.array(mp.expm(mp.matrix(aug * dt)).tolist(), dtype=float)
+    Phi, Gam = _discretise(jnp.asarray(A), jnp.asarray(Bss), dt)
+    tol = {1.0: 1e-14, 1e-6: 1e-11, 1e-12: 1e-5}[mass]
+    assert np.max(np.abs(Phi - ref[:4, :4])) <= tol * np.max(np.abs(ref[:4, :4]))
+    assert np.max(np.abs(Gam - ref[:4, 4:])) <= tol * np.max(np.abs(ref[:4, 4:]))
+
+
+def test_zero_order_hold_tiny_mass_record_matches_scipy():
+    import jax.numpy as jnp
+    import scipy.linalg as sl
+
+    m = jv.StructuralModel(1e-6 * jnp.eye(2), 1e-3 * _K2, _K2)
+    exc = jv.Multisine(jnp.array([[1.0, 0.5], [0.3, -1.0]]), jnp.array([0.3, 1.1]))
+    ts = jnp.linspace(0, 20, 401)
+    rec = jv.simulate(m, exc, ts, simulator=jv.ZeroOrderHold())
+    A, Bss = (np.asarray(q) for q in m.state_space())
+    dt = float(ts[1] - ts[0])
+    aug = np.zeros((6, 6))
+    aug[:4, :4], aug[:4, 4:] = A, Bss
+    E = sl.expm(aug * dt)
+    u = np.asarray(exc.sample(ts + dt / 2))
+    g, xs = np.zeros(4), []
+    for uj in u:
+        xs.append(g[:2])
+        g = E[:4, :4] @ g + E[:4, 4:] @ uj
+    xs = np.array(xs)
+    assert np.all(np.isfinite(rec.x))
+    assert np.max(np.abs(rec.x - xs)) <= 1e-8 * np.max(np.abs(xs))
+
+
+# ---------------------------------------------------------------- 10: smaller ones
+def test_circulatory_natural_frequencies_use_k_not_its_symmetric_part():
+    K = np.array([[2.0, -1.5], [-0.5, 1.0]])
+    m = jv.StructuralModel(np.eye(2), K=K, symmetric=False)
+    want = np.sqrt(np.sort(np.linalg.eigvals(K).real))  # closed form: eig(M^-1 K), M = I
+    np.testing.assert_allclose(m.natural_frequencies(), want, rtol=1e-12)
+    sym = np.sqrt(np.linalg.eigvalsh((K + K.T) / 2))
+    assert np.max(np.abs(np.asarray(m.natural_frequencies()) - sym)) > 1e-3
+
+
+def test_indefinite_stiffness_reports_the_unstable_mode_as_nan():
+    m = jv.StructuralModel(np.eye(2), K=np.array([[1.0, 2.0], [2.0, 1.0]]))  # eig -1, 3
+    w = np.asarray(m.natural_frequencies())
+    assert np.isnan(w[0]) and w[1] == pytest.approx(np.sqrt(3.0), rel=1e-12)
+    # A rigid-body mode (zero up to round-off) is still 0, not NaN.
+    rigid = jv.StructuralModel(np.eye(2), K=np.array([[1.0, -1.0], [-1.0, 1.0]]))
+    np.testing.assert_allclose(rigid.natural_frequencies(), [0.0, np.sqrt(2.0)], atol=1e-7)
+
+
+@pytest.mark.parametrize("field", ["M", "K"])
+def test_empty_matrices_are_a_clear_error(field):
+    kw = {"M": np.eye(2), "K": np.eye(2)}
+    kw[field] = np.zeros((0, 0))
+    with pytest.raises(ValueError, match=f"`{field}`"):
+        jv.StructuralModel(kw["M"], K=kw["K"])
+
+
+def test_steady_state_at_undamped_resonance_says_resonance():
+    import jax.numpy as jnp
+
+    m = jv.StructuralModel(np.eye(2), K=np.array([[2.0, -1.0], [-1.0, 1.0]]))
+    w = float(m.natural_frequencies()[0])
+    with pytest.raises(ValueError, match="resonance") as e:
+        jv.steady_state(m, jnp.array([0.3, w]), jnp.ones((2, 2)))
+    assert "omega[1]" in str(e.value) and "repair" not in str(e.value)
+
+
+def test_one_trial_has_nan_standard_errors_with_a_note():
+    import jax
+
+    res = jv.monte_carlo(_study(), trials=1, key=jax.random.key(0), progress=False)
+    d = res.summary["matrix_relative_error"]["K"]
+    assert d["count"] == 1 and np.isfinite(d["mean"])
+    for k in ("std", "mean_se", "std_se", "quantiles_se"):
+        assert np.all(np.isnan(d[k])), k
+    assert "one successful trial" in d["note"]
+
+
+# ---------------------------------------------------------------- 2: checks that survive jit
+def _three_dof_records():
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ts = jnp.linspace(0, 60, 601)
+    exc = jv.Multisine(
+        jnp.asarray(np.random.default_rng(0).normal(size=(3, 3))), jnp.array([0.3, 0.9, 1.7])
+    )
+    r1 = jv.simulate(jv.StructuralModel(M, 0.02 * K, K), exc, ts, simulator=jv.ZeroOrderHold())
+    m2 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, [1, 2, 0]])
+    r2 = jv.simulate(m2, exc, ts, simulator=jv.ZeroOrderHold())
+    return M, r1, r2
+
+
+def test_stacked_records_with_different_B_are_refused_by_identify():
+    _, r1, r2 = _three_dof_records()
+    for pair in ([r1, r2], [r2, r1]):
+        with pytest.raises(ValueError, match="record 1 has a different B"):
+            jv.identify(pair, jv.ConfigurationSpace())
+
+
+def test_stacked_records_with_different_B_under_jit_are_invalid_data():
+    import jax
+
+    _, r1, r2 = _three_dof_records()
+    fit = jax.jit(lambda a, b: jv.identify([a, b], jv.ConfigurationSpace(), throw=False).result)
+    assert fit(r1, r2) == jv.RESULTS.invalid_data
+    assert fit(r1, r1) == jv.RESULTS.successful
+
+
+def test_negative_known_mass_under_vmap_is_invalid_data():
+    import jax
+    import jax.numpy as jnp
+
+    M, r1, _ = _three_dof_records()
+    codes = jax.vmap(
+        lambda Mk: jv.identify(r1, jv.ConfigurationSpace(known_mass=Mk), throw=False).result._value
+    )(jnp.stack([jnp.asarray(M), -jnp.asarray(M)]))
+    assert int(codes[0]) == int(jv.RESULTS.successful._value)
+    assert int(codes[1]) == int(jv.RESULTS.invalid_data._value)
+
+
+def test_non_monotone_times_inside_jit_are_invalid_data():
+    import jax
+
+    _, r1, _ = _three_dof_records()
+
+    def reversed_times(rec):
+        bad = jv.TimeRecord(rec.t[::-1], rec.x, rec.v, rec.a, rec.f, rec.B)
+        return jv.identify(bad, jv.StateSpace(), throw=False).result
+
+    assert jax.jit(reversed_times)(r1) == jv.RESULTS.invalid_data
+
+
+def test_non_positive_frequency_inside_jit_is_invalid_data():
+    import jax
+    import jax.numpy as jnp
+
+    M, _, _ = _three_dof_records()
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ss = jv.steady_state(
+        jv.StructuralModel(M, 0.02 * K, K), jnp.array([0.3, 0.7, 1.1, 1.9]), jnp.eye(4, 3) + 0.1
+    )
+
+    def flipped(rec):
+        bad = jv.SteadyStateRecord(
+            -rec.omega, rec.force_sin, rec.force_cos, rec.response_sin, rec.response_cos, B=rec.B
+        )
+        return jv.identify(bad, jv.ConfigurationSpace(), throw=False).result
+
+    assert jax.jit(flipped)(ss) == jv.RESULTS.invalid_data
+
+
+# ---------------------------------------------------------------- 7: memory on long records
+def test_blocked_symmetric_solve_matches_the_direct_one():
+    import jax
+    import jax.numpy as jnp
+
+    from jaxvib import _lstsq
+    from jaxvib._identify._rows import as_rows
+
+    m = jv.systems.spring_mass_chain(3)
+    exc = jv.Multisine(
+        jnp.asarray(np.random.default_rng(0).normal(size=(3, 4))), jnp.array([0.3, 0.9, 1.7, 2.3])
+    )
+    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 1001), simulator=jv.ZeroOrderHold())
+    noisy = jv.GaussianNoise(relative=1e-3)(rec, key=jax.random.key(0))
+    for km in (None, m.M):
+        cs = jv.ConfigurationSpace(symmetric=True, known_mass=km)
+        rows = as_rows(noisy)
+        Z, U, w, _ = cs._regression(rows)
+        a = _lstsq.solve(Z, U, w)
+        b = cs._solve_blocked(rows, block=128)  # 1001 samples: 8 blocks, the last padded
+        assert np.max(np.abs(a.P - b.P)) <= 1e-12 * np.max(np.abs(a.P))
+        assert int(a.rank) == int(b.rank)
+        np.testing.assert_allclose(b.residual_norm, a.residual_norm, rtol=1e-10)
+        np.testing.assert_allclose(b.singular_values, a.singular_values, rtol=1e-10)
+
+
+def test_long_symmetric_record_never_holds_the_whole_design(monkeypatch):
+    # 40,000 samples x 4 DOFs: the symmetric design would be 160,000 x 30 (38 MB). With the
+    # blocked path switched on at this size (by default it starts at 2**24 elements), the
+    # compiled fit's temporaries stay well below the design and a quarter of the direct
+    # path's (which holds the design and its QR copies).
+    import jax
+
+    from jaxvib import _lstsq
+
+    n, m = 4, 40_000
+    model = jv.systems.spring_mass_chain(n)
+    rng = np.random.default_rng(0)
+    x, v, f = (rng.standard_normal((m, n)) for _ in range(3))
+    M, C, K = (np.asarray(getattr(model, q)) for q in "MCK")
+    a = np.linalg.solve(M, (f - v @ C.T - x @ K.T).T).T
+    rec = jv.TimeRecord(t=np.arange(m) * 1e-3, x=x, v=v, a=a, f=f)
+
+    def compiled():
+        fn = jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(symmetric=True), throw=False))
+        return fn.lower(rec).compile()
+
+    direct = compiled().memory_analysis()
+    if direct is None:
+        pytest.skip("this backend reports no memory analysis")
+    monkeypatch.setattr(_lstsq, "BLOCKED_ABOVE", 2**20)
+    jax.clear_caches()  # the inner jit's trace is cached; the threshold is read at trace time
+    comp = compiled()
+    design_bytes = m * n * 3 * (n * (n + 1) // 2) * 8
+    temp = comp.memory_analysis().temp_size_in_bytes
+    assert temp < design_bytes / 2, (temp, design_bytes)
+    assert temp < direct.temp_size_in_bytes / 4, (temp, direct.temp_size_in_bytes)
+    sol = comp(rec)
+    assert sol.result == jv.RESULTS.successful
+    assert np.linalg.norm(np.asarray(sol.model.K) - K) <= 1e-10 * np.linalg.norm(K)
+
+
+def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
+    m = 2_000_000
+    t = np.arange(m) * 1e-3
+    rec = jv.TimeRecord(t=t, a=np.zeros((m, 1)), f=np.zeros((m, 1)))
+    with pytest.raises(ValueError, match="max_degree"):
+        jv.identify(rec, jv.Chebyshev())
+
+
+# ---------------------------------------------------------------- 9: modal
+def _free_2dof(noise=0.0):
+    import jax
+    import jax.numpy as jnp
+
+    t = jnp.linspace(0, 50, 501)
+    m = jv.systems.spring_mass_chain(2)
+    rec = jv.simulate(m, jv.Harmonic(jnp.zeros(2), 1.0), t, x0=jnp.array([1.0, 0.5]))
+    if noise:
+        rec = jv.GaussianNoise(relative=noise)(rec, key=jax.random.key(1))
+    return m, rec
+
+
+@pytest.mark.parametrize("fn", ["era", "fit_damped_modes"])
+def test_all_zero_signal_is_a_clear_error(fn):
+    t = np.linspace(0, 50, 501)
+    with pytest.raises(ValueError, match="identically zero"):
+        getattr(jv, fn)(jv.TimeRecord(t=t, x=np.zeros((501, 2))))
+
+
+def test_era_on_four_samples_is_a_clear_error():
+    with pytest.raises(ValueError, match="too few"):
+        jv.era(jv.TimeRecord(t=np.arange(4.0), x=np.ones((4, 2))))
+
+
+def test_era_on_white_noise_is_not_successful():
+    rng = np.random.default_rng(0)
+    rec = jv.TimeRecord(t=np.linspace(0, 50, 501), x=rng.standard_normal((501, 2)))
+    assert jv.era(rec, throw=False).result == jv.RESULTS.no_modes
+    with pytest.raises(jv.IdentificationError, match="No modal content"):
+        jv.era(rec)
+
+
+@pytest.mark.parametrize("noise", [0.0, 1e-3, 0.05])
+def test_era_and_fit_still_find_real_modes(noise):
+    m, rec = _free_2dof(noise)
+    lam = np.asarray(m.eigenvalues())
+    true_w = np.sort(np.abs(lam.imag))[::2]
+    for sol in (jv.era(rec), jv.fit_damped_modes(rec, throw=False)):
+        assert sol.result == jv.RESULTS.successful
+        np.testing.assert_allclose(sol.value.omega, true_w, rtol=max(1e-8, 3 * noise))
+
+
+@pytest.mark.parametrize("n_modes", [3, 6])
+def test_too_many_modes_are_flagged_spurious(n_modes):
+    _, rec = _free_2dof()
+    sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=False)
+    assert sol.result == jv.RESULTS.spurious_modes
+    c = np.asarray(sol.stats["mode_contributions"])
+    assert np.sum(c > 1e-6) == 2  # the two real modes carry the signal
+    with pytest.raises(jv.IdentificationError, match="fewer modes"):
+        jv.fit_damped_modes(rec, n_modes=n_modes)
+
+
+@pytest.mark.parametrize("scale", [1e155, 1e-155])
+@pytest.mark.parametrize(
+    "ident", [jv.ConfigurationSpace(), jv.ConfigurationSpace(symmetric=True), jv.StateSpace()]
+)
+def test_data_at_extreme_scales_identify_not_unexcited(scale, ident):
+    # The regression is scale-free: 1e155 squares to inf in a naive norm, which made every
+    # column look zero ("DOFs 1, 2, 3 are not excited").
+    M, r, _ = _three_dof_records()
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    big = jv.TimeRecord(r.t, r.x * scale, r.v * scale, r.a * scale, r.f * scale, r.B)
+    sol = jv.identify(big, ident)
+    if isinstance(ident, jv.StateSpace):
+        est, ref = sol.model.MinvK, np.linalg.solve(M, K)
+    else:
+        est, ref = sol.model.K, K
+    assert np.linalg.norm(np.asarray(est) - ref) <= 1e-10 * np.linalg.norm(ref)
+
+
+def test_unexcited_dofs_is_scale_free():
+    from jaxvib._identify._diagnose import unexcited_dofs
+    from jaxvib._identify._rows import Rows
+
+    x = np.ones((5, 3)) * 1e155
+    x[:, 1] = 0.0
+    rows = Rows(x=x, v=x, a=x, f=None, B=None, w=np.ones(5))
+    assert unexcited_dofs(rows) == [1]
