@@ -49,7 +49,7 @@ def chain8():
 def _record(model, m, key):
     ts = jnp.arange(m) * DT
     u = jax.random.normal(jax.random.key(key), (m, model.r))
-    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, method=jv.ZeroOrderHold())
+    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold())
     return jv.measure(rec, quantities=("a", "f"))
 
 
@@ -191,7 +191,7 @@ def calibration(trials: int) -> str:
     )
     ts = jnp.arange(600) * 0.05
     u = jax.random.normal(jax.random.key(3), (600, 1))
-    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, method=jv.ZeroOrderHold())
+    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold())
     clean = jv.measure(rec, quantities=("a", "f"))
     noise = jv.GaussianNoise(relative=0.01, on=("a",))
     crb = jv.cramer_rao(model, clean.f, ts, noise=noise)
