@@ -94,9 +94,9 @@ class _NormalEquations(lx.AbstractLinearSolver):
 
 
 def _default_solver():
-    # Steps below 1e-8 of the (scaled, O(1)) unknowns: far below any statistical error, and
-    # on exact data the quadratic convergence makes the last step's error ~1e-16.
-    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=_NormalEquations())
+    # Steps below 1e-10 of the (scaled, O(1)) unknowns (1e-8 left one exact-data case,
+    # the CLI test, short of eight digits).
+    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_NormalEquations())
 
 
 def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
