@@ -94,8 +94,8 @@ class _NormalEquations(lx.AbstractLinearSolver):
 
 
 def _default_solver():
-    # Steps below 1e-10 of the (scaled, O(1)) unknowns (1e-8 left one exact-data case,
-    # the CLI test, short of eight digits).
+    # Steps below 1e-10 of the (scaled, O(1)) unknowns: the setting every exact-data test
+    # was run with (a CLI test failed once under 1e-8; cause not isolated).
     return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_NormalEquations())
 
 
