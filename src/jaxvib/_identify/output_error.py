@@ -94,9 +94,9 @@ class _NormalEquations(lx.AbstractLinearSolver):
 
 
 def _default_solver():
-    # Steps below 1e-8 of the (scaled, O(1)) unknowns: far below any statistical error, and
-    # on exact data the quadratic convergence makes the last step's error ~1e-16.
-    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=_NormalEquations())
+    # Steps below 1e-10 of the (scaled, O(1)) unknowns: the setting every exact-data test
+    # was run with (a CLI test failed once under 1e-8; cause not isolated).
+    return optx.GaussNewton(rtol=1e-10, atol=1e-10, linear_solver=_NormalEquations())
 
 
 def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
@@ -433,7 +433,9 @@ class OutputError(AbstractIdentifier):
                 rms * jnp.sqrt(total / jnp.maximum(total - Q, 1.0)), 1e-13 * sig_signal
             )
         )
-        J = jax.jacfwd(residuals)(params, noise_std)
+        # The uncertainty is not differentiated (grad flows through the estimate only):
+        # its delta-method Jacobians would need second derivatives of eigenvectors.
+        J = jax.jacfwd(residuals)(jax.lax.stop_gradient(params), jax.lax.stop_gradient(noise_std))
         fisher = J.T @ J
         _, Fs = scaled_inverse(fisher)
         w = _linalg.eigh(Fs)[0]
@@ -445,7 +447,7 @@ class OutputError(AbstractIdentifier):
             d.finite & jnp.all(jnp.isfinite(params)), result, RESULTS.nonfinite_data
         )
         names = S.names + (state_names(n, K) if est_g0 else ())
-        unc = build(S, theta, fisher, names, noise_std)
+        unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
             "iterations": steps,
@@ -474,8 +476,13 @@ class OutputError(AbstractIdentifier):
         code = int(np.max(np.asarray(solution.result._value)))
         lines = [f"OutputError: {RESULTS._index_to_message[code]}"]
         unc = solution.uncertainty
-        if unc is not None and "rank" in st and int(st["rank"]) < int(st["unknowns"]):
-            F = np.asarray(unc.fisher)
+        F = None if unc is None else np.asarray(unc.fisher)
+        if (
+            F is not None
+            and np.all(np.isfinite(F))
+            and "rank" in st
+            and int(st["rank"]) < int(st["unknowns"])
+        ):
             dd = np.sqrt(np.clip(np.diag(F), 1e-300, None))
             w, V = np.linalg.eigh(F / np.outer(dd, dd))
             v = V[:, 0]
