@@ -58,6 +58,7 @@ from ._solution import (  # noqa: E402
     Identification as Identification,
     IdentificationError as IdentificationError,
 )
+from ._uncertainty import Uncertainty as Uncertainty  # noqa: E402
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     Study as Study,

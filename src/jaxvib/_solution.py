@@ -55,12 +55,16 @@ class Identification(eqx.Module):
       `condition_number`, `n_samples` and identifier-specific entries.
     - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev),
       else `None`.
+    - `uncertainty`: a [`jaxvib.Uncertainty`][] (parameter covariance, standard errors of
+      matrix entries, eigenvalues, natural frequencies and damping ratios) where the
+      identifier provides one, else `None`.
     """
 
     model: Any
     result: RESULTS
     stats: dict[str, Any]
     initial_conditions: Any = None
+    uncertainty: Any = None
 
 
 def is_concrete(*xs) -> bool:
