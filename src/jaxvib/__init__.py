@@ -28,6 +28,8 @@ from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
+    EstimatedNoise as EstimatedNoise,
+    FitChecks as FitChecks,
     Identifiability as Identifiability,
     StateSpace as StateSpace,
     identifiability as identifiability,

@@ -34,6 +34,24 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
+    poorly_determined = (
+        "Some directions of the regressor are at the noise floor: the noise in the data is "
+        "as large as their signal, so the data do not determine every unknown (a rank "
+        "deficiency hidden by noise). Add independent excitations, excite every DOF, give "
+        "`known_mass`, or reduce the noise."
+    )
+    inconsistent_fit = (
+        "The model does not explain the data: the residual is far above what the noise "
+        "explains, or it is not white (structure the model misses). Check the channels "
+        "(swapped, shifted or mislabelled signals), the model structure (e.g. "
+        "`symmetric=True` on a non-symmetric system) and the stated noise level; the "
+        "thresholds are set with `checks=jaxvib.FitChecks(...)`."
+    )
+    noise_dominated = (
+        "After removing the stated noise's contribution the normal equations are not "
+        "positive definite: in some direction the stated noise exceeds what the data "
+        "contain. The noise level is overstated, or that direction is not excited."
+    )
 
 
 class IdentificationError(ValueError):

@@ -41,7 +41,7 @@ class Uncertainty(eqx.Module):
       (`"M"`, `"C"`, `"K"` or `"MinvK"`, `"MinvC"`, `"D1"`), `"eigenvalues"` (complex: the
       real part is the standard error of Re(lambda), the imaginary part that of
       Im(lambda)), `"natural_frequencies"` (rad/s), `"damping_ratios"`.
-    - `biased`: True when the estimator is biased under the data's noise (least squares with
+    - `biased`: (a boolean array) True when the estimator is biased under the data's noise (least squares with
       noisy regressors): the standard errors then describe the spread, not the error.
     - `noise_variance`: the noise variance used (per output column for least squares, per
       channel for output error).
@@ -52,7 +52,7 @@ class Uncertainty(eqx.Module):
     parameter_names: tuple[str, ...] = eqx.field(static=True)
     covariance: Float[Array, "p p"]
     std: dict[str, Array]
-    biased: bool = eqx.field(static=True, default=False)
+    biased: Any = eqx.field(default=False, converter=jnp.asarray)
     noise_variance: Any = None
     dof: Any = None
 

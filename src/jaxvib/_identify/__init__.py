@@ -6,3 +6,4 @@ from .base import AbstractIdentifier as AbstractIdentifier, identify as identify
 from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
 from .state_space import StateSpace as StateSpace
+from ._noise import EstimatedNoise as EstimatedNoise, FitChecks as FitChecks

@@ -68,13 +68,41 @@ def fmt_dofs(dofs) -> str:
     return f"{word} {', '.join(str(d) for d in dofs)}"
 
 
+def _inconsistency(st) -> str:
+    parts = [f"Relative residual {float(st['relative_residual']):.3g}"]
+    if np.isfinite(st["residual_ratio"]):
+        parts.append(
+            f"{float(st['residual_ratio']):.3g} times what the given noise explains"
+        )
+    parts.append(
+        f"largest residual autocorrelation {float(st['autocorrelation']):.3g} (white noise "
+        "gives about 3/sqrt(samples))"
+    )
+    return ", ".join(parts) + "."
+
+
+def _noise_floor(st, p: int) -> str:
+    rs = float(st["relative_std"])
+    text = (
+        f"Judged against the noise, only {int(st['statistical_rank'])} of the {p} "
+        f"directions of the regressor are determined (worst relative standard error "
+        f"{'infinite' if not np.isfinite(rs) else f'{rs:.3g}'}, largest noise-to-signal "
+        f"ratio {float(st['noise_to_signal']):.3g}"
+    )
+    lvl = float(st["noise_level"])
+    if np.isfinite(lvl):
+        text += f"; relative noise level estimated from the residual: {lvl:.3g}"
+    return text + ")."
+
+
 def explain_regression(
-    solution, rows, Z, labels, who: str, *, needs_forces: int | None = None
+    solution, rows, Z, labels, who: str, *, needs_forces: int | None = None, noise_dead=()
 ) -> str:
     """The message of `identify(..., throw=True)` for the least-squares identifiers.
 
     `needs_forces`: the number of independent DOF force patterns the method needs (n for
-    configuration space without known mass), or None.
+    configuration space without known mass), or None. `noise_dead`: DOFs (0-based) whose
+    measured response is at the given noise level.
     """
     code = int(np.max(np.asarray(solution.result._value)))
     st = {k: np.asarray(v) for k, v in solution.stats.items()}
@@ -101,6 +129,18 @@ def explain_regression(
         return " ".join(msg)
     if code == RESULTS.nonfinite_data._value:
         return " ".join(msg)
+    if code == RESULTS.inconsistent_fit._value:
+        return " ".join(msg + [_inconsistency(st)])
+    noisy = code in (RESULTS.poorly_determined._value, RESULTS.noise_dominated._value) or (
+        code == RESULTS.dependent_excitations._value
+        and "statistical_rank" in st
+        and int(st["rank"]) >= p
+    )
+    if noisy:
+        msg.append(_noise_floor(st, p))
+        # The directions at the noise floor play the part of the null space below.
+        st = dict(st)
+        st["rank"] = np.asarray(min(int(st["statistical_rank"]), p - 1))
     F = None if rows.f is None else np.asarray(rows.f)
     steady_forces_ok = True
     if F is not None and steady:
@@ -118,7 +158,7 @@ def explain_regression(
             msg.append(
                 f"Force channels {', '.join(str(z + 1) for z in zeros)} are identically zero."
             )
-    if "rank" in st and int(st["rank"]) < p:
+    if "rank" in st and int(st["rank"]) < p and not noisy:
         msg.append(
             f"The regressor has rank {int(st['rank'])} < {p} "
             f"(condition number {_fmt_cond(st['condition_number'])}, {m} samples)."
@@ -133,6 +173,8 @@ def explain_regression(
                 f"known_mass; {given} given."
             )
     dead = unexcited_dofs(rows)
+    if noisy and noise_dead:
+        dead = sorted(set(dead) | set(noise_dead))
     if dead:
         msg.append(
             f"{fmt_dofs(dead)} {'is' if len(dead) == 1 else 'are'} not excited: add excitations "

@@ -2,6 +2,7 @@
 conditioning diagnostics every identifier reports."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
@@ -102,3 +103,172 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     norms = jnp.linalg.norm(F, axis=0)
     s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
     return jnp.sum(s > rcond * s[0])
+
+
+# --- Least squares under noise: compensation, noise floor, covariance --------------------
+
+BISECTION_STEPS = 80
+
+
+class NoisySolution(eqx.Module):
+    r"""Solution of $ZP = U$ with a model of the noise in the columns of $[Z\ U]$.
+
+    `noise_fractions[i]` is the fraction of the regressor's energy that is noise along its
+    i-th principal direction (the generalized eigenvalues of the regressor noise energy
+    against $Z^T W Z$, ascending); `level` is the multiplier of the noise pattern that was
+    used (1 for a given noise model, estimated otherwise). Scaled quantities refer to the
+    unit-norm columns of Z."""
+
+    lstsq: LstsqSolution
+    level: Float[Array, ""]
+    noise_fractions: Float[Array, " p"]
+    residual_gram: Float[Array, "c c"]
+    expected_residual: Float[Array, ""]
+    covariance_scaled: Float[Array, "pc pc"]
+    relative_std: Float[Array, " c"]
+    direction_std: Float[Array, " p"]
+    compensated_residual: Float[Array, "m c"]
+    compensated: bool = eqx.field(static=True)
+
+
+def solve_noisy(
+    Z: Float[Array, "m p"],
+    U: Float[Array, "m c"],
+    w: Float[Array, " m"],
+    noise: Float[Array, "q q"],
+    *,
+    compensate: bool,
+    estimate: bool,
+    rcond: float | None = None,
+) -> NoisySolution:
+    r"""Least squares of $ZP = U$ given the expected noise energy `noise` of the augmented
+    columns $[Z\ U]$ (a (p + c) x (p + c) matrix $N = E[\tilde E^T W \tilde E]$ over the
+    rows, before column scaling).
+
+    With `compensate`, the errors-in-variables bias is removed from the normal equations:
+    $(Z^T W Z - \lambda N_{zz}) P = Z^T W U - \lambda N_{zu}$ (bias-compensated least
+    squares). With `estimate`, $\lambda$ is the root of the trace of the Schur complement of
+    $[Z\ U]^T W [Z\ U] - \lambda N$ (the residual energy equals what noise of level
+    $\lambda$ explains; bias-eliminating least squares), found by bisection below the
+    first $\lambda$ that makes the compensated matrix singular; otherwise $\lambda = 1$.
+
+    Numerics: one QR of the column-scaled $[Z_s\ U]$ and the SVD $R_{11} = U_r S V^T$; the
+    compensated matrix is $V S (I - \lambda H) S V^T$ with
+    $H = S^{-1} V^T N_{zz,s} V S^{-1} = X \Lambda X^T$, so definiteness is read off
+    $\lambda\Lambda_{max} < 1$ and nothing is inverted but S and $(I - \lambda\Lambda)$.
+    """
+    rcond = DEFAULT_RCOND if rcond is None else rcond
+    sw = jnp.sqrt(w)[:, None]
+    Zw, Uw = Z * sw, U * sw
+    m, p = Z.shape
+    c = U.shape[1]
+    norms = jnp.linalg.norm(Zw, axis=0)
+    scale = jnp.where(norms > 0, norms, 1.0)
+    Zs = Zw / scale[None, :]
+    if m > p:
+        R = _linalg.qr_r(jnp.concatenate([Zs, Uw], axis=1))
+        R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
+    else:
+        R11, R12, R22 = Zs, Uw, jnp.zeros((1, c))
+    Ur, s, Vt = _linalg.svd(R11)
+    # Directions below the rank threshold are left out (the rank code reports them).
+    keep = s > rcond * s[0]
+    sinv = jnp.where(keep, 1.0 / jnp.where(keep, s, 1.0), 0.0)
+    Nzz = noise[:p, :p] / (scale[:, None] * scale[None, :])
+    Nzu = noise[:p, p:] / scale[:, None]
+    Nuu = noise[p:, p:]
+    H = sinv[:, None] * (Vt @ Nzz @ Vt.T) * sinv[None, :]
+    Lam, X = _linalg.eigh((H + H.T) / 2)
+    Lam = jnp.clip(Lam, 0.0)
+    beta = X.T @ (Ur.T @ R12)  # X^T S^-1 V^T (Z_s^T W U)
+    gamma = X.T @ (sinv[:, None] * (Vt @ Nzu))
+    Guu = jnp.trace(Uw.T @ Uw)
+
+    ols = jnp.sum(R22**2)  # the plain residual energy, without cancellation
+
+    def schur(lam):
+        # tr(Guu - lam Nuu) - tr(b^T (I - lam Lam)^-1 b), written relative to the plain
+        # residual so that tiny noise levels (1e-8) do not cancel away.
+        d = 1.0 - lam * Lam
+        extra = (
+            lam * Lam * jnp.sum(beta**2, axis=1)
+            - 2 * lam * jnp.sum(beta * gamma, axis=1)
+            + lam**2 * jnp.sum(gamma**2, axis=1)
+        )
+        return ols - lam * jnp.trace(Nuu) - jnp.sum(extra / d)
+
+    lam_max = 1.0 / jnp.where(Lam[-1] > 0, Lam[-1], jnp.finfo(Lam.dtype).tiny)
+    if estimate:
+        hi0 = jnp.minimum(lam_max, 1.0)
+
+        def step(_, lohi):
+            lo, hi = lohi
+            mid = 0.5 * (lo + hi)
+            pos = schur(mid) > 0
+            return jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
+
+        lo, hi = jax.lax.fori_loop(
+            0, BISECTION_STEPS, step, (jnp.zeros(()), hi0 * (1 - 1e-12))
+        )
+        level = jnp.where(schur(jnp.zeros(())) > 0, 0.5 * (lo + hi), 0.0)
+    else:
+        level = jnp.ones(())
+    fractions = level * Lam
+    W = jnp.maximum(jnp.sum(w), 1.0)
+    dof = jnp.maximum(jnp.sum(w) - p, 1.0)
+    # The compensated estimate at this level (the estimate itself with `compensate`, else
+    # only for the diagnosis: how well a consistent estimator could do with these data).
+    d = 1.0 - fractions
+    dinv = jnp.where(d > 0, 1.0 / jnp.where(d > 0, d, 1.0), 0.0)
+    Ps_c = Vt.T @ (sinv[:, None] * (X @ (dinv[:, None] * (beta - level * gamma))))
+    T = Vt.T @ (sinv[:, None] * X)
+    Gc_inv = T @ (dinv[:, None] * T.T)  # V S^-1 X (I - lam Lam)^-1 X^T S^-1 V^T
+    resid_c = Uw - Zs @ Ps_c
+    Sr_c = resid_c.T @ resid_c / dof
+    # cov(P_c, P_c') = Gc^-1 [s_cc' G + g_c g_c'^T / W] Gc^-1, g_c = N_zz P_c - N_zu,c
+    # (first order, Gaussian noise, conditional on the level).
+    G = Vt.T @ ((s**2)[:, None] * Vt)
+    A = Gc_inv @ G @ Gc_inv
+    Bg = Gc_inv @ (level * (Nzz @ Ps_c - Nzu))
+    a_k = jnp.clip(_linalg.eigh((A + A.T) / 2)[0], 0.0)
+    pn2 = jnp.sum(Ps_c**2, axis=0)
+    pn2 = jnp.where(pn2 > 0, pn2, jnp.inf)
+    # Worst-direction relative standard error per output column (an upper bound:
+    # largest eigenvalue of each term).
+    rse = jnp.sqrt((jnp.diag(Sr_c) * a_k[-1] + jnp.sum(Bg**2, axis=0) / W) / pn2)
+    rse = jnp.where(jnp.max(fractions) < 1, rse, jnp.inf)
+    rse_dir = jnp.sqrt(a_k * jnp.max(jnp.diag(Sr_c) / pn2))
+    if compensate:
+        Ps = Ps_c
+        cov = jnp.kron(Sr_c, A) + jnp.einsum("ic,jd->cidj", Bg, Bg).reshape(p * c, p * c) / W
+    else:
+        Ps = Vt.T @ (sinv[:, None] * (Ur.T @ R12))
+        T0 = Vt.T * sinv[None, :]
+        r0 = Uw - Zs @ Ps
+        cov = jnp.kron(r0.T @ r0 / dof, T0 @ T0.T)
+    P = Ps / scale[:, None]
+    resid = Uw - Zs @ Ps
+    Rr = resid.T @ resid
+    expected = level * (
+        jnp.einsum("pc,pq,qc->", Ps_c, Nzz, Ps_c) - 2 * jnp.sum(Ps_c * Nzu) + jnp.trace(Nuu)
+    )
+    lst = LstsqSolution(
+        P=P,
+        singular_values=s,
+        rank=jnp.sum(keep),
+        condition_number=s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny),
+        residual_norm=jnp.sqrt(jnp.trace(Rr)) / jnp.where(Guu > 0, jnp.sqrt(Guu), 1.0),
+        column_norms=norms,
+    )
+    return NoisySolution(
+        lstsq=lst,
+        level=level,
+        noise_fractions=fractions,
+        residual_gram=Rr,
+        expected_residual=expected,
+        covariance_scaled=cov,
+        relative_std=rse,
+        direction_std=rse_dir,
+        compensated_residual=resid_c,
+        compensated=compensate,
+    )

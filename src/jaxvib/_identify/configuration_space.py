@@ -3,9 +3,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
+from .._measure import GaussianNoise
 from .._model import StructuralModel
 from .._solution import Identification
-from . import _lstsq
+from . import _lstsq, _noise
+from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
 from ._regression import finite, symmetric_design, symmetric_unpack
 from ._rows import Rows, as_rows
@@ -31,13 +33,39 @@ class ConfigurationSpace(AbstractIdentifier):
       force channels than DOFs suffice.
     - `rcond`: singular values below `rcond` times the largest (after column scaling) count
       as zero in the rank decision.
+    - `noise`: the noise that is in the data, a [`jaxvib.GaussianNoise`][] (relative or
+      absolute, on the quantities it names), or [`jaxvib.EstimatedNoise`][] (one unknown
+      relative level, estimated). Then the fit is **bias-compensated least squares**: the
+      noise's expected contribution to the normal equations is removed,
+      $(Z^T W Z - N_{zz}) P = Z^T W U - N_{zu}$, where $N$ is the noise energy of the
+      regressor columns (and of the columns that appear on both sides). For relative noise
+      the clean RMS is estimated from the noisy one, $\mathrm{RMS}_{clean}^2 =
+      \mathrm{RMS}_{noisy}^2/(1+\rho^2)$, over the samples used (weight > 0). Compensated
+      normal equations that are not positive definite give `RESULTS.noise_dominated`.
+      `None` (default): plain least squares, whose diagnostics use a relative noise level
+      on x, v, a estimated from the residual.
+    - `checks`: [`jaxvib.FitChecks`][] thresholds of the noise-floor and consistency
+      checks (`poorly_determined`, `inconsistent_fit`).
+
+    Every fit reports `stats["relative_residual"]`, `"residual_ratio"` (residual over what
+    the given noise explains; NaN without a given noise), `"autocorrelation"` (residual
+    whiteness), `"noise_to_signal"` (largest over the regressor's directions),
+    `"statistical_rank"` and `"noise_level"` (estimated relative level; NaN when given),
+    and `uncertainty` (a [`jaxvib.Uncertainty`][]: covariance of the entries of P,
+    standard errors of M, C, K and of the eigenvalues, frequencies and damping ratios;
+    `biased` when plain least squares ran on noisy regressors).
     """
 
     symmetric: bool = eqx.field(static=True, default=False)
     known_mass: jnp.ndarray | None = None
     rcond: float | None = eqx.field(static=True, default=None)
+    noise: GaussianNoise | EstimatedNoise | None = None
+    checks: FitChecks = FitChecks()
 
     def __check_init__(self):
+        _noise.check_noise(self.noise, "ConfigurationSpace")
+        if not isinstance(self.checks, FitChecks):
+            raise TypeError("ConfigurationSpace: `checks` must be a jaxvib.FitChecks(...).")
         if self.known_mass is not None:
             M = as_float(self.known_mass, "known_mass")
             check_square(M, "known_mass")
@@ -79,27 +107,51 @@ class ConfigurationSpace(AbstractIdentifier):
     def fit(self, data) -> Identification:
         rows = as_rows(data)
         n = rows.n
-        Z, U, w, _ = self._regression(rows)
-        sol = _lstsq.solve(Z, U, w, self.rcond)
-        nb = 2 if self.known_mass is not None else 3
-        if self.symmetric:
-            npar = n * (n + 1) // 2
-            mats = [symmetric_unpack(sol.P[b * npar : (b + 1) * npar, 0], n) for b in range(nb)]
-        else:
-            mats = [sol.P[b * n : (b + 1) * n].T for b in range(nb)]
+        names = ("M", "C", "K")
         if self.known_mass is not None:
-            mats = [jnp.asarray(self.known_mass, dtype=jnp.float64)] + mats
-        M, C, K = mats
-        # Identified matrices need not be symmetric or definite (noise, gyroscopic systems).
-        model = StructuralModel(M=M, C=C, K=K, B=rows.B, check=False)
+            names = names[1:]
+        nb = len(names)
+        npar = n * (n + 1) // 2
+
+        def to_mats(P):
+            if self.symmetric:
+                return {
+                    nm: symmetric_unpack(P[b * npar : (b + 1) * npar, 0], n)
+                    for b, nm in enumerate(names)
+                }
+            return {nm: P[b * n : (b + 1) * n].T for b, nm in enumerate(names)}
+
+        def to_model(P):
+            mats = to_mats(P)
+            M = jnp.asarray(self.known_mass, dtype=jnp.float64) if "M" not in mats else mats["M"]
+            # Identified matrices need not be symmetric or definite (noise, gyroscopic
+            # systems).
+            return StructuralModel(M=M, C=mats["C"], K=mats["K"], B=rows.B, check=False)
+
         n_samples = jnp.sum(rows.w > 0)
-        result = _lstsq.result_code(
-            sol,
-            n_samples * (n if self.symmetric else 1),
-            finite(rows.x, rows.v, rows.a, rows.f),
-            _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1],
+        def base_code(sol):
+            forces_ok = _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1]
+            data_ok = finite(rows.x, rows.v, rows.a, rows.f)
+            return _lstsq.result_code(
+                sol, n_samples * (n if self.symmetric else 1), data_ok, forces_ok
+            )
+
+        sol, nf = _noise.fit(self, data, rows, self._regression, base_code)
+        P = sol.P
+        stats = _lstsq.stats(sol, n_samples)
+        nv, dof = nf.stats.pop("_noise_variance"), nf.stats.pop("_dof")
+        stats.update(nf.stats)
+        if self.symmetric:
+            iu = np.triu_indices(n)
+            pnames = [f"{nm}[{i + 1},{j + 1}]" for nm in names for i, j in zip(*iu, strict=True)]
+        else:
+            pnames = [
+                f"{names[k // n]}[{j + 1},{k % n + 1}]" for j in range(P.shape[1]) for k in range(P.shape[0])
+            ]
+        unc = _noise.uncertainty(pnames, P, nf.covariance, nf.biased, to_model, to_mats, nv, dof)
+        return Identification(
+            model=to_model(P), result=nf.result, stats=stats, uncertainty=unc
         )
-        return Identification(model=model, result=result, stats=_lstsq.stats(sol, n_samples))
 
     def explain(self, data, solution):
         rows = as_rows(data)
@@ -112,4 +164,5 @@ class ConfigurationSpace(AbstractIdentifier):
             labels,
             "ConfigurationSpace",
             needs_forces=None if self.known_mass is not None else rows.n,
+            noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
         )

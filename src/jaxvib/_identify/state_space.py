@@ -2,9 +2,11 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .._measure import GaussianNoise
 from .._model import StateSpaceModel
 from .._solution import Identification
-from . import _lstsq
+from . import _lstsq, _noise
+from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
 from ._regression import finite
 from ._rows import Rows, as_rows
@@ -28,11 +30,27 @@ class StateSpace(AbstractIdentifier):
     frequency sines never suffice there (the rigid-body motion follows the inputs); use
     [`jaxvib.identifiability`][] to plan.
 
-    **Arguments:** `rcond` (rank threshold relative to the largest singular value after
-    column scaling).
+    **Arguments:**
+
+    - `rcond`: rank threshold relative to the largest singular value after column scaling.
+    - `noise`: the noise in the data ([`jaxvib.GaussianNoise`][], or
+      [`jaxvib.EstimatedNoise`][] for an unknown relative level): bias-compensated least
+      squares, as in [`jaxvib.ConfigurationSpace`][] (here x, v and, with noise on `f`, the
+      forces are the noisy regressors; the noise on `a` enters the residual only).
+    - `checks`: [`jaxvib.FitChecks`][] thresholds (`poorly_determined`, `inconsistent_fit`).
+
+    Stats and `uncertainty` as for `ConfigurationSpace` (standard errors of M^-1 K, M^-1 C,
+    D1 and of the eigenvalues, frequencies and damping ratios).
     """
 
     rcond: float | None = eqx.field(static=True, default=None)
+    noise: GaussianNoise | EstimatedNoise | None = None
+    checks: FitChecks = FitChecks()
+
+    def __check_init__(self):
+        _noise.check_noise(self.noise, "StateSpace")
+        if not isinstance(self.checks, FitChecks):
+            raise TypeError("StateSpace: `checks` must be a jaxvib.FitChecks(...).")
 
     def _regression(self, rows: Rows):
         for q in ("x", "v", "a"):
@@ -52,21 +70,47 @@ class StateSpace(AbstractIdentifier):
     def fit(self, data) -> Identification:
         rows = as_rows(data)
         n = rows.n
-        Z, U, w, _ = self._regression(rows)
-        sol = _lstsq.solve(Z, U, w, self.rcond)
-        P = sol.P
         r = 0 if rows.f is None else rows.f.shape[1]
-        D1 = P[2 * n :].T if r else jnp.zeros((n, 0))
-        model = StateSpaceModel(MinvK=-P[:n].T, MinvC=-P[n : 2 * n].T, D1=D1)
+
+        def to_mats(P):
+            D1 = P[2 * n :].T if r else jnp.zeros((n, 0))
+            return {"MinvK": -P[:n].T, "MinvC": -P[n : 2 * n].T, "D1": D1}
+
+        def to_model(P):
+            return StateSpaceModel(**to_mats(P))
+
         n_samples = jnp.sum(rows.w > 0)
-        forces_ok = None if rows.f is None else _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
-        result = _lstsq.result_code(
-            sol, n_samples, finite(rows.x, rows.v, rows.a, rows.f), forces_ok
+
+        def base_code(sol):
+            forces_ok = (
+                None if rows.f is None else _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
+            )
+            return _lstsq.result_code(
+                sol, n_samples, finite(rows.x, rows.v, rows.a, rows.f), forces_ok
+            )
+
+        sol, nf = _noise.fit(self, data, rows, self._regression, base_code)
+        stats = _lstsq.stats(sol, n_samples)
+        nv, dof = nf.stats.pop("_noise_variance"), nf.stats.pop("_dof")
+        stats.update(nf.stats)
+        row_names = (
+            [("MinvK", k) for k in range(n)]
+            + [("MinvC", k) for k in range(n)]
+            + [("D1", k) for k in range(r)]
         )
-        return Identification(model=model, result=result, stats=_lstsq.stats(sol, n_samples))
+        pnames = [f"{nm}[{j + 1},{k + 1}]" for j in range(n) for nm, k in row_names]
+        unc = _noise.uncertainty(pnames, sol.P, nf.covariance, nf.biased, to_model, to_mats, nv, dof)
+        return Identification(model=to_model(sol.P), result=nf.result, stats=stats, uncertainty=unc)
 
     def explain(self, data, solution):
         rows = as_rows(data)
         Z, _, w, labels = self._regression(rows)
         Zw = np.asarray(Z) * np.sqrt(np.asarray(w))[:, None]
-        return explain_regression(solution, rows, Zw, labels, "StateSpace")
+        return explain_regression(
+            solution,
+            rows,
+            Zw,
+            labels,
+            "StateSpace",
+            noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
+        )

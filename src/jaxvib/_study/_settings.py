@@ -131,15 +131,26 @@ def stack(record: TimeRecord, lay) -> jax.Array:
     return jnp.concatenate([getattr(record, q) for q, _ in lay], axis=1)
 
 
-def unstack(Y: jax.Array, lay, B) -> TimeRecord:
+def unstack(Y: jax.Array, lay, B, total=None) -> TimeRecord:
     """A record whose rows are the rows of Y (a square root of a Gram matrix): every
     least-squares identifier that is linear in the rows gives the same estimate from it as
-    from any record with the same Gram matrix."""
+    from any record with the same Gram matrix.
+
+    `total`: the total weight (number of samples) of the record Y stands for. The rows then
+    carry equal weights summing to it (rows divided by the square root of their weight, so
+    the weighted Gram matrix is unchanged): identifiers that need the sample count (noise
+    compensation with absolute noise, standard errors) see the original one."""
+    if total is not None:
+        wt = jnp.asarray(total, dtype=jnp.float64) / Y.shape[0]
+        Y = Y / jnp.sqrt(wt)
+        weights = jnp.full((Y.shape[0],), wt)
+    else:
+        weights = None
     parts, start = {}, 0
     for q, w in lay:
         parts[q] = Y[:, start : start + w]
         start += w
-    return TimeRecord(t=jnp.arange(Y.shape[0], dtype=jnp.float64), B=B, **parts)
+    return TimeRecord(t=jnp.arange(Y.shape[0], dtype=jnp.float64), B=B, weights=weights, **parts)
 
 
 def truth_matrices(identifier: AbstractIdentifier, model: StructuralModel) -> dict:

@@ -18,6 +18,7 @@ r"""One Monte Carlo trial, three ways to draw it, and the sharded, vmapped chunk
   identifier runs unchanged on the rows of Y.
 """
 
+import dataclasses
 import functools
 
 import equinox as eqx
@@ -91,20 +92,35 @@ def _data(point: Point, method: str, key):
     keys = [key] if len(point.records) == 1 else list(jax.random.split(key, len(point.records)))
     if method == "wishart":
         recs = [
-            unstack(wishart_root(c, k), c.layout, c.B)
+            unstack(wishart_root(c, k), c.layout, c.B, c.rows)
             for c, k in zip(point.compressed, keys, strict=True)
         ]
     else:
         recs = [point.noise(r, key=k) for r, k in zip(point.records, keys, strict=True)]
         if method == "gram":
-            recs = [unstack(gram_root(r), layout(r), r.B) for r in recs]
+            recs = [unstack(gram_root(r), layout(r), r.B, _total(r)) for r in recs]
     return recs[0] if len(recs) == 1 else recs
+
+
+def _total(record):
+    return record.m if record.weights is None else jnp.sum(record.weights)
+
+
+def _without_time_order(identifier):
+    """The identifier for compressed rows, which have no time order: the residual
+    whiteness test (FitChecks.lags) is switched off; every other check depends on the
+    Gram matrix only."""
+    checks = getattr(identifier, "checks", None)
+    if checks is None or checks.lags == 0:
+        return identifier
+    return eqx.tree_at(lambda i: i.checks, identifier, dataclasses.replace(checks, lags=0))
 
 
 def trial(point: Point, method: str, key) -> dict:
     """Identify one noisy draw; never raises (throw=False): failures are result codes."""
     data = _data(point, method, key)
-    sol = identify(data, point.identifier, throw=False)
+    identifier = point.identifier if method == "explicit" else _without_time_order(point.identifier)
+    sol = identify(data, identifier, throw=False)
     result = sol.result
     if method != "explicit":
         # Compressed records have few rows; the sample count that matters is the original.

@@ -1,0 +1,323 @@
+r"""Least squares under measurement noise, shared by `ConfigurationSpace` and `StateSpace`:
+the noise model of the data, bias compensation, the noise floor (statistical
+identifiability), fit consistency and the covariance of the estimate.
+
+Every quantity here depends on the data only through the weighted Gram matrix of the raw
+columns [x v a f] and the total weight (except the residual whiteness, which needs the
+time order and is skipped where the rows are not time samples), so the Monte Carlo fast
+paths stay exact.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._measure import GaussianNoise
+from .._record import SteadyStateRecord, TimeRecord
+from .._solution import RESULTS
+from .._uncertainty import Uncertainty, modal_std
+from . import _lstsq
+from ._rows import Rows, as_rows
+
+_RAW = ("x", "v", "a", "f")
+
+
+class EstimatedNoise(eqx.Module):
+    r"""Noise of unknown level in the data: white Gaussian noise of one relative level
+    $\rho$ (standard deviation $\rho$ times each channel's clean RMS, as
+    `GaussianNoise(relative=rho, on=on)` adds) on the quantities in `on`.
+
+    Given as `ConfigurationSpace(noise=EstimatedNoise())` or `StateSpace(noise=...)`, the
+    level is estimated from the data by bias-eliminating least squares: $\rho$ is the level
+    at which the residual energy of the bias-compensated fit equals the energy the noise
+    explains (the root of the trace of the Schur complement of
+    $[Z\ U]^T W [Z\ U] - \lambda N$, a monotone function of $\lambda = \rho^2/(1+\rho^2)$,
+    found by bisection), and the fit is compensated with it. The estimate is reported as
+    `stats["noise_level"]`. It assumes the model structure is right; a wrong structure
+    inflates the estimated level.
+
+    With repeated records of one test, the noise level can also be measured directly
+    (the spread between the records) and given as `GaussianNoise(absolute=...)`.
+    """
+
+    on: tuple[str, ...] = eqx.field(static=True, default=("x", "v", "a"))
+
+    def __check_init__(self):
+        on = (self.on,) if isinstance(self.on, str) else tuple(self.on)
+        bad = [q for q in on if q not in _RAW]
+        if bad or not on:
+            raise ValueError(f"`on` must name some of {_RAW}, got {self.on!r}.")
+
+
+class FitChecks(eqx.Module):
+    r"""Thresholds of the statistical checks of the least-squares identifiers (documented
+    and settable; `float("inf")` or `lags=0` switches a check off).
+
+    - `max_relative_std` (default 1): statistical identifiability. The covariance of the
+      bias-compensated estimate (at the given noise, or at the level estimated from the
+      residual) gives, per output column of $ZP = U$, the standard error along the worst
+      direction of the (column-scaled) parameters relative to their norm. Above this the
+      data do not determine that direction (its error would be as large as the estimate):
+      `RESULTS.poorly_determined`, explained like a rank deficiency. A rank deficiency
+      hidden by noise gives values far above 1; informative noisy data (1 % noise on a
+      well-excited chain) give about 0.01-0.1 even where plain least squares is visibly
+      biased. `stats["noise_to_signal"]` reports the largest noise-to-signal amplitude ratio
+      over the regressor's directions beside it.
+    - `max_residual_ratio` (default 3): with a given noise model, a residual norm more than
+      this multiple of what the noise explains is `RESULTS.inconsistent_fit`.
+    - `max_relative_residual` (default 0.9): without a known level (plain least squares or
+      `EstimatedNoise`), a relative residual $\|U - ZP\|/\|U\|$ above this (the model
+      explains less than 19 % of the data's energy, e.g. unrelated channels) is
+      `RESULTS.inconsistent_fit`.
+    - `max_autocorrelation` (default 0.5) and `lags` (default 10): residual whiteness on
+      time records: the largest |normalized autocorrelation| of the (compensated) residual over lags
+      1..`lags` (every output column); above `max_autocorrelation` the residual has
+      structure the model misses: `RESULTS.inconsistent_fit`. White noise gives about
+      $3/\sqrt{m}$. Skipped when the relative residual is below `whiteness_floor` (default
+      1e-6: exact data, whose round-off residual is not white), on steady-state rows, and
+      on the compressed rows of the Monte Carlo gram and Wishart paths.
+    """
+
+    max_relative_std: float = 1.0
+    max_residual_ratio: float = 3.0
+    max_relative_residual: float = 0.9
+    max_autocorrelation: float = 0.5
+    lags: int = eqx.field(static=True, default=10)
+    whiteness_floor: float = 1e-6
+
+    def __check_init__(self):
+        for name in (
+            "max_relative_std",
+            "max_residual_ratio",
+            "max_relative_residual",
+            "max_autocorrelation",
+            "whiteness_floor",
+        ):
+            v = getattr(self, name)
+            if isinstance(v, int | float) and not v > 0:
+                raise ValueError(f"FitChecks: `{name}` must be positive, got {v!r}.")
+        if not isinstance(self.lags, int | np.integer) or self.lags < 0:
+            raise ValueError(f"FitChecks: `lags` must be a non-negative integer, got {self.lags!r}.")
+
+
+def check_noise(noise, who: str):
+    if noise is not None and not isinstance(noise, GaussianNoise | EstimatedNoise):
+        raise TypeError(
+            f"{who}: `noise` must be jaxvib.GaussianNoise(...) (the noise that is in the data), "
+            f"jaxvib.EstimatedNoise() (unknown level, estimated) or None, got "
+            f"{type(noise).__name__}."
+        )
+
+
+def _records(data) -> list:
+    if isinstance(data, TimeRecord | SteadyStateRecord):
+        return [data]
+    return list(data)
+
+
+def raw_energies(data, rows: Rows, noise) -> jax.Array:
+    """Expected noise energy sum_i w_i sigma_k^2 of each raw channel k of [x v a f] (absent
+    quantities left out), summed over the records; for `EstimatedNoise` (and plain least
+    squares) the energy at relative level lambda = 1, i.e. sum_i w_i q_k^2."""
+    recs = _records(data)
+    on = ("x", "v", "a") if noise is None else noise.on
+    if isinstance(noise, GaussianNoise) and any(isinstance(r, SteadyStateRecord) for r in recs):
+        raise ValueError(
+            "`noise=GaussianNoise(...)` describes noise on time samples; for a "
+            "SteadyStateRecord (harmonic amplitudes) leave `noise=None`."
+        )
+    parts = []
+    for q in _RAW:
+        if getattr(rows, q) is None:
+            continue
+        if q not in on:
+            parts.append(jnp.zeros(getattr(rows, q).shape[1]))
+            continue
+        if isinstance(noise, GaussianNoise):
+            tot = 0.0
+            for rec in recs:
+                r1 = as_rows(rec)
+                val, w = getattr(r1, q), r1.w
+                if noise.relative is not None:
+                    rel2 = jnp.asarray(noise.relative, jnp.float64) ** 2
+                    # sigma^2 = rel^2 RMS_clean^2 and RMS_noisy^2 = (1 + rel^2) RMS_clean^2.
+                    tot = tot + rel2 / (1 + rel2) * jnp.sum(w[:, None] * val**2, axis=0)
+                else:
+                    sig = jnp.broadcast_to(jnp.asarray(noise.absolute, jnp.float64), val.shape[1:])
+                    tot = tot + jnp.sum(w) * sig**2
+            parts.append(tot)
+        else:
+            parts.append(jnp.sum(rows.w[:, None] * getattr(rows, q) ** 2, axis=0))
+    return jnp.concatenate(parts)
+
+
+def augmented_noise(regression, rows: Rows, energies: jax.Array) -> jax.Array:
+    """Noise energy matrix of the augmented regression [Z U]: the regression is linear in
+    the raw channels of each sample, so with independent channels
+    N = sum_k e_k L(u_k)^T L(u_k), L(u_k) the rows one sample with raw unit vector u_k
+    contributes."""
+    sizes = [getattr(rows, q).shape[1] for q in _RAW if getattr(rows, q) is not None]
+    q = int(sum(sizes))
+    eye = jnp.eye(q)
+    parts, start = {}, 0
+    for nm in _RAW:
+        if getattr(rows, nm) is None:
+            parts[nm] = None
+            continue
+        k = getattr(rows, nm).shape[1]
+        parts[nm] = eye[:, start : start + k]
+        start += k
+    unit = Rows(**parts, B=rows.B, w=jnp.ones(q), steady=rows.steady)
+    Z1, U1, _, _ = regression(unit)
+    A = jnp.concatenate([Z1, U1], axis=1)
+    A = A.reshape(q, A.shape[0] // q, A.shape[1])
+    return jnp.einsum("k,kip,kiq->pq", energies, A, A)
+
+
+def autocorrelation(resid: jax.Array, n_samples_axis: int, lags: int) -> jax.Array:
+    """Largest |normalized autocorrelation| over lags 1..lags of the residual columns
+    (rows are time samples, in order)."""
+    r = resid.reshape(n_samples_axis, -1)
+    e = jnp.sum(r**2, axis=0)
+    big = e > 1e-6 * jnp.max(e)
+    out = jnp.zeros(())
+    for k in range(1, min(lags, n_samples_axis - 1) + 1):
+        rho = jnp.sum(r[k:] * r[:-k], axis=0) / jnp.where(big, e, 1.0)
+        out = jnp.maximum(out, jnp.max(jnp.where(big, jnp.abs(rho), 0.0)))
+    return out
+
+
+class NoisyFit(eqx.Module):
+    P: jax.Array
+    result: RESULTS
+    stats: dict
+    covariance: jax.Array
+    biased: jax.Array
+
+
+def fit(identifier, data, rows: Rows, regression, base_code):
+    """The shared noisy least-squares fit: estimate, result code, stats, covariance of vec(P)
+    (columns of P stacked). `base_code(lstsq_solution)` gives the exact-data codes (rank,
+    samples, finiteness), which take precedence."""
+    noise = identifier.noise
+    checks = identifier.checks
+    Z, U, w, _ = regression(rows)
+    energies = raw_energies(data, rows, noise)
+    N = augmented_noise(regression, rows, energies)
+    known = isinstance(noise, GaussianNoise)
+    sol = _lstsq.solve_noisy(
+        Z, U, w, N, compensate=noise is not None, estimate=not known, rcond=identifier.rcond
+    )
+    lst = sol.lstsq
+    base_result = base_code(lst)
+    keep = lst.singular_values > (
+        _lstsq.DEFAULT_RCOND if identifier.rcond is None else identifier.rcond
+    ) * lst.singular_values[0]
+    phi = jnp.where(keep, sol.noise_fractions, 0.0)
+    eta = jnp.sqrt(phi / jnp.where(phi < 1, 1 - phi, jnp.finfo(phi.dtype).tiny))
+    eta_max = jnp.max(jnp.where(phi < 1, eta, jnp.inf))
+    rse = jnp.max(sol.relative_std)
+    poor_dirs = jnp.sum(keep & (sol.direction_std > checks.max_relative_std))
+    n_keep = jnp.sum(keep)
+    poorly = rse > checks.max_relative_std
+    stat_rank = jnp.where(poorly, jnp.minimum(n_keep - poor_dirs, n_keep - 1), n_keep)
+    rel = lst.residual_norm
+    resid_energy = jnp.trace(sol.residual_gram)
+    ratio = jnp.sqrt(resid_energy / jnp.where(sol.expected_residual > 0, sol.expected_residual, jnp.inf))
+    if known:
+        inconsistent = ratio > checks.max_residual_ratio
+    else:
+        inconsistent = rel > checks.max_relative_residual
+    if checks.lags > 0 and not rows.steady:
+        # Whiteness of the compensated residual: the plain least-squares residual on noisy
+        # regressors carries the estimator's own bias, which is structured.
+        ac = autocorrelation(sol.compensated_residual, rows.m, checks.lags)
+        ac = jnp.where(rel > checks.whiteness_floor, ac, 0.0)
+        inconsistent = inconsistent | (ac > checks.max_autocorrelation)
+    else:
+        ac = jnp.zeros(())
+    forces_ok = None
+    if rows.f is not None:
+        forces_ok = _lstsq.force_rank(rows.f, rows.w, identifier.rcond) == rows.f.shape[1]
+    poor = RESULTS.poorly_determined
+    if forces_ok is not None:
+        poor = RESULTS.where(forces_ok, poor, RESULTS.dependent_excitations)
+    res = RESULTS.where(poorly, poor, RESULTS.successful)
+    if noise is not None:
+        res = RESULTS.where(
+            jnp.max(sol.noise_fractions) < 1, res, RESULTS.noise_dominated
+        )
+    res = RESULTS.where(inconsistent, RESULTS.inconsistent_fit, res)
+    res = RESULTS.where(base_result == RESULTS.successful, res, base_result)
+    # lambda = rho^2 / (1 + rho^2) on the relative pattern.
+    level = jnp.where(known, jnp.nan, jnp.sqrt(sol.level / jnp.maximum(1 - sol.level, 1e-300)))
+    stats = {
+        "relative_residual": rel,
+        "residual_ratio": jnp.where(known, ratio, jnp.nan),
+        "autocorrelation": ac,
+        "noise_to_signal": eta_max,
+        "relative_std": rse,
+        "statistical_rank": stat_rank,
+        "noise_level": level,
+    }
+    scale = jnp.where(lst.column_norms > 0, lst.column_norms, 1.0)
+    c = U.shape[1]
+    s_vec = jnp.tile(scale, c)
+    cov = sol.covariance_scaled / (s_vec[:, None] * s_vec[None, :])
+    # Plain least squares on noisy regressors is biased (errors in variables); "noisy"
+    # means the level estimated from the residual is above 1e-7 (round-off and
+    # simulation error stay below).
+    biased = jnp.asarray(False) if noise is not None else level > 1e-7
+    c_dof = jnp.maximum(jnp.sum(w) - Z.shape[1], 1.0)
+    stats["_noise_variance"] = jnp.diag(sol.residual_gram) / c_dof
+    stats["_dof"] = c_dof
+    return lst, NoisyFit(P=lst.P, result=res, stats=stats, covariance=cov, biased=biased)
+
+
+def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_variance, dof):
+    """The `Uncertainty` of a least-squares estimate: entries' standard errors (through
+    `to_matrices(P)`: name -> matrix) and modal standard errors (through `to_model(P)`)."""
+    shape = P.shape
+    theta = P.T.reshape(-1)
+
+    def unvec(t):
+        return t.reshape(shape[1], shape[0]).T
+
+    std = dict(to_matrices_std(to_matrices, unvec, theta, cov))
+    std.update(modal_std(lambda t: to_model(unvec(t)), theta, cov))
+    return Uncertainty(
+        parameter_names=tuple(names),
+        covariance=cov,
+        std=std,
+        biased=biased,
+        noise_variance=noise_variance,
+        dof=dof,
+    )
+
+
+def to_matrices_std(to_matrices, unvec, theta, cov):
+    # Entries are linear in theta: std from the diagonal, mapped like the estimate.
+    sd = jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))
+    mats = to_matrices(unvec(sd))
+    return {k: jnp.abs(v) for k, v in mats.items()}
+
+
+def dofs_at_noise_level(data, rows: Rows, noise, factor: float = 2.0) -> list[int]:
+    """DOFs (0-based) whose every measured response channel carries at most `factor` times
+    the energy of the given noise alone (concrete; for the explanation)."""
+    if not isinstance(noise, GaussianNoise):
+        return []
+    e = np.asarray(raw_energies(data, rows, noise))
+    out, start, n = None, 0, rows.n
+    for q in _RAW:
+        val = getattr(rows, q)
+        if val is None:
+            continue
+        k = val.shape[1]
+        if q != "f":
+            tot = np.sum(np.asarray(rows.w)[:, None] * np.asarray(val) ** 2, axis=0)
+            low = (e[start : start + k] > 0) & (tot <= factor * e[start : start + k])
+            out = low if out is None else out & low
+        start += k
+    return [] if out is None else [int(i) for i in np.flatnonzero(out)][:n]
