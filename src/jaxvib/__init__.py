@@ -30,6 +30,7 @@ from ._identify import (  # noqa: E402
     ConfigurationSpace as ConfigurationSpace,
     EstimatedNoise as EstimatedNoise,
     FitChecks as FitChecks,
+    FreeForced as FreeForced,
     Identifiability as Identifiability,
     StateSpace as StateSpace,
     identifiability as identifiability,
@@ -73,7 +74,6 @@ from ._study import (  # noqa: E402
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402
     DampedModes as DampedModes,
-    FreeForced as FreeForced,
     ModalFit as ModalFit,
     berman_update as berman_update,
     era as era,

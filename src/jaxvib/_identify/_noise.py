@@ -17,10 +17,21 @@ from .._measure import GaussianNoise
 from .._record import SteadyStateRecord, TimeRecord
 from .._solution import RESULTS
 from .._uncertainty import Uncertainty, modal_std
-from . import _lstsq
+from .. import _lstsq
 from ._rows import Rows, as_rows
 
 _RAW = ("x", "v", "a", "f")
+
+# Stats every noisy least-squares fit reports (beside `_lstsq.STATS_KEYS`).
+STATS_KEYS = (
+    "relative_residual",
+    "residual_ratio",
+    "autocorrelation",
+    "noise_to_signal",
+    "relative_std",
+    "statistical_rank",
+    "noise_level",
+)
 
 
 class EstimatedNoise(eqx.Module):

@@ -1,15 +1,20 @@
+import math
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _lstsq
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
-from .._measure import GaussianNoise
+from .._lstsq import finite
 from .._model import StructuralModel
 from .._solution import Identification
-from . import _lstsq, _noise
+from .._measure import GaussianNoise
+from . import _noise
 from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
-from ._regression import finite, symmetric_design, symmetric_unpack
+from ._regression import symmetric_design, symmetric_unpack
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
 
@@ -61,6 +66,24 @@ class ConfigurationSpace(AbstractIdentifier):
     rcond: float | None = eqx.field(static=True, default=None)
     noise: GaussianNoise | EstimatedNoise | None = None
     checks: FitChecks = FitChecks()
+
+    cli_name: ClassVar[str] = "configuration-space"
+    cli_requires: ClassVar[tuple[str, ...]] = ("x", "v", "a", "f")
+    gram_sufficient: ClassVar[bool] = True
+    stats_keys: ClassVar[tuple[str, ...]] = _lstsq.STATS_KEYS + _noise.STATS_KEYS
+
+    def truth(self, model):
+        return {"M": model.M, "C": model.C, "K": model.K}
+
+    def estimates(self, solution):
+        m = solution.model
+        return {"M": m.M, "C": m.C, "K": m.K}
+
+    def min_samples(self, n: int, r: int) -> int:
+        blocks = 2 if self.known_mass is not None else 3
+        if self.symmetric:  # n equations per sample, n(n+1)/2 unknowns per matrix
+            return math.ceil(blocks * (n * (n + 1) // 2) / n)
+        return blocks * n
 
     def __check_init__(self):
         _noise.check_noise(self.noise, "ConfigurationSpace")

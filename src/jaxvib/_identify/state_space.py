@@ -1,14 +1,17 @@
+from typing import ClassVar
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from .._measure import GaussianNoise
+from .. import _lstsq
+from .._lstsq import finite
 from .._model import StateSpaceModel
 from .._solution import Identification
-from . import _lstsq, _noise
+from .._measure import GaussianNoise
+from . import _noise
 from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
-from ._regression import finite
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
 
@@ -51,6 +54,22 @@ class StateSpace(AbstractIdentifier):
         _noise.check_noise(self.noise, "StateSpace")
         if not isinstance(self.checks, FitChecks):
             raise TypeError("StateSpace: `checks` must be a jaxvib.FitChecks(...).")
+
+    cli_name: ClassVar[str] = "state-space"
+    cli_requires: ClassVar[tuple[str, ...]] = ("x", "v", "a", "f")
+    gram_sufficient: ClassVar[bool] = True
+    stats_keys: ClassVar[tuple[str, ...]] = _lstsq.STATS_KEYS + _noise.STATS_KEYS
+
+    def truth(self, model):
+        ss = StateSpaceModel.from_structural(model)
+        return {"MinvK": ss.MinvK, "MinvC": ss.MinvC, "D1": ss.D1}
+
+    def estimates(self, solution):
+        m = solution.model
+        return {"MinvK": m.MinvK, "MinvC": m.MinvC, "D1": m.D1}
+
+    def min_samples(self, n: int, r: int) -> int:
+        return 2 * n + r
 
     def _regression(self, rows: Rows):
         for q in ("x", "v", "a"):
