@@ -225,7 +225,10 @@ def _reduced_frequencies(name, kind):
     phases = np.random.default_rng(0).uniform(0, 2 * np.pi, 4)
     exc = (jv.Harmonic if kind == "harmonic" else jv.BangBang)(jnp.ones(4), drive, phases)
     rec = simulate_zoh(with_forces(model, dofs), exc, ts).select(dofs)
-    sol = jv.identify(rec, jv.ConfigurationSpace())
+    # A 4th-order model of a higher-order structure does not explain the data (structured
+    # residual): reported as inconsistent_fit, the estimate still returned.
+    sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
+    assert int(sol.result._value) in (0, jv.RESULTS.inconsistent_fit._value)
     assert sol.model.M.shape == (4, 4)
     M, C, K = (np.asarray(getattr(sol.model, k)) for k in "MCK")
     A = np.block([[np.zeros((4, 4)), np.eye(4)], [-np.linalg.solve(M, K), -np.linalg.solve(M, C)]])

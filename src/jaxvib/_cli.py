@@ -44,7 +44,10 @@ def _jsonable(k, v):
         return {"real": v.real.tolist(), "imag": v.imag.tolist()}
     if v.ndim:
         return v.tolist()
-    return int(v) if k == "rank" or np.issubdtype(v.dtype, np.integer) else float(v)
+    if k == "rank" or np.issubdtype(v.dtype, np.integer):
+        return int(v)
+    # NaN means "not applicable" (e.g. residual_ratio without a given noise): JSON null.
+    return float(v) if np.isfinite(v) else None
 
 
 def _make_identifier(cls, args):
@@ -62,7 +65,57 @@ def _make_identifier(cls, args):
                 "--symmetric applies only to --method " + " / --method ".join(which) + "."
             )
         options["symmetric"] = True
+    noise = _noise_option(args)
+    if noise is not None:
+        if "noise" not in {f.name for f in dataclasses.fields(cls)}:
+            which = [
+                name
+                for name, c in _methods().items()
+                if "noise" in {f.name for f in dataclasses.fields(c)}
+            ]
+            raise ValueError(
+                "--noise-relative / --noise-absolute / --noise-estimate apply only to --method "
+                + " / --method ".join(which)
+                + "."
+            )
+        options["noise"] = noise
     return cls(**options)
+
+
+def _noise_option(args):
+    """The `noise=` of the bias-compensated least squares from the --noise-* flags."""
+    from . import EstimatedNoise, GaussianNoise
+
+    given = [
+        f
+        for f, v in (
+            ("--noise-relative", args.noise_relative),
+            ("--noise-absolute", args.noise_absolute),
+            ("--noise-estimate", args.noise_estimate or None),
+        )
+        if v is not None
+    ]
+    if len(given) > 1:
+        raise ValueError(f"give at most one of {', '.join(given)}.")
+    on = tuple(q.strip() for q in args.noise_on.split(",") if q.strip())
+    if args.noise_relative is not None:
+        return GaussianNoise(relative=args.noise_relative, on=on)
+    if args.noise_absolute is not None:
+        return GaussianNoise(absolute=args.noise_absolute, on=on)
+    if args.noise_estimate:
+        return EstimatedNoise(on=on)
+    return None
+
+
+def identifier_noise(identifier):
+    noise = getattr(identifier, "noise", None)
+    if noise is None:
+        return None
+    d = {"model": type(noise).__name__, "on": list(noise.on)}
+    for k in ("relative", "absolute"):
+        if getattr(noise, k, None) is not None:
+            d[k] = float(getattr(noise, k))
+    return d
 
 
 def _cmd_identify(args) -> int:
@@ -97,6 +150,15 @@ def _cmd_identify(args) -> int:
         f"jaxvib identify {args.file} --method {args.method}"
         + (f" --forced {args.forced}" if args.forced else "")
         + (" --symmetric" if args.symmetric else "")
+        + (
+            f" --noise-relative {args.noise_relative}"
+            if args.noise_relative is not None
+            else f" --noise-absolute {args.noise_absolute}"
+            if args.noise_absolute is not None
+            else " --noise-estimate"
+            if args.noise_estimate
+            else ""
+        )
     )
     parts = ["result: successful"]
     if "rank" in stats and "unknowns" in stats:
@@ -116,6 +178,16 @@ def _cmd_identify(args) -> int:
         print(f"  {z.real:+.8e} {z.imag:+.8e}j")
     w = np.asarray(model.natural_frequencies())
     print("natural frequencies (rad/s): " + " ".join(f"{x:.6f}" for x in w))
+    errors = None
+    if sol.uncertainty is not None:
+        unc = sol.uncertainty
+        errors = {k: _jsonable(k, v) for k, v in unc.std.items()}
+        flag = " (biased: plain least squares on noisy regressors)" if bool(unc.biased) else ""
+        sw = np.asarray(unc.std["natural_frequencies"])
+        print(
+            f"standard errors{flag}: natural frequencies (rad/s) "
+            + " ".join(f"{x:.3g}" for x in sw)
+        )
     ics = None
     if sol.initial_conditions is not None:
         ics = [np.asarray(q).tolist() for q in sol.initial_conditions]
@@ -132,6 +204,11 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "noise": None if identifier_noise(identifier) is None else identifier_noise(identifier),
+            "standard_errors": errors,
+            "standard_errors_biased": None
+            if sol.uncertainty is None
+            else bool(sol.uncertainty.biased),
         }
         if args.forced:
             out["forced"] = str(args.forced)
@@ -174,6 +251,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--symmetric", action="store_true", help="constrain M, C, K symmetric (configuration space)"
+    )
+    p.add_argument(
+        "--noise-relative",
+        type=float,
+        metavar="REL",
+        help="bias-compensated least squares: the data carry white noise of REL times each "
+        "channel's RMS (e.g. 0.01) on the --noise-on quantities",
+    )
+    p.add_argument(
+        "--noise-absolute",
+        type=float,
+        metavar="SIGMA",
+        help="bias-compensated least squares with noise of standard deviation SIGMA",
+    )
+    p.add_argument(
+        "--noise-estimate",
+        action="store_true",
+        help="bias-compensated least squares with one relative noise level estimated from "
+        "the data (reported as noise_level)",
+    )
+    p.add_argument(
+        "--noise-on",
+        default="x,v,a",
+        metavar="Q,...",
+        help="the noisy quantities for the --noise-* flags (default x,v,a)",
     )
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON to OUT")
     p.set_defaults(func=_cmd_identify)

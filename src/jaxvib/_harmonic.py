@@ -173,7 +173,7 @@ def _quantity(kind: str) -> str:
     raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
 
 
-def _one(record: TimeRecord, omega, kind, settle, detrend) -> HarmonicAmplitudes:
+def _one(record: TimeRecord, omega, kind, settle, detrend, max_residual) -> HarmonicAmplitudes:
     q = _quantity(kind)
     Y = getattr(record, q)
     t = record.t
@@ -205,9 +205,17 @@ def _one(record: TimeRecord, omega, kind, settle, detrend) -> HarmonicAmplitudes
     p = Phi.shape[1]
     result = RESULTS.where(sol.rank < p, RESULTS.rank_deficient, RESULTS.successful)
     result = RESULTS.where(n_samples >= p, result, RESULTS.not_enough_samples)
+    residual = rel(err[:, :n], harm[:, :n])
+    # A sine at the wrong frequency (or a record far from steady state) leaves most of the
+    # signal in the residual: its amplitudes must not reach an identification.
+    result = RESULTS.where(
+        (result == RESULTS.successful) & (residual > max_residual),
+        RESULTS.inconsistent_fit,
+        result,
+    )
     result = RESULTS.where(finite(Y, record.f, t), result, RESULTS.nonfinite_data)
     stats = {
-        "residual": rel(err[:, :n], harm[:, :n]),
+        "residual": residual,
         "force_residual": rel(err[:, n:], harm[:, n:]),
         "settle": jnp.asarray(settle, dtype=t.dtype),
         "n_samples": n_samples,
@@ -259,6 +267,7 @@ def harmonic_amplitudes(
     model: AbstractModel | None = None,
     tol: float = DEFAULT_SETTLE_TOL,
     detrend: int | None = 1,
+    max_residual: float = 0.25,
 ) -> HarmonicAmplitudes:
     r"""Steady-state amplitudes (Eq. 23) of sampled records by least-squares projection.
 
@@ -284,6 +293,10 @@ def harmonic_amplitudes(
     - `model`: the (nominal) structure, used only for the default `settle`.
     - `tol`: transient tolerance for the default settling time.
     - `detrend`: degree of the polynomial fitted beside the harmonic (None: none).
+    - `max_residual`: a record whose response residual (`stats["residual"]`, relative to
+      its harmonic part) exceeds this gets `RESULTS.inconsistent_fit` (the sine at
+      `omega` does not describe it: wrong frequency, or far from steady state), and
+      `.record` refuses it. Measurement noise of relative level rho gives about rho.
 
     **Returns:** a [`jaxvib.HarmonicAmplitudes`][]; `.record` is the
     [`jaxvib.SteadyStateRecord`][] for `identify`. Pure JAX: jit-, vmap- and grad-able.
@@ -339,12 +352,14 @@ def harmonic_amplitudes(
         raise ValueError(f"`settle` must be non-negative seconds, got {settle}.")
     if concrete(omega) and concrete(record.t) and concrete(settle):
         _check_sampling(np.asarray(record.t), np.asarray(omega), np.asarray(settle))
-    return _fit(record, omega, settle, kind, detrend)
+    if not (isinstance(max_residual, int | float) and max_residual > 0):
+        raise ValueError(f"`max_residual` must be a positive number, got {max_residual!r}.")
+    return _fit(record, omega, settle, kind, detrend, jnp.asarray(float(max_residual)))
 
 
 @eqx.filter_jit
-def _fit(record, omega, settle, kind, detrend):
-    fit = lambda rec, w, s: _one(rec, w, kind, s, detrend)
+def _fit(record, omega, settle, kind, detrend, max_residual):
+    fit = lambda rec, w, s: _one(rec, w, kind, s, detrend, max_residual)
     if record.t.ndim == 2:
         return jax.vmap(fit, in_axes=(0, 0, 0 if settle.ndim else None))(record, omega, settle)
     return fit(record, omega, settle)

@@ -187,7 +187,11 @@ def solve_noisy(
         R = _linalg.qr_r(jnp.concatenate([Zs, Uw], axis=1))
         R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
     else:
-        R11, R12, R22 = Zs, Uw, jnp.zeros((1, c))
+        # Fewer rows than unknowns (reported as not_enough_samples): pad to a square
+        # triangle so the SVD below has p singular values (the missing ones are zero).
+        R11 = jnp.concatenate([Zs, jnp.zeros((p - m, p))])
+        R12 = jnp.concatenate([Uw, jnp.zeros((p - m, c))])
+        R22 = jnp.zeros((1, c))
     Ur, s, Vt = _linalg.svd(R11)
     # Directions below the rank threshold are left out (the rank code reports them).
     keep = s > rcond * s[0]

@@ -13,6 +13,7 @@ from ._study import (
     plot_eigenvalue_errors as plot_eigenvalue_errors,
     plot_error_histogram as plot_error_histogram,
     plot_error_vs as plot_error_vs,
+    plot_error_vs_noise as plot_error_vs_noise,
 )
 
 __all__ = [
@@ -20,6 +21,7 @@ __all__ = [
     "plot_eigenvalues",
     "plot_error_histogram",
     "plot_error_vs",
+    "plot_error_vs_noise",
     "plot_frf",
     "plot_modes",
     "plot_record",

@@ -124,3 +124,59 @@ def save_study_figures(sweep: Sweep, out) -> list:
     plt.close(fig)
     written.append(out / "histograms.png")
     return written
+
+
+def plot_error_vs_noise(sweep: Sweep, quantity: str = "K", *, bound=None, ax=None):
+    r"""Root-mean-square relative error of one identified matrix versus the noise level,
+    with a lower bound (the Cramér-Rao bound) drawn as a line.
+
+    The RMS error $\sqrt{\mathrm{mean}(\|\hat X - X\|_F^2)}/\|X\|_F$ over the successful
+    trials is the quantity an efficient estimator's bound applies to (the bound is on the
+    covariance, $\sqrt{\mathrm{tr}\,\mathrm{CRB}_X}/\|X\|_F$).
+
+    **Arguments:** `sweep` from [`jaxvib.sweep`][] with a `noise_levels` axis; `quantity`:
+    a matrix name; `bound`: the bound's relative RMS error at each noise level (a
+    sequence in the order of the sweep's levels, or a callable `level -> bound`), or None
+    to read `summary["bound"][quantity]` of each grid point where the study stored it
+    (and draw no bound otherwise); `ax`: Axes to draw into.
+
+    **Returns:** the matplotlib Axes.
+    """
+    if "noise_level" not in sweep.axes:
+        raise ValueError(f"the sweep has no noise_level axis; it has {list(sweep.axes)}.")
+    ax = _axes(ax)
+    levels = [float(v) for v in sweep.axes["noise_level"]]
+    rms = {}
+    stored = {}
+    for pt, res in zip(sweep.points, sweep.results, strict=True):
+        lv = float(pt["noise_level"])
+        ok = res.successful
+        e = np.asarray(res.errors[quantity])[ok]
+        rms.setdefault(lv, []).append(np.sqrt(np.mean(e**2)) if e.size else np.nan)
+        b = res.summary.get("bound", {}).get(quantity) if isinstance(res.summary, dict) else None
+        if b is not None:
+            stored.setdefault(lv, []).append(float(b))
+    xs = np.array(sorted(rms))
+    ax.plot(xs, [np.nanmean(rms[x]) for x in xs], "o-", label=f"{quantity}: RMS relative error")
+    if bound is None and stored:
+        bx = np.array(sorted(stored))
+        by = np.array([np.mean(stored[x]) for x in bx])
+    elif bound is not None:
+        bx = np.array(levels)
+        by = np.array([bound(x) for x in bx] if callable(bound) else bound, dtype=float)
+        if by.shape != bx.shape:
+            raise ValueError(
+                f"`bound` must give one value per noise level ({bx.size}), got shape {by.shape}."
+            )
+        order = np.argsort(bx)
+        bx, by = bx[order], by[order]
+    else:
+        bx = None
+    if bx is not None:
+        ax.plot(bx, by, "k--", label="Cramér-Rao bound")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(_LABELS["noise_level"])
+    ax.set_ylabel(f"relative RMS error of {quantity}")
+    ax.legend(fontsize="small")
+    return ax
