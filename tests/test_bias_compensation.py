@@ -173,20 +173,21 @@ def test_reported_standard_errors_match_spread():
     sols = fit(keys)
     assert bool(jnp.all(sols.result == SUCCESS))
     emp = np.std(np.asarray(sols.model.K), axis=0, ddof=1)
-    rep = np.median(np.asarray(sols.uncertainty.std["K"]), axis=0)
+    rep = np.median(np.asarray(sols.uncertainty.matrix_std["K"]), axis=0)
     nz = np.abs(np.asarray(model.K)) > 0
     ratio = rep[nz] / emp[nz]
     assert 0.6 < float(np.median(ratio)) < 1.6
     # Frequencies too: first-order propagation through the eigenvalues.
-    wn = np.asarray(sols.model.natural_frequencies())
-    rep_w = np.median(np.asarray(sols.uncertainty.std["natural_frequencies"]), axis=0)
+    wn = np.abs(np.asarray(sols.model.eigenvalues())[:, 1::2])
+    rep_w = np.median(np.asarray(sols.uncertainty.frequency_std), axis=0)
     r_w = rep_w / np.std(wn, axis=0, ddof=1)
     assert 0.5 < float(np.median(r_w)) < 2.0
     assert not bool(jnp.any(sols.uncertainty.biased))
     plain = jv.identify(noise(rec, key=keys[0]), jv.ConfigurationSpace())
     assert bool(plain.uncertainty.biased)
-    lo, hi = plain.uncertainty.interval("K", plain.model.K)
+    lo, hi = plain.uncertainty.intervals()["K"]
     assert bool(jnp.all(hi >= lo))
+    np.testing.assert_allclose(plain.uncertainty.matrices["K"], plain.model.K)
 
 
 def test_several_records_and_weights(chain_record):
@@ -237,7 +238,7 @@ def test_cli_compensated_least_squares(tmp_path, capsys, chain_record):
     res = json.loads(out.read_text())
     assert res["noise"] == {"model": "GaussianNoise", "on": ["x", "v", "a"], "relative": 0.02}
     assert res["standard_errors_biased"] is False
-    std_k = np.array(res["standard_errors"]["K"])
+    std_k = np.array(res["standard_errors"]["matrices"]["K"])
     assert std_k.shape == (3, 3) and np.all(std_k > 0)
     comp_err = np.linalg.norm(np.array(res["matrices"]["K"]) - model.K) / np.linalg.norm(model.K)
     assert main(args + ["--json", str(out)]) == 0

@@ -178,21 +178,34 @@ def _cmd_identify(args) -> int:
         print(f"  {z.real:+.8e} {z.imag:+.8e}j")
     w = np.asarray(model.natural_frequencies())
     print("natural frequencies (rad/s): " + " ".join(f"{x:.6f}" for x in w))
-    errors = None
-    if sol.uncertainty is not None:
-        unc = sol.uncertainty
-        errors = {k: _jsonable(k, v) for k, v in unc.std.items()}
-        flag = " (biased: plain least squares on noisy regressors)" if bool(unc.biased) else ""
-        sw = np.asarray(unc.std["natural_frequencies"])
-        print(
-            f"standard errors{flag}: natural frequencies (rad/s) "
-            + " ".join(f"{x:.3g}" for x in sw)
-        )
     ics = None
     if sol.initial_conditions is not None:
         ics = [np.asarray(q).tolist() for q in sol.initial_conditions]
         print("estimated initial displacement x0: " + " ".join(f"{q:.6g}" for q in ics[0]))
         print("estimated initial velocity v0:     " + " ".join(f"{q:.6g}" for q in ics[1]))
+    errors = None
+    unc = getattr(sol, "uncertainty", None)
+    if unc is not None:
+        errors = {
+            "matrices": {nm: np.asarray(v).tolist() for nm, v in unc.matrix_std.items()},
+            "eigenvalues": {
+                "real": np.asarray(unc.eigenvalue_std).real.tolist(),
+                "imag": np.asarray(unc.eigenvalue_std).imag.tolist(),
+            },
+            "modal_frequencies": np.asarray(unc.frequencies).tolist(),
+            "modal_frequency_std": np.asarray(unc.frequency_std).tolist(),
+            "damping_ratios": np.asarray(unc.damping_ratios).tolist(),
+            "damping_ratio_std": np.asarray(unc.damping_std).tolist(),
+            "noise_std": np.asarray(unc.noise_std).tolist(),
+        }
+        if bool(getattr(unc, "biased", False)):
+            print("standard errors (biased: plain least squares on noisy regressors):")
+        print("modal frequency |lambda| (rad/s) +- standard error, damping ratio +- s.e.:")
+        for wq, sw, zq, sz in zip(
+            errors["modal_frequencies"], errors["modal_frequency_std"],
+            errors["damping_ratios"], errors["damping_ratio_std"], strict=True,
+        ):
+            print(f"  {wq:.8f} +- {sw:.2e}   {zq:.6f} +- {sz:.2e}")
     if args.json:
         out = {
             "file": str(args.file),
@@ -207,8 +220,8 @@ def _cmd_identify(args) -> int:
             "noise": None if identifier_noise(identifier) is None else identifier_noise(identifier),
             "standard_errors": errors,
             "standard_errors_biased": None
-            if sol.uncertainty is None
-            else bool(sol.uncertainty.biased),
+            if unc is None
+            else bool(getattr(unc, "biased", False)),
         }
         if args.forced:
             out["forced"] = str(args.forced)

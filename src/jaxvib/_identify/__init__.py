@@ -10,5 +10,7 @@ from .base import (
 from .chebyshev import Chebyshev as Chebyshev
 from .configuration_space import ConfigurationSpace as ConfigurationSpace
 from .free_forced import FreeForced as FreeForced
+from .output_error import OutputError as OutputError, levenberg_marquardt as levenberg_marquardt
 from .state_space import StateSpace as StateSpace
 from ._noise import EstimatedNoise as EstimatedNoise, FitChecks as FitChecks
+from .subspace import RealisationModel as RealisationModel, Subspace as Subspace

@@ -16,7 +16,6 @@ import numpy as np
 from .._measure import GaussianNoise
 from .._record import SteadyStateRecord, TimeRecord
 from .._solution import RESULTS
-from .._uncertainty import Uncertainty, modal_std
 from .. import _lstsq
 from ._rows import Rows, as_rows
 
@@ -281,37 +280,55 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     # simulation error stay below).
     biased = jnp.asarray(False) if noise is not None else level > 1e-7
     c_dof = jnp.maximum(jnp.sum(w) - Z.shape[1], 1.0)
-    stats["_noise_variance"] = jnp.diag(sol.residual_gram) / c_dof
-    stats["_dof"] = c_dof
+    stats["_noise_std"] = jnp.sqrt(jnp.diag(sol.residual_gram) / c_dof)
     return lst, NoisyFit(P=lst.P, result=res, stats=stats, covariance=cov, biased=biased)
 
 
-def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_variance, dof):
-    """The `Uncertainty` of a least-squares estimate: entries' standard errors (through
-    `to_matrices(P)`: name -> matrix) and modal standard errors (through `to_model(P)`)."""
+def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
+    """The [`jaxvib.Uncertainty`][] of a least-squares estimate P (parameters: the entries of
+    P, columns stacked): standard errors of the matrices (`to_matrices(P)`) and, by
+    first-order propagation with `jax.jacfwd`, of the eigenvalues, modal frequencies and
+    damping ratios of `to_model(P)`."""
+    from .._uncertainty import Uncertainty
+
     shape = P.shape
     theta = P.T.reshape(-1)
 
     def unvec(t):
         return t.reshape(shape[1], shape[0]).T
 
-    std = dict(to_matrices_std(to_matrices, unvec, theta, cov))
-    std.update(modal_std(lambda t: to_model(unvec(t)), theta, cov))
+    def derived(th):
+        mats = to_matrices(unvec(th))
+        lam = to_model(unvec(th)).eigenvalues()
+        up = lam[1::2]  # conjugates adjacent, negative imaginary part first
+        w = jnp.abs(up)
+        return mats, lam.real, lam.imag, w, -up.real / w
+
+    mats, lr, li, w, z = derived(theta)
+    Gm, Glr, Gli, Gw, Gz = jax.jacfwd(derived)(theta)
+
+    def prop(G):
+        G2 = G.reshape(-1, theta.shape[0])
+        var = jnp.einsum("ip,pq,iq->i", G2, cov, G2)
+        return jnp.sqrt(jnp.clip(var, 0.0)).reshape(G.shape[:-1])
+
     return Uncertainty(
-        parameter_names=tuple(names),
+        names=tuple(names),
+        theta=theta,
+        fisher=None,
         covariance=cov,
-        std=std,
+        std=jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)),
+        matrices=mats,
+        matrix_std={k: prop(Gm[k]) for k in mats},
+        eigenvalues=lr + 1j * li,
+        eigenvalue_std=prop(Glr) + 1j * prop(Gli),
+        frequencies=w,
+        frequency_std=prop(Gw),
+        damping_ratios=z,
+        damping_std=prop(Gz),
+        noise_std=noise_std,
         biased=biased,
-        noise_variance=noise_variance,
-        dof=dof,
     )
-
-
-def to_matrices_std(to_matrices, unvec, theta, cov):
-    # Entries are linear in theta: std from the diagonal, mapped like the estimate.
-    sd = jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0))
-    mats = to_matrices(unvec(sd))
-    return {k: jnp.abs(v) for k, v in mats.items()}
 
 
 def dofs_at_noise_level(data, rows: Rows, noise, factor: float = 2.0) -> list[int]:

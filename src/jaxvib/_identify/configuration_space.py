@@ -162,7 +162,7 @@ class ConfigurationSpace(AbstractIdentifier):
         sol, nf = _noise.fit(self, data, rows, self._regression, base_code)
         P = sol.P
         stats = _lstsq.stats(sol, n_samples)
-        nv, dof = nf.stats.pop("_noise_variance"), nf.stats.pop("_dof")
+        noise_std = nf.stats.pop("_noise_std")
         stats.update(nf.stats)
         if self.symmetric:
             iu = np.triu_indices(n)
@@ -171,7 +171,7 @@ class ConfigurationSpace(AbstractIdentifier):
             pnames = [
                 f"{names[k // n]}[{j + 1},{k % n + 1}]" for j in range(P.shape[1]) for k in range(P.shape[0])
             ]
-        unc = _noise.uncertainty(pnames, P, nf.covariance, nf.biased, to_model, to_mats, nv, dof)
+        unc = _noise.uncertainty(pnames, P, nf.covariance, nf.biased, to_model, to_mats, noise_std)
         return Identification(
             model=to_model(P), result=nf.result, stats=stats, uncertainty=unc
         )

@@ -110,7 +110,7 @@ class StateSpace(AbstractIdentifier):
 
         sol, nf = _noise.fit(self, data, rows, self._regression, base_code)
         stats = _lstsq.stats(sol, n_samples)
-        nv, dof = nf.stats.pop("_noise_variance"), nf.stats.pop("_dof")
+        noise_std = nf.stats.pop("_noise_std")
         stats.update(nf.stats)
         row_names = (
             [("MinvK", k) for k in range(n)]
@@ -118,7 +118,7 @@ class StateSpace(AbstractIdentifier):
             + [("D1", k) for k in range(r)]
         )
         pnames = [f"{nm}[{j + 1},{k + 1}]" for j in range(n) for nm, k in row_names]
-        unc = _noise.uncertainty(pnames, sol.P, nf.covariance, nf.biased, to_model, to_mats, nv, dof)
+        unc = _noise.uncertainty(pnames, sol.P, nf.covariance, nf.biased, to_model, to_mats, noise_std)
         return Identification(model=to_model(sol.P), result=nf.result, stats=stats, uncertainty=unc)
 
     def explain(self, data, solution):
