@@ -196,7 +196,7 @@ def test_thresholds_are_settable(white_chain, one_force):
     strict = jv.FitChecks(max_relative_std=1e-6)
     sol = jv.identify(noisy, jv.ConfigurationSpace(checks=strict), throw=False)
     assert _code(sol) == jv.RESULTS.poorly_determined._value
-    off = jv.FitChecks(max_relative_std=float("inf"))
+    off = jv.FitChecks(max_relative_std=float("inf"), max_noise_to_signal=float("inf"))
     _, rec1 = one_force
     noisy1 = jv.GaussianNoise(relative=1e-8)(rec1, key=jax.random.key(0))
     assert _code(jv.identify(noisy1, jv.ConfigurationSpace(checks=off), throw=False)) == 0

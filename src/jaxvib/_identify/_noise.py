@@ -72,8 +72,14 @@ class FitChecks(eqx.Module):
       `RESULTS.poorly_determined`, explained like a rank deficiency. A rank deficiency
       hidden by noise gives values far above 1; informative noisy data (1 % noise on a
       well-excited chain) give about 0.01-0.1 even where plain least squares is visibly
-      biased. `stats["noise_to_signal"]` reports the largest noise-to-signal amplitude ratio
-      over the regressor's directions beside it.
+      biased.
+    - `max_noise_to_signal` (default 2): the same verdict when along some direction of the
+      regressor the noise amplitude exceeds this multiple of the signal's
+      ($\eta = \sqrt{\phi/(1-\phi)}$, $\phi$ the fraction of the regressor's energy
+      along it that is noise; `stats["noise_to_signal"]` is the largest). There the
+      first-order covariance above is no longer reliable: a direction of pure noise (a rank
+      deficiency hidden by noise) has $\eta$ of 3 to 30, informative data below 1 (about
+      0.1-0.9 at 1 % noise on a well-excited chain).
     - `max_residual_ratio` (default 3): with a given noise model, a residual norm more than
       this multiple of what the noise explains is `RESULTS.inconsistent_fit`.
     - `max_relative_residual` (default 0.9): without a known level (plain least squares or
@@ -90,6 +96,7 @@ class FitChecks(eqx.Module):
     """
 
     max_relative_std: float = 1.0
+    max_noise_to_signal: float = 2.0
     max_residual_ratio: float = 3.0
     max_relative_residual: float = 0.9
     max_autocorrelation: float = 0.5
@@ -99,6 +106,7 @@ class FitChecks(eqx.Module):
     def __check_init__(self):
         for name in (
             "max_relative_std",
+            "max_noise_to_signal",
             "max_residual_ratio",
             "max_relative_residual",
             "max_autocorrelation",
@@ -228,9 +236,11 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     eta = jnp.sqrt(phi / jnp.where(phi < 1, 1 - phi, jnp.finfo(phi.dtype).tiny))
     eta_max = jnp.max(jnp.where(phi < 1, eta, jnp.inf))
     rse = jnp.max(sol.relative_std)
-    poor_dirs = jnp.sum(keep & (sol.direction_std > checks.max_relative_std))
+    poor_dirs = jnp.sum(
+        keep & ((sol.direction_std > checks.max_relative_std) | (eta > checks.max_noise_to_signal))
+    )
     n_keep = jnp.sum(keep)
-    poorly = rse > checks.max_relative_std
+    poorly = (rse > checks.max_relative_std) | (eta_max > checks.max_noise_to_signal)
     stat_rank = jnp.where(poorly, jnp.minimum(n_keep - poor_dirs, n_keep - 1), n_keep)
     rel = lst.residual_norm
     resid_energy = jnp.trace(sol.residual_gram)
