@@ -114,6 +114,7 @@ def _bias_over_spread(res, name):
     return float(np.max((bias / spread)[nz])), float(np.max((bias / se)[nz]))
 
 
+@pytest.mark.slow
 def test_monte_carlo_compensated_unbiased():
     # 2 % noise on x, v, a: plain least squares' bias dominates its spread in K; the
     # compensated estimate's bias is below its spread (and within a few Monte Carlo
@@ -146,6 +147,7 @@ def test_gram_path_equals_explicit(noise):
     np.testing.assert_array_equal(a.result, b.result)
 
 
+@pytest.mark.slow
 def test_wishart_matches_explicit_in_distribution():
     noise = jv.GaussianNoise(relative=0.02)
     ident = jv.ConfigurationSpace(noise=noise)
@@ -169,8 +171,11 @@ def test_reported_standard_errors_match_spread():
     noise = jv.GaussianNoise(relative=0.02)
     ident = jv.ConfigurationSpace(noise=noise)
     keys = jax.random.split(jax.random.key(5), 64)
-    fit = jax.jit(jax.vmap(lambda k: jv.identify(noise(rec, key=k), ident, throw=False)))
-    sols = fit(keys)
+    def one(k):
+        sol = jv.identify(noise(rec, key=k), ident, throw=False)
+        return sol, sol.model.eigenvalues()
+
+    sols, lam = jax.jit(jax.vmap(one))(keys)
     assert bool(jnp.all(sols.result == SUCCESS))
     emp = np.std(np.asarray(sols.model.K), axis=0, ddof=1)
     rep = np.median(np.asarray(sols.uncertainty.matrix_std["K"]), axis=0)
@@ -178,7 +183,7 @@ def test_reported_standard_errors_match_spread():
     ratio = rep[nz] / emp[nz]
     assert 0.6 < float(np.median(ratio)) < 1.6
     # Frequencies too: first-order propagation through the eigenvalues.
-    wn = np.abs(np.asarray(sols.model.eigenvalues())[:, 1::2])
+    wn = np.abs(np.asarray(lam)[:, 1::2])
     rep_w = np.median(np.asarray(sols.uncertainty.frequency_std), axis=0)
     r_w = rep_w / np.std(wn, axis=0, ddof=1)
     assert 0.5 < float(np.median(r_w)) < 2.0
@@ -190,6 +195,7 @@ def test_reported_standard_errors_match_spread():
     np.testing.assert_allclose(plain.uncertainty.matrices["K"], plain.model.K)
 
 
+@pytest.mark.slow
 def test_several_records_and_weights(chain_record):
     # Relative noise is relative to each record's own RMS; zero-weight samples do not count.
     model, rec = chain_record
@@ -234,7 +240,7 @@ def test_cli_compensated_least_squares(tmp_path, capsys, chain_record):
     args = ["identify", str(path), "--method", "configuration-space"]
     assert main(args + ["--noise-relative", "0.02", "--json", str(out)]) == 0
     text = capsys.readouterr().out
-    assert "--noise-relative 0.02" in text and "standard errors" in text
+    assert "--noise-relative 0.02" in text and "standard error" in text
     res = json.loads(out.read_text())
     assert res["noise"] == {"model": "GaussianNoise", "on": ["x", "v", "a"], "relative": 0.02}
     assert res["standard_errors_biased"] is False
@@ -254,3 +260,39 @@ def test_cli_compensated_least_squares(tmp_path, capsys, chain_record):
     assert main(args + ["--noise-relative", "-1"]) == 2
     assert main(["identify", str(path), "--method", "chebyshev", "--noise-estimate"]) == 2
     assert "apply only to" in capsys.readouterr().err
+
+
+def test_study_bound_beside_errors():
+    # The Cramér-Rao bound (any unbiased estimator from the same noisy channels) lies
+    # below the compensated least-squares errors; plotted as a line versus noise level.
+    pytest.importorskip("matplotlib")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from jaxvib.plotting import plot_error_vs_noise
+
+    model = _chain()
+    noise = jv.GaussianNoise(relative=0.01)
+    st = jv.Study(
+        model=model,
+        excitation=_excitation(),
+        ts=TS,
+        noise=noise,
+        identifier=jv.StateSpace(noise=noise),
+        simulator=jv.ZeroOrderHold(),
+    )
+    sw = jv.sweep(
+        st, trials=32, key=jax.random.key(0), noise_levels=[0.005, 0.02], bound=True, progress=False
+    )
+    for res in sw.results:
+        b = res.summary["bound"]
+        assert b["quantities"] == ["x", "v", "a"]
+        rms = float(np.sqrt(np.mean(res.errors["MinvK"] ** 2)))
+        assert 0 < b["MinvK"] < rms
+    # The bound scales with the noise level (first order).
+    ratio = sw.results[1].summary["bound"]["MinvK"] / sw.results[0].summary["bound"]["MinvK"]
+    assert 3.5 < ratio < 4.5
+    ax = plot_error_vs_noise(sw, "MinvK")
+    assert len(ax.get_lines()) == 2
+    with pytest.raises(ValueError, match="bound=True applies"):
+        jv.sweep(st, trials=2, key=jax.random.key(0), record_lengths=[10.0], bound=True)

@@ -281,6 +281,7 @@ def monte_carlo(
     progress: bool = True,
     method: str = "auto",
     max_chunks: int | None = None,
+    bound: bool = False,
 ) -> MonteCarloResult:
     r"""Run `trials` independent noisy identifications of one [`jaxvib.Study`][].
 
@@ -326,6 +327,10 @@ def monte_carlo(
       stderr).
     - `max_chunks`: compute at most this many new chunks, then return the partial result
       (`complete=False`); with `path` a later call resumes.
+    - `bound`: also compute the Cramér-Rao bound of the experiment
+      ([`jaxvib.cramer_rao`][]: one excitation, uniform `ts`, the noisy response channels)
+      and store it in `summary["bound"]` beside the empirical errors: relative RMS bounds
+      of `MinvK`, `MinvC`, `D1` and per-mode `frequency_std`, `damping_std`.
 
     **Returns:** a [`jaxvib.MonteCarloResult`][]. Its `summary` holds, over the
     successful trials, for the eigenvalue errors (`eigenvalue_real_error`,
@@ -339,7 +344,7 @@ def monte_carlo(
         raise TypeError(f"`study` must be a jaxvib.Study, got {type(study).__name__}.")
     records = simulate_all(study, study.excitations)
     point = prepare(study, records, traced_noise(study.noise), fast=method in ("auto", "wishart"))
-    return _run_point(
+    res = _run_point(
         study,
         point,
         trials=trials,
@@ -353,6 +358,15 @@ def monte_carlo(
         settings={},
         desc="monte_carlo",
     )
+    return _with_bound(res, study, study.noise) if bound else res
+
+
+def _with_bound(res, study, noise):
+    from ._bound import study_bound
+
+    summary = dict(res.summary)
+    summary["bound"] = study_bound(study, noise)
+    return eqx.tree_at(lambda r: r.summary, res, summary)
 
 
 def sweep(
@@ -369,6 +383,7 @@ def sweep(
     path=None,
     progress: bool = True,
     method: str = "auto",
+    bound: bool = False,
 ) -> Sweep:
     """[`jaxvib.monte_carlo`][] over the Cartesian grid of the axes given, in one call.
 
@@ -383,6 +398,8 @@ def sweep(
     - `excitations`: a sequence of excitations (or tuples of them) to compare; each is
       simulated once.
     - the rest as in `monte_carlo`; with `path`, point i is stored in `path/point_000i`.
+      `bound=True` stores the Cramér-Rao bound of each grid point in its summary (noise
+      level and excitation axes only), for `jaxvib.plotting.plot_error_vs_noise`.
 
     Every grid point uses the same `key` (common random numbers), so differences between
     points are not blurred by independent noise draws.
@@ -401,6 +418,11 @@ def sweep(
     exc_options = list(excitations) if excitations is not None else [study.excitation]
     if excitations is not None:
         axes["excitation"] = tuple(range(len(exc_options)))
+    if bound and (sampling_intervals is not None or record_lengths is not None):
+        raise ValueError(
+            "bound=True applies to noise-level and excitation sweeps; the bound of "
+            "subsampled or shortened records is not implemented."
+        )
     sims = {}
     points, results = [], []
     grid = list(itertools.product(*axes.values())) if axes else [()]
@@ -435,6 +457,9 @@ def sweep(
             settings=s,
             desc=f"point {j + 1}/{len(grid)}",
         )
+        if bound:
+            lvl_noise = with_level(study.noise, s["noise_level"]) if "noise_level" in s else study.noise
+            res = _with_bound(res, sub, lvl_noise)
         points.append(s)
         results.append(res)
     return Sweep(points=tuple(points), results=tuple(results), axes=axes)
