@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import EIGHT_DIGITS, matrix_errors, state_space_errors
 
 import jaxvib as jv
+from helpers import EIGHT_DIGITS, matrix_errors, state_space_errors
 
 SUCCESS = jv.RESULTS.successful
 
@@ -50,8 +50,10 @@ def test_exact_data_unchanged(chain_record, identifier):
     # On exact data the estimated level is ~0 and the compensated fit is the plain one.
     model, rec = chain_record
     sol = jv.identify(rec, identifier)
-    errs = state_space_errors(sol.model, model) if isinstance(identifier, jv.StateSpace) else (
-        matrix_errors(sol.model, model)
+    errs = (
+        state_space_errors(sol.model, model)
+        if isinstance(identifier, jv.StateSpace)
+        else (matrix_errors(sol.model, model))
     )
     assert max(errs.values()) <= EIGHT_DIGITS
     assert float(sol.stats["noise_level"]) < 1e-7
@@ -65,9 +67,7 @@ def test_estimated_level(chain_record, rel):
     sol = jv.identify(noisy, jv.StateSpace(noise=jv.EstimatedNoise()))
     assert abs(float(sol.stats["noise_level"]) / rel - 1) < 0.1
     # A wrong statement of the noise is inconsistent with the residual.
-    low = jv.identify(
-        noisy, jv.StateSpace(noise=jv.GaussianNoise(relative=rel / 10)), throw=False
-    )
+    low = jv.identify(noisy, jv.StateSpace(noise=jv.GaussianNoise(relative=rel / 10)), throw=False)
     assert _code(low) == jv.RESULTS.inconsistent_fit._value
     assert float(low.stats["residual_ratio"]) > 3
 
@@ -75,7 +75,9 @@ def test_estimated_level(chain_record, rel):
 def test_overstated_noise_is_noise_dominated(chain_record):
     model, rec = chain_record
     noisy = jv.GaussianNoise(relative=0.01)(rec, key=jax.random.key(4))
-    sol = jv.identify(noisy, jv.ConfigurationSpace(noise=jv.GaussianNoise(relative=1.0)), throw=False)
+    sol = jv.identify(
+        noisy, jv.ConfigurationSpace(noise=jv.GaussianNoise(relative=1.0)), throw=False
+    )
     assert _code(sol) in (jv.RESULTS.noise_dominated._value, jv.RESULTS.inconsistent_fit._value)
     with pytest.raises(jv.IdentificationError, match="stated noise|what the noise explains"):
         jv.identify(noisy, jv.ConfigurationSpace(noise=jv.GaussianNoise(relative=1.0)))
@@ -171,6 +173,7 @@ def test_reported_standard_errors_match_spread():
     noise = jv.GaussianNoise(relative=0.02)
     ident = jv.ConfigurationSpace(noise=noise)
     keys = jax.random.split(jax.random.key(5), 64)
+
     def one(k):
         sol = jv.identify(noise(rec, key=k), ident, throw=False)
         return sol, sol.model.eigenvalues()
@@ -202,7 +205,10 @@ def test_several_records_and_weights(chain_record):
     rec2 = jv.simulate(model, _excitation(seed=1), TS, method=jv.ZeroOrderHold())
     noise = jv.GaussianNoise(relative=0.01)
     d1 = noise(rec, key=jax.random.key(7))
-    d2 = noise(jv.TimeRecord(t=rec2.t, x=2 * rec2.x, v=2 * rec2.v, a=2 * rec2.a, f=2 * rec2.f), key=jax.random.key(8))
+    d2 = noise(
+        jv.TimeRecord(t=rec2.t, x=2 * rec2.x, v=2 * rec2.v, a=2 * rec2.a, f=2 * rec2.f),
+        key=jax.random.key(8),
+    )
     sol = jv.identify([d1, d2], jv.ConfigurationSpace(noise=noise))
     plain = jv.identify([d1, d2], jv.ConfigurationSpace())
     assert matrix_errors(sol.model, model)["K"] < matrix_errors(plain.model, model)["K"]
@@ -222,7 +228,9 @@ def test_compensated_fit_vmaps_and_jits(chain_record):
     noise = jv.GaussianNoise(relative=0.01)
     ident = jv.StateSpace(noise=noise)
     keys = jax.random.split(jax.random.key(9), 3)
-    batched = jax.vmap(lambda k: jv.identify(noise(rec, key=k), ident, throw=False).model.MinvK)(keys)
+    batched = jax.vmap(lambda k: jv.identify(noise(rec, key=k), ident, throw=False).model.MinvK)(
+        keys
+    )
     for i, k in enumerate(keys):
         one = jv.identify(noise(rec, key=k), ident).model.MinvK
         np.testing.assert_allclose(batched[i], one, rtol=1e-9, atol=1e-12)

@@ -229,9 +229,7 @@ def solve_noisy(
             pos = schur(mid) > 0
             return jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
 
-        lo, hi = jax.lax.fori_loop(
-            0, BISECTION_STEPS, step, (jnp.zeros(()), hi0 * (1 - 1e-12))
-        )
+        lo, hi = jax.lax.fori_loop(0, BISECTION_STEPS, step, (jnp.zeros(()), hi0 * (1 - 1e-12)))
         level = jnp.where(schur(jnp.zeros(())) > 0, 0.5 * (lo + hi), 0.0)
     else:
         level = jnp.ones(())

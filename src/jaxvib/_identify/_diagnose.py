@@ -71,9 +71,7 @@ def fmt_dofs(dofs) -> str:
 def _inconsistency(st) -> str:
     parts = [f"Relative residual {float(st['relative_residual']):.3g}"]
     if np.isfinite(st["residual_ratio"]):
-        parts.append(
-            f"{float(st['residual_ratio']):.3g} times what the given noise explains"
-        )
+        parts.append(f"{float(st['residual_ratio']):.3g} times what the given noise explains")
     parts.append(
         f"largest residual autocorrelation {float(st['autocorrelation']):.3g} (white noise "
         "gives about 3/sqrt(samples))"

@@ -13,10 +13,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .. import _lstsq
 from .._measure import GaussianNoise
 from .._record import SteadyStateRecord, TimeRecord
 from .._solution import RESULTS
-from .. import _lstsq
 from ._rows import Rows, as_rows
 
 _RAW = ("x", "v", "a", "f")
@@ -116,7 +116,9 @@ class FitChecks(eqx.Module):
             if isinstance(v, int | float) and not v > 0:
                 raise ValueError(f"FitChecks: `{name}` must be positive, got {v!r}.")
         if not isinstance(self.lags, int | np.integer) or self.lags < 0:
-            raise ValueError(f"FitChecks: `lags` must be a non-negative integer, got {self.lags!r}.")
+            raise ValueError(
+                f"FitChecks: `lags` must be a non-negative integer, got {self.lags!r}."
+            )
 
 
 def check_noise(noise, who: str):
@@ -229,9 +231,11 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     )
     lst = sol.lstsq
     base_result = base_code(lst)
-    keep = lst.singular_values > (
-        _lstsq.DEFAULT_RCOND if identifier.rcond is None else identifier.rcond
-    ) * lst.singular_values[0]
+    keep = (
+        lst.singular_values
+        > (_lstsq.DEFAULT_RCOND if identifier.rcond is None else identifier.rcond)
+        * lst.singular_values[0]
+    )
     phi = jnp.where(keep, sol.noise_fractions, 0.0)
     eta = jnp.sqrt(phi / jnp.where(phi < 1, 1 - phi, jnp.finfo(phi.dtype).tiny))
     eta_max = jnp.max(jnp.where(phi < 1, eta, jnp.inf))
@@ -244,7 +248,9 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     stat_rank = jnp.where(poorly, jnp.minimum(n_keep - poor_dirs, n_keep - 1), n_keep)
     rel = lst.residual_norm
     resid_energy = jnp.trace(sol.residual_gram)
-    ratio = jnp.sqrt(resid_energy / jnp.where(sol.expected_residual > 0, sol.expected_residual, jnp.inf))
+    ratio = jnp.sqrt(
+        resid_energy / jnp.where(sol.expected_residual > 0, sol.expected_residual, jnp.inf)
+    )
     if known:
         inconsistent = ratio > checks.max_residual_ratio
     else:
@@ -265,9 +271,7 @@ def fit(identifier, data, rows: Rows, regression, base_code):
         poor = RESULTS.where(forces_ok, poor, RESULTS.dependent_excitations)
     res = RESULTS.where(poorly, poor, RESULTS.successful)
     if noise is not None:
-        res = RESULTS.where(
-            jnp.max(sol.noise_fractions) < 1, res, RESULTS.noise_dominated
-        )
+        res = RESULTS.where(jnp.max(sol.noise_fractions) < 1, res, RESULTS.noise_dominated)
     res = RESULTS.where(inconsistent, RESULTS.inconsistent_fit, res)
     res = RESULTS.where(base_result == RESULTS.successful, res, base_result)
     # lambda = rho^2 / (1 + rho^2) on the relative pattern.

@@ -8,12 +8,12 @@ import numpy as np
 from .. import _lstsq
 from .._checks import as_float, check_positive_definite, check_square, check_symmetric
 from .._lstsq import finite
+from .._measure import GaussianNoise
 from .._model import StructuralModel
 from .._solution import Identification
-from .._measure import GaussianNoise
 from . import _noise
-from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
+from ._noise import EstimatedNoise, FitChecks
 from ._regression import symmetric_design, symmetric_unpack
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
@@ -133,7 +133,6 @@ class ConfigurationSpace(AbstractIdentifier):
         names = ("M", "C", "K")
         if self.known_mass is not None:
             names = names[1:]
-        nb = len(names)
         npar = n * (n + 1) // 2
 
         def to_mats(P):
@@ -152,6 +151,7 @@ class ConfigurationSpace(AbstractIdentifier):
             return StructuralModel(M=M, C=mats["C"], K=mats["K"], B=rows.B, check=False)
 
         n_samples = jnp.sum(rows.w > 0)
+
         def base_code(sol):
             forces_ok = _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1]
             data_ok = finite(rows.x, rows.v, rows.a, rows.f)
@@ -169,12 +169,12 @@ class ConfigurationSpace(AbstractIdentifier):
             pnames = [f"{nm}[{i + 1},{j + 1}]" for nm in names for i, j in zip(*iu, strict=True)]
         else:
             pnames = [
-                f"{names[k // n]}[{j + 1},{k % n + 1}]" for j in range(P.shape[1]) for k in range(P.shape[0])
+                f"{names[k // n]}[{j + 1},{k % n + 1}]"
+                for j in range(P.shape[1])
+                for k in range(P.shape[0])
             ]
         unc = _noise.uncertainty(pnames, P, nf.covariance, nf.biased, to_model, to_mats, noise_std)
-        return Identification(
-            model=to_model(P), result=nf.result, stats=stats, uncertainty=unc
-        )
+        return Identification(model=to_model(P), result=nf.result, stats=stats, uncertainty=unc)
 
     def explain(self, data, solution):
         rows = as_rows(data)

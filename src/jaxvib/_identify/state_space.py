@@ -6,12 +6,12 @@ import numpy as np
 
 from .. import _lstsq
 from .._lstsq import finite
+from .._measure import GaussianNoise
 from .._model import StateSpaceModel
 from .._solution import Identification
-from .._measure import GaussianNoise
 from . import _noise
-from ._noise import EstimatedNoise, FitChecks
 from ._diagnose import explain_regression
+from ._noise import EstimatedNoise, FitChecks
 from ._rows import Rows, as_rows
 from .base import AbstractIdentifier
 
@@ -118,7 +118,9 @@ class StateSpace(AbstractIdentifier):
             + [("D1", k) for k in range(r)]
         )
         pnames = [f"{nm}[{j + 1},{k + 1}]" for j in range(n) for nm, k in row_names]
-        unc = _noise.uncertainty(pnames, sol.P, nf.covariance, nf.biased, to_model, to_mats, noise_std)
+        unc = _noise.uncertainty(
+            pnames, sol.P, nf.covariance, nf.biased, to_model, to_mats, noise_std
+        )
         return Identification(model=to_model(sol.P), result=nf.result, stats=stats, uncertainty=unc)
 
     def explain(self, data, solution):
