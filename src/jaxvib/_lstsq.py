@@ -238,11 +238,19 @@ def solve_noisy(
     dof = jnp.maximum(jnp.sum(w) - p, 1.0)
     # The compensated estimate at this level (the estimate itself with `compensate`, else
     # only for the diagnosis: how well a consistent estimator could do with these data).
-    d = 1.0 - fractions
-    dinv = jnp.where(d > 0, 1.0 / jnp.where(d > 0, d, 1.0), 0.0)
-    Ps_c = Vt.T @ (sinv[:, None] * (X @ (dinv[:, None] * (beta - level * gamma))))
-    T = Vt.T @ (sinv[:, None] * X)
-    Gc_inv = T @ (dinv[:, None] * T.T)  # V S^-1 X (I - lam Lam)^-1 X^T S^-1 V^T
+    # (I - lam H) y = S^-1 V^T (Z_s^T W U - lam N_zu) by LU, not through the eigenvectors
+    # of H (repeated eigenvalues, e.g. noise-free force columns, would make their
+    # derivatives NaN); an indefinite compensation (reported as noise_dominated) falls
+    # back to the plain solution. The level's own derivative is not followed.
+    level = jax.lax.stop_gradient(level)
+    definite = jnp.max(fractions) < 1
+    Hm = jnp.where(definite, jnp.eye(p) - level * H, jnp.eye(p))
+    lvl = jnp.where(definite, level, 0.0)
+    rhs = Ur.T @ R12 - lvl * (sinv[:, None] * (Vt @ Nzu))
+    y = _linalg.solve(Hm, jnp.concatenate([rhs, jnp.eye(p)], axis=1))
+    Ps_c = Vt.T @ (sinv[:, None] * y[:, :c])
+    T = Vt.T * sinv[None, :]
+    Gc_inv = T @ y[:, c:] @ T.T  # V S^-1 (I - lam H)^-1 S^-1 V^T
     resid_c = Uw - Zs @ Ps_c
     Sr_c = resid_c.T @ resid_c / dof
     # cov(P_c, P_c') = Gc^-1 [s_cc' G + g_c g_c'^T / W] Gc^-1, g_c = N_zz P_c - N_zu,c

@@ -306,7 +306,10 @@ def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
     from .._uncertainty import Uncertainty
 
     shape = P.shape
-    theta = P.T.reshape(-1)
+    # Standard errors are reported, not differentiated (second derivatives of eigenvalues
+    # would need eigenvector derivatives): gradients flow through the estimate only.
+    theta = jax.lax.stop_gradient(P.T.reshape(-1))
+    cov = jax.lax.stop_gradient(cov)
 
     def unvec(t):
         return t.reshape(shape[1], shape[0]).T
