@@ -43,6 +43,8 @@ from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
+    EstimatedNoise as EstimatedNoise,
+    FitChecks as FitChecks,
     FreeForced as FreeForced,
     Identifiability as Identifiability,
     OutputError as OutputError,

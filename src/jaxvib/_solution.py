@@ -67,6 +67,24 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "A mode does not respond to the forced excitation, so its modal mass (scale) is "
         "undetermined: force it at another location or with other frequency content."
     )
+    poorly_determined = (
+        "Some directions of the regressor are at the noise floor: the noise in the data is "
+        "as large as their signal, so the data do not determine every unknown (a rank "
+        "deficiency hidden by noise). Add independent excitations, excite every DOF, give "
+        "`known_mass`, or reduce the noise."
+    )
+    inconsistent_fit = (
+        "The model does not explain the data: the residual is far above what the noise "
+        "explains, or it is not white (structure the model misses). Check the channels "
+        "(swapped, shifted or mislabelled signals), the model structure (e.g. "
+        "`symmetric=True` on a non-symmetric system) and the stated noise level; the "
+        "thresholds are set with `checks=jaxvib.FitChecks(...)`."
+    )
+    noise_dominated = (
+        "After removing the stated noise's contribution the normal equations are not "
+        "positive definite: in some direction the stated noise exceeds what the data "
+        "contain. The noise level is overstated, or that direction is not excited."
+    )
 
 
 class IdentificationError(ValueError):
@@ -92,7 +110,7 @@ class Identification(eqx.Module):
     - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev,
       OutputError), else `None`.
     - `uncertainty`: standard errors and covariances where the identifier provides them
-      (a [`jaxvib.Uncertainty`][] for OutputError), else `None`.
+      (a [`jaxvib.Uncertainty`][] for OutputError and the least-squares identifiers), else `None`.
     """
 
     model: AbstractModel

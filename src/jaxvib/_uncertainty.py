@@ -48,10 +48,17 @@ class Uncertainty(eqx.Module):
       state-space structure; `C`, `K` for the structural one) and their standard errors.
     - `eigenvalues` (2n, sorted as `model.eigenvalues()`), `eigenvalue_std` (complex:
       std of the real part + 1j std of the imaginary part).
-    - `frequencies`, `frequency_std`: modal frequencies |lambda| (rad/s), one per complex
-      pair in the order of `eigenvalues` (ascending damped frequency); `damping_ratios`,
-      `damping_std`: -Re(lambda)/|lambda| of the same pairs.
-    - `noise_std`: per-channel noise standard deviation used.
+    - `frequencies`, `frequency_std`: modal frequencies |lambda| (rad/s) of the complex
+      pairs (ascending), `damping_ratios`, `damping_std`: -Re(lambda)/|lambda|.
+    - `noise_std`: per-channel noise standard deviation used (for the least-squares
+      identifiers: the residual standard deviation of each output column of $ZP = U$).
+    - `biased`: (boolean array) True when the estimator is biased under the data's noise:
+      plain least squares with noisy regressors (errors in variables). Its covariance
+      $\hat\sigma_c^2 (Z^T W Z)^{-1}$ then describes the spread only, not the error; the
+      bias-compensated fit (`noise=`) is not flagged.
+
+    The least-squares identifiers fill `fisher` with None (their covariance is the usual
+    least-squares one, or the first-order sandwich of the compensated normal equations).
     """
 
     names: tuple[str, ...] = eqx.field(static=True)
@@ -68,6 +75,7 @@ class Uncertainty(eqx.Module):
     damping_ratios: Float[Array, " n"]
     damping_std: Float[Array, " n"]
     noise_std: Float[Array, " p"]
+    biased: Array = eqx.field(default=False, converter=jnp.asarray)
 
     def relative_std(self, name: str) -> jax.Array:
         """RMS relative standard error of a matrix: sqrt(sum std^2) / ||matrix||_F, the
