@@ -1,12 +1,17 @@
 """jaxvib: identification of mass, damping and stiffness of vibrating structures, in JAX.
 
 Importing jaxvib turns on 64-bit floats in JAX (`jax_enable_x64`): identification to
-eight digits needs float64 throughout.
+eight digits needs float64 throughout. It also turns on JAX's persistent compilation cache
+in a per-user folder and, on a CPU, one JAX device per core (see `_runtime.py` and the
+README: `JAXVIB_NO_CACHE=1`, `JAXVIB_CACHE_DIR`, `JAXVIB_HOST_DEVICES=1`).
 """
 
 import jax as _jax
 
+from . import _runtime
+
 _jax.config.update("jax_enable_x64", True)
+_runtime.setup()
 
 from . import systems as systems  # noqa: E402
 from ._excitation import (  # noqa: E402
