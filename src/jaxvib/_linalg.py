@@ -5,8 +5,10 @@ block a pool thread while they wait; two such kernels running at once (two indep
 `identify` calls in one `jax.vmap`, or programs on two host devices) can take every thread
 of a small pool and deadlock (seen on 2 cores with batches of 8 or more). Under `vmap`
 these wrappers loop over the batch with `lax.map` instead, so each LAPACK call sees one
-matrix and runs on its calling thread. Derivatives go through the plain functions
-(`custom_jvp`), so `grad` and `jvp` are unchanged.
+matrix and runs on its calling thread. Only on CPU: `lax.platform_dependent` picks the
+branch when the program is lowered, so on a GPU (or any other backend) the batch goes to
+the backend's own batched solver (cuSOLVER), as plain `jax.vmap` would. Derivatives go
+through the plain functions (`custom_jvp`), so `grad` and `jvp` are unchanged.
 """
 
 import jax
@@ -25,7 +27,11 @@ def _one_at_a_time(fn):
             a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
             for a, b in zip(args, in_batched, strict=True)
         )
-        out = jax.lax.map(lambda xs: seq(*xs), args)
+        out = jax.lax.platform_dependent(
+            *args,
+            cpu=lambda *a: jax.lax.map(lambda xs: seq(*xs), a),
+            default=lambda *a: jax.vmap(fn)(*a),
+        )
         return out, jax.tree_util.tree_map(lambda _: True, out)
 
     @jax.custom_jvp
