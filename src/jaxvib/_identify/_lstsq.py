@@ -2,6 +2,7 @@
 conditioning diagnostics every identifier reports."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
@@ -30,34 +31,39 @@ def solve(
 ) -> LstsqSolution:
     r"""Least-squares solution of $Z P = U$ (Eq. 7) by QR and SVD, never by normal equations.
 
-    Rows are weighted by sqrt(w); columns are scaled to unit norm first, so the rank
-    decision and the condition number do not depend on units (accelerations and
-    displacements differ by omega^2). For m > p one Householder QR of $[Z_s\ U]$ gives
-    $Z_s = Q R_{11}$ and $Q^T U = R_{12}$, and the p x p triangle $R_{11}$ has the singular
-    values of $Z_s$ (the R-SVD: the m x p SVD is never formed). Singular values below
-    `rcond` times the largest count as zero (minimum-norm solution in those directions).
+    Rows are weighted by sqrt(w); columns are scaled to unit norm, so the rank decision and
+    the condition number do not depend on units (accelerations and displacements differ by
+    omega^2). For m > p one Householder QR of $[Z\ U] = Q [R_{11}\ R_{12};\ 0\ R_{22}]$
+    gives everything: Householder QR commutes with column scaling, so the column norms of
+    Z are those of $R_{11}$ and the scaled triangle $R_{11} D^{-1}$ has the singular values
+    of $Z D^{-1}$ (the R-SVD: the m x p SVD is never formed); the residual is
+    $\|R_{12} - R_{11} P\|^2 + \|R_{22}\|^2$. So the m rows are read once, by LAPACK.
+    Singular values below `rcond` times the largest count as zero (minimum-norm solution
+    in those directions).
     """
     rcond = DEFAULT_RCOND if rcond is None else rcond
+    m, p = Z.shape
+    A = jnp.concatenate([Z, U], axis=1)
     if w is not None:
-        sw = jnp.sqrt(w)[:, None]
-        Z, U = Z * sw, U * sw
-    norms = jnp.linalg.norm(Z, axis=0)
-    scale = jnp.where(norms > 0, norms, 1.0)
-    Zs = Z / scale[None, :]
-    m, p = Zs.shape
+        A = A * jnp.sqrt(w)[:, None]
     if m > p:
-        R = _linalg.qr_r(jnp.concatenate([Zs, U], axis=1))
-        R11, R12 = R[:p, :p], R[:p, p:]
+        R = _linalg.qr_r(A)
+        R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
     else:
-        R11, R12 = Zs, U
-    Ur, s, Vt = _linalg.svd(R11)
+        R11, R12, R22 = A[:, :p], A[:, p:], jnp.zeros((0, U.shape[1]), A.dtype)
+    norms = jnp.linalg.norm(R11, axis=0)
+    scale = jnp.where(norms > 0, norms, 1.0)
+    R11s = R11 / scale[None, :]
+    Ur, s, Vt = _linalg.svd(R11s)
     tol = rcond * s[0]
     inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
     Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
     P = Ps / scale[:, None]
     rank = jnp.sum(s > tol)
     cond = s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny)
-    resid = jnp.linalg.norm(Z @ P - U) / jnp.where(jnp.linalg.norm(U) > 0, jnp.linalg.norm(U), 1.0)
+    unorm = jnp.sqrt(jnp.sum(R12**2) + jnp.sum(R22**2))
+    resid = jnp.sqrt(jnp.sum((R12 - R11s @ Ps) ** 2) + jnp.sum(R22**2))
+    resid = resid / jnp.where(unorm > 0, unorm, 1.0)
     return LstsqSolution(
         P=P,
         singular_values=s,
@@ -72,9 +78,15 @@ def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> R
     """Failure codes in priority order: non-finite data, too few samples, rank deficiency
     (reported as dependent excitations when the force channels are dependent). Dependent
     forces with a full-rank regressor (possible with symmetric or known-mass models) are
-    not a failure: the solution is unique."""
+    not a failure: the solution is unique.
+
+    `forces_ok` may be a boolean or a function returning one (e.g.
+    `lambda: force_rank(f) == r`); a function is evaluated only when the regressor is
+    rank deficient (`lax.cond`), so a successful identification skips that SVD."""
     # Unknowns are the columns of Z (with m < p the SVD has only m singular values).
     p = sol.column_norms.shape[0]
+    if callable(forces_ok):
+        forces_ok = jax.lax.cond(sol.rank < p, forces_ok, lambda: jnp.array(True))
     deficient = RESULTS.rank_deficient
     if forces_ok is not None:
         deficient = RESULTS.where(forces_ok, deficient, RESULTS.dependent_excitations)

@@ -253,7 +253,9 @@ class Chebyshev(AbstractIdentifier):
             x0, v0 = st.x0, st.v0
             undet = (zero, zero)
         n_samples = jnp.sum(st.w > 0)
-        forces_ok = None if rec.f is None else _lstsq.force_rank(rec.f, st.w, self.rcond) == r
+        forces_ok = (
+            None if rec.f is None else lambda: _lstsq.force_rank(rec.f, st.w, self.rcond) == r
+        )
         data_ok = finite(rec.x, rec.v, rec.a, rec.f)
         lst = _lstsq.result_code(sol, n_samples, data_ok, forces_ok)
         fatal = (lst == RESULTS.nonfinite_data) | (lst == RESULTS.not_enough_samples)

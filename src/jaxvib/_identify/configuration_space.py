@@ -97,7 +97,7 @@ class ConfigurationSpace(AbstractIdentifier):
             sol,
             n_samples * (n if self.symmetric else 1),
             finite(rows.x, rows.v, rows.a, rows.f),
-            _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1],
+            lambda: _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1],
         )
         return Identification(model=model, result=result, stats=_lstsq.stats(sol, n_samples))
 

@@ -59,7 +59,9 @@ class StateSpace(AbstractIdentifier):
         D1 = P[2 * n :].T if r else jnp.zeros((n, 0))
         model = StateSpaceModel(MinvK=-P[:n].T, MinvC=-P[n : 2 * n].T, D1=D1)
         n_samples = jnp.sum(rows.w > 0)
-        forces_ok = None if rows.f is None else _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
+        forces_ok = (
+            None if rows.f is None else lambda: _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
+        )
         result = _lstsq.result_code(
             sol, n_samples, finite(rows.x, rows.v, rows.a, rows.f), forces_ok
         )
