@@ -52,3 +52,47 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+
+
+def cond(pred, true_fn, false_fn, *operands):
+    """`lax.cond(pred, true_fn, false_fn, *operands)` that stays a branch under `vmap`.
+
+    `jax.vmap` turns a `lax.cond` with a batched predicate into a `select` that computes
+    both branches for every element. Here a batch computes `false_fn` for all elements and
+    `true_fn` only if some element needs it (then each element takes its own branch, so an
+    element's result never depends on the rest of its batch). Meant for a cheap common
+    branch (`false_fn`) and an expensive rare one. Derivatives go through `lax.cond`."""
+
+    def plain(p, *ops):
+        return jax.lax.cond(p, true_fn, false_fn, *ops)
+
+    @custom_vmap
+    def branch(p, *ops):
+        return plain(p, *ops)
+
+    @branch.def_vmap
+    def _rule(axis_size, in_batched, p, *ops):
+        args = [
+            a if b else jnp.broadcast_to(a, (axis_size,) + jnp.shape(a))
+            for a, b in zip((p, *ops), in_batched, strict=True)
+        ]
+        p, ops = args[0], args[1:]
+        cheap = jax.vmap(false_fn)(*ops)
+
+        def mixed(cheap):
+            rare = jax.vmap(true_fn)(*ops)
+            pick = lambda t, f: jnp.where(p.reshape(p.shape + (1,) * (t.ndim - 1)), t, f)
+            return jax.tree_util.tree_map(pick, rare, cheap)
+
+        out = jax.lax.cond(jnp.any(p), mixed, lambda c: c, cheap)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    @jax.custom_jvp
+    def wrapped(p, *ops):
+        return branch(p, *ops)
+
+    @wrapped.defjvp
+    def _jvp(primals, tangents):
+        return jax.jvp(plain, primals, tangents)
+
+    return wrapped(pred, *operands)

@@ -46,7 +46,7 @@ def solve(
     A = jnp.concatenate([Z, U], axis=1)
     if w is not None:
         A = A * jnp.sqrt(w)[:, None]
-    if m > p:
+    if m >= p:
         R = _linalg.qr_r(A)
         R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
     else:
@@ -54,10 +54,14 @@ def solve(
     norms = jnp.linalg.norm(R11, axis=0)
     scale = jnp.where(norms > 0, norms, 1.0)
     R11s = R11 / scale[None, :]
-    Ur, s, Vt = _linalg.svd(R11s)
+    s = _linalg.svdvals(R11s)
     tol = rcond * s[0]
-    inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
-    Ps = Vt.T @ (inv[:, None] * (Ur.T @ R12))
+    # Full rank (the common case): a triangular solve. Rank deficient: the minimum-norm
+    # solution from the SVD, computed only then (also under vmap, see `_linalg.cond`).
+    if m >= p:
+        Ps = _linalg.cond(s[-1] <= tol, _min_norm, _triangular, R11s, R12, tol)
+    else:  # fewer rows than unknowns: always deficient
+        Ps = _min_norm(R11s, R12, tol)
     P = Ps / scale[:, None]
     rank = jnp.sum(s > tol)
     cond = s[0] / jnp.where(s[-1] > 0, s[-1], jnp.finfo(s.dtype).tiny)
@@ -72,6 +76,17 @@ def solve(
         residual_norm=resid,
         column_norms=norms,
     )
+
+
+def _triangular(R11, R12, tol):
+    del tol
+    return jax.scipy.linalg.solve_triangular(R11, R12, lower=False)
+
+
+def _min_norm(R11, R12, tol):
+    Ur, s, Vt = _linalg.svd(R11)
+    inv = jnp.where(s > tol, 1.0 / jnp.where(s > tol, s, 1.0), 0.0)
+    return Vt.T @ (inv[:, None] * (Ur.T @ R12))
 
 
 def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> RESULTS:
