@@ -100,10 +100,8 @@ def test_resume_after_interruption_gives_identical_statistics(tmp_path, monkeypa
         "chunk_000001.npz",
     ]
     calls = []
-    real = _trials.run_chunk
-    monkeypatch.setattr(
-        "jaxvib._study._monte_carlo.run_chunk", lambda *a: calls.append(1) or real(*a)
-    )
+    real = _trials.Runner.run
+    monkeypatch.setattr(_trials.Runner, "run", lambda *a: calls.append(1) or real(*a))
     resumed = _run(study(), trials=128, path=tmp_path)
     assert resumed.complete and len(calls) == 2  # only the two missing chunks
     _same(full, resumed)

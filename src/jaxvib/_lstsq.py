@@ -110,7 +110,10 @@ def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> R
     # Unknowns are the columns of Z (with m < p the SVD has only m singular values).
     p = sol.column_norms.shape[0]
     if callable(forces_ok):
-        forces_ok = jax.lax.cond(sol.rank < p, forces_ok, lambda: jnp.array(True))
+        # closure_convert: the function's closed-over arrays become operands, so that
+        # `_linalg.cond` can keep the branch under vmap too.
+        fn, consts = jax.closure_convert(forces_ok)
+        forces_ok = _linalg.cond(sol.rank < p, fn, lambda *_: jnp.array(True), *consts)
     deficient = RESULTS.rank_deficient
     if forces_ok is not None:
         deficient = RESULTS.where(forces_ok, deficient, RESULTS.dependent_excitations)

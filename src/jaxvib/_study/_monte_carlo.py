@@ -8,9 +8,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
-import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .._solution import RESULTS
 from ._prepare import (
@@ -25,7 +23,7 @@ from ._prepare import (
 from ._settings import Study
 from ._store import ChunkStore, settings_hash
 from ._summary import summarise
-from ._trials import METHODS, run_chunk
+from ._trials import METHODS, Runner
 
 FORMAT = "jaxvib-study-1"
 _CODE_NAMES = {int(item._value): name for name, item in RESULTS._name_to_item.items()}
@@ -46,6 +44,10 @@ class MonteCarloResult(eqx.Module):
     - `summary`: statistics over the successful trials (see `jaxvib.monte_carlo`).
     - `method`: the sampling path used; `settings`: the grid point (for sweeps);
       `complete`: False when `max_chunks` stopped the study early.
+    - `stats`: how it ran: `compile_seconds` (compiling the trial program, zero when this
+      process had compiled it already), `run_seconds` (the trials, after compilation),
+      `trials_per_second` (of the run), `devices`, `processes`, `block` (trials per
+      program call and device), `chunk_size`, `programs_compiled`, `chunks_loaded`.
     """
 
     eigenvalues: np.ndarray
@@ -60,6 +62,7 @@ class MonteCarloResult(eqx.Module):
     method: str = eqx.field(static=True)
     settings: dict[str, Any] = eqx.field(static=True)
     complete: bool = eqx.field(static=True)
+    stats: dict[str, Any] = eqx.field(static=True)
 
     @property
     def trials(self) -> int:
@@ -94,6 +97,7 @@ class Sweep(eqx.Module):
 class _Progress:
     def __init__(self, total: int, enabled: bool, desc: str):
         self.enabled, self.total, self.desc, self.done = enabled, total, desc, 0
+        self.seconds = 0.0
         self.bar = None
         if enabled:
             try:
@@ -103,16 +107,28 @@ class _Progress:
             if tqdm is not None:
                 self.bar = tqdm(total=total, unit="trial", desc=desc, file=sys.stderr)
 
-    def update(self, n: int, seconds: float) -> None:
+    def compiling(self, devices: int) -> None:
+        if self.enabled and self.bar is None:
+            print(
+                f"\r{self.desc}: compiling the trial program for {devices} device(s)...",
+                end="",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    def update(self, n: int, seconds: float, compile_seconds: float = 0.0) -> None:
         self.done += n
+        self.seconds += seconds
         if not self.enabled:
             return
         if self.bar is not None:
+            self.bar.set_postfix_str(f"compile {compile_seconds:.1f} s", refresh=False)
             self.bar.update(n)
             return
-        rate = n / seconds if seconds > 0 else float("inf")
+        rate = self.done / self.seconds if self.seconds > 0 else float("inf")
         print(
-            f"\r{self.desc}: {self.done}/{self.total} trials, {rate:,.0f} trials/s",
+            f"\r{self.desc}: {self.done}/{self.total} trials, {rate:,.0f} trials/s "
+            f"(compile {compile_seconds:.1f} s, run {self.seconds:.1f} s)",
             end="",
             file=sys.stderr,
             flush=True,
@@ -138,16 +154,18 @@ def _resolve_method(method: str, study: Study, point: Point) -> str:
     return method
 
 
-def _default_chunk(point: Point, method: str, ndev: int, trials: int) -> int:
-    q = sum(c.R.shape[0] for c in point.compressed) if method == "wishart" else None
+def _default_block(point: Point, method: str) -> int:
+    """Trials per program call and device: a power of two, ~16 MiB of work arrays, never
+    a function of the number of trials (so any study of these settings, and its warm-up,
+    runs the same compiled program)."""
     if method == "wishart":
+        q = sum(c.R.shape[0] for c in point.compressed)
         per_trial = 8 * q * q * 8
     else:
         cells = sum(r.m * sum(w for _, w in layout(r)) for r in point.records)
         per_trial = cells * 8 * 6
-    chunk = int(np.clip((64 << 20) // per_trial, 16, 2048))
-    chunk = min(chunk, -(-trials // ndev) * ndev)
-    return max(ndev, chunk // ndev * ndev)
+    block = (16 << 20) // per_trial
+    return int(np.clip(1 << max(int(block).bit_length() - 1, 0), 8, 512))
 
 
 def _flatten(out: dict) -> dict:
@@ -181,13 +199,26 @@ def _run_point(
     method = _resolve_method(method, study, point)
     devices = list(jax.devices() if devices is None else devices)
     ndev = len(devices)
+    if ndev < 1:
+        raise ValueError("`devices` must hold at least one device.")
+    nproc = len({d.process_index for d in devices})
+    per_proc = {d.process_index for d in devices}
+    counts = [sum(d.process_index == p for d in devices) for p in per_proc]
+    if len(set(counts)) > 1:
+        raise ValueError(
+            f"`devices` must hold the same number of devices of every process, got {counts}."
+        )
+    block = _default_block(point, method)
     if chunk_size is None:
-        chunk_size = _default_chunk(point, method, ndev, trials)
-    if chunk_size < 1:
-        raise ValueError(f"`chunk_size` must be positive, got {chunk_size}.")
-    padded = -(-chunk_size // ndev) * ndev
-    mesh = Mesh(np.asarray(devices), ("trials",)) if ndev > 1 else None
+        chunk_size = ndev * block * 8
+    elif not isinstance(chunk_size, int | np.integer) or chunk_size < 1:
+        raise ValueError(f"`chunk_size` must be a positive integer, got {chunk_size!r}.")
+    else:
+        # Blocks no longer than a device's share of a chunk (a power of two: few programs).
+        share = -(-int(chunk_size) // ndev)
+        block = min(block, 1 << (share - 1).bit_length())
     n_chunks = -(-trials // chunk_size)
+    lead = jax.process_index() == min(per_proc)
     store = None
     if path is not None:
         digest = settings_hash(
@@ -208,43 +239,76 @@ def _run_point(
                 "settings": {k: str(v) for k, v in settings.items()},
                 "format": FORMAT,
             },
+            write=lead,
         )
     if method == "wishart":
         # The exact sampler reads sigma from `compressed`; dropping the noise model (a static
         # part of the compiled program) lets e.g. noise on x, v, a and noise on f share one
         # compilation.
         point = dataclasses.replace(point, noise=None)
+    runner = Runner(point, method, key, block, devices)
     bar = _Progress(trials, progress, desc)
-    parts, computed = [], 0
+    parts, computed, loaded, run_seconds, done = [], 0, 0, 0.0, 0
     try:
         for c in range(n_chunks):
             start, stop = c * chunk_size, min(trials, (c + 1) * chunk_size)
-            flat = None if store is None else store.load(c)
+            flat = None if store is None else _load(store, c, nproc)
             if flat is None:
                 if max_chunks is not None and computed >= max_chunks:
                     break
+                if computed == 0:
+                    bar.compiling(len(runner.local))
+                    runner.compile()
                 t0 = time.perf_counter()
-                idx = jnp.arange(start, start + padded)
-                if mesh is not None:
-                    idx = jax.device_put(idx, NamedSharding(mesh, PartitionSpec("trials")))
-                out = run_chunk(point, method, key, idx)
-                flat = {k: v[: stop - start] for k, v in _flatten(out).items()}
+                flat = _flatten(runner.run(start, stop - start))
                 computed += 1
-                if store is not None:
+                if store is not None and lead:
                     store.save(c, flat)
-                bar.update(stop - start, time.perf_counter() - t0)
+                seconds = time.perf_counter() - t0
+                run_seconds += seconds
+                done += stop - start
+                bar.update(stop - start, seconds, runner.compile_seconds)
             else:
-                bar.update(stop - start, 0.0)
+                loaded += 1
+                bar.update(stop - start, 0.0, runner.compile_seconds)
             parts.append(flat)
     finally:
         bar.close()
     cat = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]} if parts else None
     if cat is None:
         raise ValueError("`max_chunks=0` computed nothing and no chunks were on disk.")
-    return _result(point, cat, method, settings, complete=len(parts) == n_chunks)
+    stats = {
+        "compile_seconds": runner.compile_seconds,
+        "run_seconds": run_seconds,
+        "trials_per_second": done / run_seconds if run_seconds > 0 else float("nan"),
+        "devices": ndev,
+        "processes": nproc,
+        "block": runner.block,
+        "chunk_size": int(chunk_size),
+        "programs_compiled": runner.compiled,
+        "chunks_loaded": loaded,
+    }
+    return _result(point, cat, method, settings, complete=len(parts) == n_chunks, stats=stats)
 
 
-def _result(point: Point, cat: dict, method, settings, complete) -> MonteCarloResult:
+def _load(store: ChunkStore, c: int, nproc: int):
+    """Chunk c from disk; with several processes the lead process decides (every process
+    must compute the same chunks) and the folder must be shared by all of them."""
+    flat = store.load(c)
+    if nproc == 1:
+        return flat
+    from jax.experimental import multihost_utils
+
+    have = bool(multihost_utils.broadcast_one_to_all(np.asarray(flat is not None)))
+    if have and flat is None:
+        raise ValueError(
+            f"chunk {c} of `path={str(store.path)!r}` is on the lead process's disk but not "
+            "on this one's: with several processes `path` must be a shared filesystem."
+        )
+    return flat if have else None
+
+
+def _result(point: Point, cat: dict, method, settings, complete, stats) -> MonteCarloResult:
     names = tuple(point.truth)
     errors = {nm: cat[f"error__{nm}"] for nm in names}
     estimates = {nm: cat[f"estimate__{nm}"] for nm in names}
@@ -267,6 +331,7 @@ def _result(point: Point, cat: dict, method, settings, complete) -> MonteCarloRe
         method=method,
         settings=dict(settings),
         complete=complete,
+        stats=stats,
     )
 
 

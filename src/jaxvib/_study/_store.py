@@ -30,7 +30,7 @@ def settings_hash(*parts) -> str:
 class ChunkStore:
     """A directory holding `meta.json` and `chunk_000000.npz`, ... ."""
 
-    def __init__(self, path, digest: str, meta: dict):
+    def __init__(self, path, digest: str, meta: dict, write: bool = True):
         self.path = Path(path)
         self.path.mkdir(parents=True, exist_ok=True)
         mfile = self.path / "meta.json"
@@ -43,7 +43,7 @@ class ChunkStore:
                     f"{old.get('hash', '?')[:12]} != {digest[:12]}): choose a new `path`, or "
                     "delete the folder to start over."
                 )
-        else:
+        elif write:
             _atomic_write(mfile, json.dumps(meta, indent=1).encode())
 
     def _file(self, i: int) -> Path:

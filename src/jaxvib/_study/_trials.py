@@ -19,12 +19,14 @@ r"""One Monte Carlo trial, three ways to draw it, and the sharded, vmapped chunk
 """
 
 import functools
+import time
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import NamedSharding, PartitionSpec
+from jax.sharding import SingleDeviceSharding
 
 from .. import _linalg
 from .._identify import identify
@@ -145,40 +147,104 @@ class _Static:
         return isinstance(other, _Static) and self._key == other._key
 
 
-@functools.partial(jax.jit, static_argnames=("static", "method"))
-def _local(dynamic, static: _Static, method: str, key, idx):
+@functools.partial(jax.jit, static_argnames=("static", "method", "block"))
+def _local(dynamic, static: _Static, method: str, key, offset, block: int):
     point = eqx.combine(dynamic, jax.tree_util.tree_unflatten(static.treedef, static.leaves))
+    idx = offset + jnp.arange(block)
     return jax.vmap(lambda i: trial(point, method, jax.random.fold_in(key, i)))(idx)
 
 
-def run_chunk(point: Point, method: str, key, idx):
-    """Trials `idx` (trial i draws from `fold_in(key, i)`), vmapped and jitted.
+# Compiled block programs of this process, by (settings, shapes, block, device): every
+# study, warm-up or grid point with the same settings reuses them.
+_PROGRAMS: dict = {}
 
-    `idx` may be sharded (a `NamedSharding` over a 1-D mesh of devices): each device then
-    runs the same single-device program on its own shard, all dispatched asynchronously
-    (so the devices work at once), and the outputs are assembled into arrays with the same
-    sharding, so every trial's arithmetic is independent of how many devices there are.
-    (One `shard_map` program would be the textbook form, but lineax's structure checks
-    reject shard_map's varying-axis types, and per-device programs need no partitioning
-    rules for the LAPACK calls inside.)"""
-    dynamic, static = eqx.partition(point, eqx.is_array)
-    static = _Static(static)
-    shards = idx.addressable_shards
-    if len(shards) == 1:
-        return _local(dynamic, static, method, key, idx)
-    outs = [
-        _local(
-            jax.device_put(dynamic, s.device), static, method, jax.device_put(key, s.device), s.data
+
+def _spec(x, device):
+    return jax.ShapeDtypeStruct(jnp.shape(x), x.dtype, sharding=SingleDeviceSharding(device))
+
+
+class Runner:
+    """Trials of one prepared Point: one compiled block program per device, dispatched.
+
+    Trial i draws from `fold_in(key, i)`. A chunk of trials is cut into blocks of
+    `block` consecutive trials; round r gives block `r * G + g` to the g-th of the G
+    devices (all devices of all processes, in process order), all dispatched at once, so
+    the devices work in parallel; the last round is padded (the extra trials are computed
+    and dropped), so every call runs the same program whatever the number of trials.
+    Each process runs the blocks of its own devices; with several processes
+    (`jax.distributed.initialize`) the results are gathered to every process
+    (`process_allgather`). Every trial's arithmetic is the same whatever the devices.
+
+    (One `shard_map` program over all devices would compile once instead of once per
+    device, but on CPU it can deadlock with the LAPACK calls inside, and lineax's
+    structure checks reject its varying-axis types; per-device programs need neither, and
+    are compiled concurrently, one thread per device.)"""
+
+    def __init__(self, point: Point, method: str, key, block: int, devices):
+        dynamic, static = eqx.partition(point, eqx.is_array)
+        self.static, self.method, self.block = _Static(static), method, int(block)
+        self.devices = sorted(devices, key=lambda d: (d.process_index, d.id))
+        me = jax.process_index()
+        self.local = [d for d in self.devices if d.process_index == me]
+        if not self.local:
+            raise ValueError("`devices` holds none of this process's devices.")
+        self.processes = len({d.process_index for d in self.devices})
+        self._dynamic, self._key = dynamic, key
+        self._args: dict = {}
+        self.compile_seconds = 0.0
+        self.compiled = 0  # programs compiled by this Runner (not found in _PROGRAMS)
+
+    def _cache_key(self, device):
+        leaves, treedef = jax.tree_util.tree_flatten(self._dynamic)
+        avals = tuple((jnp.shape(x), str(x.dtype)) for x in leaves)
+        return (self.static, self.method, self.block, treedef, avals, str(self._key.dtype), device)
+
+    def compile(self) -> None:
+        """Compile the block program for every local device not compiled yet (timed)."""
+        todo = [d for d in self.local if self._cache_key(d) not in _PROGRAMS]
+        t0 = time.perf_counter()
+
+        def lower(d):
+            dyn = jax.tree_util.tree_map(lambda x: _spec(x, d), self._dynamic)
+            off = jax.ShapeDtypeStruct((), jnp.int64, sharding=SingleDeviceSharding(d))
+            return _local.lower(dyn, self.static, self.method, _spec(self._key, d), off, self.block)
+
+        if todo:
+            lowered = [lower(d) for d in todo]  # traced once, lowered per device
+            with ThreadPoolExecutor(max_workers=len(todo)) as pool:
+                exes = list(pool.map(lambda low: low.compile(), lowered))
+            for d, exe in zip(todo, exes, strict=True):
+                _PROGRAMS[self._cache_key(d)] = exe
+            self.compiled += len(todo)
+        self.compile_seconds += time.perf_counter() - t0
+        for d in self.local:
+            if d not in self._args:
+                self._args[d] = (jax.device_put(self._dynamic, d), jax.device_put(self._key, d))
+
+    def run(self, start: int, n: int) -> dict:
+        """Trials start, ..., start + n - 1, flattened to numpy arrays (host side)."""
+        self.compile()
+        G, b = len(self.devices), self.block
+        rounds = -(-n // (G * b))
+        pos = {d: self.devices.index(d) for d in self.local}
+        outs = {d: [] for d in self.local}
+        for r in range(rounds):
+            for d in self.local:
+                exe = _PROGRAMS[self._cache_key(d)]
+                dyn, key = self._args[d]
+                off = jax.device_put(np.int64(start + (r * G + pos[d]) * b), d)
+                outs[d].append(exe(dyn, key, off))
+        local = [jax.tree_util.tree_map(lambda *xs: np.stack(xs), *outs[d]) for d in self.local]
+        # (rounds, local devices, block, ...) on each process
+        flat = jax.tree_util.tree_map(lambda *xs: np.stack(xs, axis=1), *local)
+        if self.processes > 1:
+            from jax.experimental import multihost_utils
+
+            flat = multihost_utils.process_allgather(flat)  # (processes, rounds, local, ...)
+            flat = jax.tree_util.tree_map(
+                lambda x: np.swapaxes(np.asarray(x), 0, 1).reshape(rounds, G, *x.shape[3:]),
+                flat,
+            )
+        return jax.tree_util.tree_map(
+            lambda x: np.asarray(x).reshape(rounds * G * b, *x.shape[3:])[:n], flat
         )
-        for s in shards
-    ]
-    leaves = [jax.tree_util.tree_leaves(o) for o in outs]
-    treedef = jax.tree_util.tree_structure(outs[0])
-    n = idx.shape[0]
-    glued = []
-    for parts in zip(*leaves, strict=True):
-        shape = (n,) + parts[0].shape[1:]
-        spec = PartitionSpec(*idx.sharding.spec, *([None] * (len(shape) - 1)))
-        sharding = NamedSharding(idx.sharding.mesh, spec)
-        glued.append(jax.make_array_from_single_device_arrays(shape, sharding, list(parts)))
-    return jax.tree_util.tree_unflatten(treedef, glued)
