@@ -202,7 +202,6 @@ class Runner:
     def compile(self) -> None:
         """Compile the block program for every local device not compiled yet (timed)."""
         todo = [d for d in self.local if self._cache_key(d) not in _PROGRAMS]
-        t0 = time.perf_counter()
 
         def lower(d):
             dyn = jax.tree_util.tree_map(lambda x: _spec(x, d), self._dynamic)
@@ -210,13 +209,14 @@ class Runner:
             return _local.lower(dyn, self.static, self.method, _spec(self._key, d), off, self.block)
 
         if todo:
+            t0 = time.perf_counter()
             lowered = [lower(d) for d in todo]  # traced once, lowered per device
             with ThreadPoolExecutor(max_workers=len(todo)) as pool:
                 exes = list(pool.map(lambda low: low.compile(), lowered))
             for d, exe in zip(todo, exes, strict=True):
                 _PROGRAMS[self._cache_key(d)] = exe
             self.compiled += len(todo)
-        self.compile_seconds += time.perf_counter() - t0
+            self.compile_seconds += time.perf_counter() - t0
         for d in self.local:
             if d not in self._args:
                 self._args[d] = (jax.device_put(self._dynamic, d), jax.device_put(self._key, d))
