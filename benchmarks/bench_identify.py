@@ -40,7 +40,7 @@ _NUMPY_LOOP = textwrap.dedent(
     for _ in range(20):
         t1 = time.perf_counter(); fit(0); lat.append(time.perf_counter() - t1)
     np.save(sys.argv[2], np.stack([P[16:].T for P in Ps]))
-    print(json.dumps({"batch": batch, "latency": float(np.median(lat))}))
+    print(json.dumps({"batch": batch, "latency": float(np.min(lat))}))
     """
 )
 
@@ -134,10 +134,12 @@ def main(quick: bool = False) -> str:
         "## Batched transient identification (configuration space)",
         "",
         f"Spring-mass chain (n = 8), {M_SAMPLES} samples per record, Z is {M_SAMPLES} x 24. "
-        "jaxvib: `jit(vmap(identify))` (column-scaled SVD through lineax, with the rank "
-        "and condition diagnostics). numpy: a Python loop of `numpy.linalg.lstsq` (LAPACK "
-        "gelsd). Both in subprocesses on one thread (XLA intra-op and BLAS); best of 3 "
-        "after warm-up, same records.",
+        "jaxvib: `jit(vmap(identify))` (one Householder QR of the raw [Z U], the singular "
+        "values of the column-scaled triangle for rank and condition number, a triangular "
+        "solve; the SVD solve only when rank deficient). numpy: a Python loop of "
+        "`numpy.linalg.lstsq` (LAPACK gelsd). Both in subprocesses on one thread (XLA "
+        "intra-op and BLAS); best of 3 after warm-up, same records; single-record latency "
+        "best of 20 calls each.",
         "",
         "| records B | jaxvib (s) | numpy loop (s) | numpy / jaxvib | max rel. error K: jaxvib "
         "| numpy |",

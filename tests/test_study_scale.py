@@ -87,7 +87,7 @@ ONE = textwrap.dedent("""
     from test_study import KEY, study
     r = jv.monte_carlo(study(), trials=100, key=KEY, chunk_size=32, progress=False)
     np.savez({out!r}, lam=r.eigenvalues, K=r.estimates["K"], result=r.result)
-    print(json.dumps(dict(devices=len(jax.devices()), **{{k: r.stats[k] for k in ("devices", "block")}})))
+    print(json.dumps(dict(devices=len(jax.devices()), block=r.stats["block"])))
 """)
 
 

@@ -353,9 +353,12 @@ def monte_carlo(
     `jax.random.fold_in(key, i)`, so results do not depend on the chunk size or the number
     of devices. Each trial is `identify(noisy_record, identifier, throw=False)`: a failed
     trial (rank deficient, too few samples, ...) is a result code, never an exception.
-    Trials run `jax.vmap`ped and jitted in chunks of `chunk_size`, each chunk sharded over
-    `devices` (a 1-D `jax.sharding.Mesh`; on a CPU call [`jaxvib.use_host_devices`][]
-    first to get one device per core).
+    Trials run `jax.vmap`ped in blocks of a fixed size per device (one compiled program
+    per device, whatever the number of trials: the last block is padded), every device
+    at once: on a CPU `import jaxvib` already made one device per core. On a cluster
+    (`jax.distributed.initialize()` in every process first) the blocks are split over the
+    devices of all processes and the results gathered, so every process returns the whole
+    result. `result.stats` reports compile and run time separately.
 
     **Methods:**
 
@@ -382,8 +385,11 @@ def monte_carlo(
       keys make the results independent of chunk size and device count; `impl="rbg"`
       keys work too, but their batching under `vmap` shares one stream per batch, so
       their results depend on the chunking.
-    - `chunk_size`: trials per compiled call (default: sized to ~64 MiB per chunk).
-    - `devices`: devices to shard over (default `jax.devices()`).
+    - `chunk_size`: trials per stored chunk and progress update (default: 8 blocks per
+      device; blocks are ~16 MiB of work arrays, at most 512 trials). The per-device
+      block is never longer than a device's share of `chunk_size`.
+    - `devices`: devices to run on (default `jax.devices()`: all devices of all
+      processes); the same number from every process.
     - `path`: a folder; each finished chunk is saved there (`chunk_000000.npz`, ... and
       `meta.json` with a hash of the settings) as it completes, and a rerun with the same
       settings resumes, loading finished chunks instead of recomputing them.
