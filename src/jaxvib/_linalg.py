@@ -52,6 +52,7 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+solve_upper = _one_at_a_time(lambda a, b: jax.scipy.linalg.solve_triangular(a, b, lower=False))
 
 
 def cond(pred, true_fn, false_fn, *operands):

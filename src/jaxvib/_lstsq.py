@@ -89,7 +89,7 @@ def solve(
 
 def _triangular(R11, R12, tol):
     del tol
-    return jax.scipy.linalg.solve_triangular(R11, R12, lower=False)
+    return _linalg.solve_upper(R11, R12)
 
 
 def _min_norm(R11, R12, tol):
