@@ -32,7 +32,7 @@ quick = sys.argv[1] == "quick"
 out = {"device": str(dev.device_kind), "platform": dev.platform, "devices": len(jax.devices())}
 for method, trials in (("wishart", 20_000 if quick else 200_000), ("explicit", 2_000 if quick else 20_000)):
     t = time.perf_counter()
-    r = jv.monte_carlo(study, trials=trials, key=jax.random.key(0), method=method, progress=False)
+    r = jv.monte_carlo(study, trials=trials, key=jax.random.key(0), sampler=method, progress=False)
     total = time.perf_counter() - t
     out[method] = {"trials": trials, "seconds": total, **{k: r.stats[k] for k in (
         "compile_seconds", "run_seconds", "trials_per_second", "block")},
@@ -44,7 +44,7 @@ amps = jax.random.normal(key, (B, 8, L))
 phases = jax.random.uniform(jax.random.fold_in(key, 1), (B, 8, L)) * 2 * jnp.pi
 omegas = jnp.linspace(0.05, 1.5, L)
 sim = jax.jit(jax.vmap(lambda A, P: jv.simulate(model, jv.Multisine(A, omegas, P), TS,
-                                               method=jv.ZeroOrderHold())))
+                                               simulator=jv.ZeroOrderHold())))
 recs = sim(amps, phases)
 ident = jax.jit(jax.vmap(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False).model.K))
 t = time.perf_counter(); K = ident(recs).block_until_ready(); comp = time.perf_counter() - t

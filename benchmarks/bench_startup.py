@@ -19,7 +19,7 @@ RECORD = """
 import jax.numpy as jnp, numpy as np, jaxvib as jv, sys
 model = jv.systems.spring_mass_chain()
 exc = jv.BangBang(jnp.ones(8), np.linspace(0.2, 0.9, 8) * 1.18, np.linspace(0.0, 5.0, 8))
-rec = jv.simulate(model, exc, jnp.linspace(0.0, 200.0, 2001), method=jv.ZeroOrderHold())
+rec = jv.simulate(model, exc, jnp.linspace(0.0, 200.0, 2001), simulator=jv.ZeroOrderHold())
 jv.save_record(sys.argv[1], rec)
 """
 

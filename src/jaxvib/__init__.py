@@ -14,6 +14,11 @@ _jax.config.update("jax_enable_x64", True)
 _runtime.setup()
 
 from . import systems as systems  # noqa: E402
+from ._exchange import (  # noqa: E402
+    from_control as from_control,
+    to_control as to_control,
+    to_scipy as to_scipy,
+)
 from ._excitation import (  # noqa: E402
     AbstractExcitation as AbstractExcitation,
     BangBang as BangBang,
@@ -22,6 +27,16 @@ from ._excitation import (  # noqa: E402
     Multisine as Multisine,
     Sampled as Sampled,
     SweptSine as SweptSine,
+)
+from ._formats import (  # noqa: E402
+    FrequencyResponse as FrequencyResponse,
+    load_frf as load_frf,
+    load_nodes as load_nodes,
+    load_results as load_results,
+    mode_table as mode_table,
+    save_frf as save_frf,
+    save_modes as save_modes,
+    save_results as save_results,
 )
 from ._harmonic import (  # noqa: E402
     HarmonicAmplitudes as HarmonicAmplitudes,
@@ -35,9 +50,14 @@ from ._identify import (  # noqa: E402
     ConfigurationSpace as ConfigurationSpace,
     FreeForced as FreeForced,
     Identifiability as Identifiability,
+    OutputError as OutputError,
+    ParametrisedLeastSquares as ParametrisedLeastSquares,
+    RealisationModel as RealisationModel,
     StateSpace as StateSpace,
+    Subspace as Subspace,
     identifiability as identifiability,
     identify as identify,
+    levenberg_marquardt as levenberg_marquardt,
 )
 from ._io import (  # noqa: E402
     RecordFileError as RecordFileError,
@@ -50,7 +70,19 @@ from ._model import (  # noqa: E402
     StateSpaceModel as StateSpaceModel,
     StructuralModel as StructuralModel,
 )
-from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
+from ._parametrised import (  # noqa: E402
+    AbstractParametrisedModel as AbstractParametrisedModel,
+    ParametrisedModel as ParametrisedModel,
+    fe_beam as fe_beam,
+    parametrised_chain as parametrised_chain,
+    parametrised_truss as parametrised_truss,
+    shear_building as shear_building,
+)
+from ._record import (  # noqa: E402
+    RecordInfo as RecordInfo,
+    SteadyStateRecord as SteadyStateRecord,
+    TimeRecord as TimeRecord,
+)
 from ._simulate import (  # noqa: E402
     AbstractSimulator as AbstractSimulator,
     Diffrax as Diffrax,
@@ -64,6 +96,7 @@ from ._solution import (  # noqa: E402
     Identification as Identification,
     IdentificationError as IdentificationError,
 )
+from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     Study as Study,
@@ -72,13 +105,34 @@ from ._study import (  # noqa: E402
     sweep as sweep,
     use_host_devices as use_host_devices,
 )
+from ._updating import (  # noqa: E402
+    DamageLocalisation as DamageLocalisation,
+    MeasuredModes as MeasuredModes,
+    ModelUpdate as ModelUpdate,
+    localise_damage as localise_damage,
+    lowest_modes as lowest_modes,
+    update_model as update_model,
+)
 
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402
     DampedModes as DampedModes,
+    FRFEstimate as FRFEstimate,
     ModalFit as ModalFit,
+    ModePairing as ModePairing,
+    StabilisationDiagram as StabilisationDiagram,
+    StabilityCriteria as StabilityCriteria,
     berman_update as berman_update,
     era as era,
     fit_damped_modes as fit_damped_modes,
+    frf_estimate as frf_estimate,
+    mac as mac,
+    mode_complexity as mode_complexity,
+    mpc as mpc,
+    nrmse_fit as nrmse_fit,
+    pair_modes as pair_modes,
+    predict as predict,
+    real_modes as real_modes,
     spectral_peaks as spectral_peaks,
+    stabilisation_diagram as stabilisation_diagram,
 )

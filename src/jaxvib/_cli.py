@@ -80,7 +80,7 @@ def _cmd_identify(args) -> int:
         identifier = _make_identifier(cls, args)
         files = [args.file] + ([args.forced] if args.forced else [])
         records = [load_record(f, require=cls.cli_requires) for f in files]
-    except ValueError as e:
+    except (ValueError, ImportError) as e:  # a bad file, or a format's extra not installed
         print(f"jaxvib identify: error: {e}", file=sys.stderr)
         return 2
     data = records[0] if len(records) == 1 else tuple(records)
@@ -108,6 +108,9 @@ def _cmd_identify(args) -> int:
     if "n_samples" in stats:
         parts.append(f"{int(stats['n_samples'])} samples")
     print("; ".join(parts))
+    for rec in records:
+        if rec.info is not None:
+            print(rec.info.describe())
     matrices = {nm: np.asarray(v) for nm, v in identifier.estimates(sol).items()}
     for nm, mat in matrices.items():
         print(f"{nm} =\n{np.array2string(mat, precision=6, max_line_width=120)}")
@@ -121,6 +124,30 @@ def _cmd_identify(args) -> int:
         ics = [np.asarray(q).tolist() for q in sol.initial_conditions]
         print("estimated initial displacement x0: " + " ".join(f"{q:.6g}" for q in ics[0]))
         print("estimated initial velocity v0:     " + " ".join(f"{q:.6g}" for q in ics[1]))
+    errors = None
+    unc = getattr(sol, "uncertainty", None)
+    if unc is not None:
+        errors = {
+            "matrices": {nm: np.asarray(v).tolist() for nm, v in unc.matrix_std.items()},
+            "eigenvalues": {
+                "real": np.asarray(unc.eigenvalue_std).real.tolist(),
+                "imag": np.asarray(unc.eigenvalue_std).imag.tolist(),
+            },
+            "modal_frequencies": np.asarray(unc.frequencies).tolist(),
+            "modal_frequency_std": np.asarray(unc.frequency_std).tolist(),
+            "damping_ratios": np.asarray(unc.damping_ratios).tolist(),
+            "damping_ratio_std": np.asarray(unc.damping_std).tolist(),
+            "noise_std": np.asarray(unc.noise_std).tolist(),
+        }
+        print("modal frequency |lambda| (rad/s) +- standard error, damping ratio +- s.e.:")
+        for wq, sw, zq, sz in zip(
+            errors["modal_frequencies"],
+            errors["modal_frequency_std"],
+            errors["damping_ratios"],
+            errors["damping_ratio_std"],
+            strict=True,
+        ):
+            print(f"  {wq:.8f} +- {sw:.2e}   {zq:.6f} +- {sz:.2e}")
     if args.json:
         out = {
             "file": str(args.file),
@@ -132,6 +159,9 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "standard_errors": errors,
+            "units": None if records[0].info is None else dict(records[0].info.units),
+            "dofs": None if records[0].info is None else list(records[0].info.dofs),
         }
         if args.forced:
             out["forced"] = str(args.forced)
@@ -160,12 +190,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "identify",
         help="identify M, C, K (or M^-1 K, M^-1 C, D1) from a measured record",
-        description="Read a record (.npz with arrays t, x, v, a, f and optional B; or .csv "
-        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF), "
+        description="Read a record (.npz with arrays t, x, v, a, f and optional B; .csv "
+        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF; "
+        "universal file .uff/.unv dataset 58; MATLAB .mat; HDF5 .h5; strong motion .v2/.zip), "
         "identify it and print the matrices, eigenvalues and diagnostics. Exit 2 on a bad "
         "file, 1 when the data do not identify the model.",
     )
-    p.add_argument("file", help="record file (.npz or .csv)")
+    p.add_argument("file", help="record file (.npz, .csv, .uff, .unv, .mat, .h5, .v2, .zip)")
     p.add_argument("--method", required=True, choices=list(_methods()))
     p.add_argument(
         "--forced",

@@ -53,9 +53,12 @@ solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
 solve_upper = _one_at_a_time(lambda a, b: jax.scipy.linalg.solve_triangular(a, b, lower=False))
+qr = _one_at_a_time(lambda a: tuple(jnp.linalg.qr(a, mode="reduced")))
+eig = _one_at_a_time(lambda a: tuple(jnp.linalg.eig(a)))
+cholesky = _one_at_a_time(jnp.linalg.cholesky)
 
 
-def cond(pred, true_fn, false_fn, *operands):
+def lazy_cond(pred, true_fn, false_fn, *operands):
     """`lax.cond(pred, true_fn, false_fn, *operands)` that stays a branch under `vmap`.
 
     `jax.vmap` turns a `lax.cond` with a batched predicate into a `select` that computes
@@ -97,3 +100,9 @@ def cond(pred, true_fn, false_fn, *operands):
         return jax.jvp(plain, primals, tangents)
 
     return wrapped(pred, *operands)
+
+
+def cond(a):
+    """2-norm condition number (largest over smallest singular value)."""
+    s = svdvals(a)
+    return s[0] / s[-1]

@@ -66,9 +66,9 @@ def solve(
     s = _linalg.svdvals(R11s)
     tol = rcond * s[0]
     # Full rank (the common case): a triangular solve. Rank deficient: the minimum-norm
-    # solution from the SVD, computed only then (also under vmap, see `_linalg.cond`).
+    # solution from the SVD, computed only then (also under vmap, see `_linalg.lazy_cond`).
     if m >= p:
-        Ps = _linalg.cond(s[-1] <= tol, _min_norm, _triangular, R11s, R12, tol)
+        Ps = _linalg.lazy_cond(s[-1] <= tol, _min_norm, _triangular, R11s, R12, tol)
     else:  # fewer rows than unknowns: always deficient
         Ps = _min_norm(R11s, R12, tol)
     P = Ps / scale[:, None]
@@ -113,7 +113,7 @@ def result_code(sol: LstsqSolution, n_samples, data_finite, forces_ok=None) -> R
         # closure_convert: the function's closed-over arrays become operands, so that
         # `_linalg.cond` can keep the branch under vmap too.
         fn, consts = jax.closure_convert(forces_ok)
-        forces_ok = _linalg.cond(sol.rank < p, fn, lambda *_: jnp.array(True), *consts)
+        forces_ok = _linalg.lazy_cond(sol.rank < p, fn, lambda *_: jnp.array(True), *consts)
     deficient = RESULTS.rank_deficient
     if forces_ok is not None:
         deficient = RESULTS.where(forces_ok, deficient, RESULTS.dependent_excitations)

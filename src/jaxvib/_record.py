@@ -1,11 +1,73 @@
 """Measured data: transient time records and harmonic steady-state records."""
 
+import dataclasses
+import warnings
+
 import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ._checks import as_float, check_finite, check_times, concrete
+from ._checks import UNSET, as_float, check_finite, check_times, concrete, quantity_arg
+
+
+def _pairs(val) -> tuple:
+    if isinstance(val, dict):
+        return tuple((k, tuple(v) if isinstance(v, list) else v) for k, v in val.items())
+    return tuple(val)
+
+
+@dataclasses.dataclass(frozen=True)
+class RecordInfo:
+    r"""What a record file said about its data, beside the numbers (hashable, so that a
+    [`jaxvib.TimeRecord`][] carrying it still works under `jax.jit`).
+
+    **Fields** (dictionaries are stored as tuples of pairs; `dict(info.units)` reads them):
+
+    - `units`: quantity -> the SI unit its values are in, e.g. `{"a": "m/s^2", "f": "N"}`.
+    - `file_units`: quantity -> the unit the file gave, where it differs from SI or was
+      missing (`"(none given; taken as SI)"`), e.g. `{"a": "g"}`.
+    - `dofs`: one label per response DOF, in column order, e.g. `("3+X", "3+Y", "5+Z")`
+      (UFF node and direction) or `("chan 7",)` (strong motion).
+    - `forces`: one label per force channel (where it acts).
+    - `unmapped`: sentences naming what the reader found but could not map to a DOF or a
+      quantity (skipped datasets, channels of unknown type).
+    - `source`: the file and its format.
+    """
+
+    units: tuple = ()
+    file_units: tuple = ()
+    dofs: tuple = ()
+    forces: tuple = ()
+    unmapped: tuple = ()
+    source: str = ""
+
+    def __post_init__(self):
+        for name in ("units", "file_units", "dofs", "forces", "unmapped"):
+            object.__setattr__(self, name, _pairs(getattr(self, name)))
+
+    def describe(self) -> str:
+        """A few lines for printing: units, DOF labels and what was not mapped."""
+        lines = []
+        if self.source:
+            lines.append(f"source: {self.source}")
+        if self.units:
+            conv = dict(self.file_units)
+            lines.append(
+                "units: "
+                + ", ".join(
+                    f"{q} in {u}" + (f" (file: {conv[q]})" if q in conv else "")
+                    for q, u in self.units
+                )
+            )
+        if self.dofs:
+            lines.append("DOFs: " + ", ".join(f"{i + 1}={d}" for i, d in enumerate(self.dofs)))
+        if self.forces:
+            lines.append(
+                "forces: " + ", ".join(f"f{j + 1} at {d}" for j, d in enumerate(self.forces))
+            )
+        lines += [f"not mapped: {u}" for u in self.unmapped]
+        return "\n".join(lines)
 
 
 class TimeRecord(eqx.Module):
@@ -21,6 +83,12 @@ class TimeRecord(eqx.Module):
       when r = n.
     - `weights`: optional (m,) non-negative per-sample weights for the regression (0/1
       weights let records of different lengths share one shape, so sweeps can vmap).
+    - `missing`: `"reject"` (default: NaN anywhere is an error) or `"allow"`: NaN in `x`,
+      `v`, `a` marks a missing sample (sensor dropout) of that channel. Only identifiers
+      that skip missing samples ([`jaxvib.OutputError`][]) accept such records; the
+      least-squares identifiers report `nonfinite_data`. Forces must always be complete.
+    - `info`: optional [`jaxvib.RecordInfo`][] from a file reader (units, DOF labels, what
+      could not be mapped); static metadata, ignored by the numerics.
 
     All arrays are converted to float64; shapes are checked when the record is built.
     """
@@ -32,8 +100,24 @@ class TimeRecord(eqx.Module):
     f: Float[Array, "m r"] | None
     B: Float[Array, "n r"] | None
     weights: Float[Array, " m"] | None
+    missing: str = eqx.field(static=True)
+    info: RecordInfo | None = eqx.field(static=True)
 
-    def __init__(self, t, x=None, v=None, a=None, f=None, B=None, weights=None):
+    def __init__(
+        self,
+        t,
+        x=None,
+        v=None,
+        a=None,
+        f=None,
+        B=None,
+        weights=None,
+        missing: str = "reject",
+        info=None,
+    ):
+        if missing not in ("reject", "allow"):
+            raise ValueError(f"`missing` must be 'reject' or 'allow', got {missing!r}.")
+        self.missing = missing
         t = as_float(t, "t", ndim=1)
         check_times(t)
         m = t.shape[0]
@@ -51,7 +135,16 @@ class TimeRecord(eqx.Module):
                     f"`{name}` must have shape (m, channels) with m = len(t) = {m}, got "
                     f"shape {arr.shape}."
                 )
-            check_finite(arr, name)
+            if missing == "allow" and name != "f":
+                _check_no_inf(arr, name)
+            else:
+                if name != "f" and concrete(arr) and np.any(np.isnan(np.asarray(arr))):
+                    raise ValueError(
+                        f"`{name}` contains NaN. If these are missing samples (sensor "
+                        "dropouts), build the record with missing='allow' and identify with "
+                        "OutputError(), which skips them; otherwise repair those samples."
+                    )
+                check_finite(arr, name)
             if name != "f":
                 if n is not None and arr.shape[1] != n:
                     raise ValueError(
@@ -94,6 +187,11 @@ class TimeRecord(eqx.Module):
             check_finite(weights, "weights")
             if concrete(weights) and np.any(np.asarray(weights) < 0):
                 raise ValueError("`weights` must be non-negative.")
+        if info is not None and not isinstance(info, RecordInfo):
+            raise TypeError(
+                f"`info` must be a jaxvib.RecordInfo or None, got {type(info).__name__}."
+            )
+        self.info = info
         self.weights = weights
         self.t = t
         self.x, self.v, self.a, self.f = fields["x"], fields["v"], fields["a"], fields["f"]
@@ -139,6 +237,19 @@ class TimeRecord(eqx.Module):
             f=self.f,
             B=None if self.B is None else self.B[idx],
             weights=self.weights,
+            missing=self.missing,
+            info=None
+            if self.info is None
+            else dataclasses.replace(self.info, dofs=tuple(self.info.dofs[i] for i in idx))
+            if len(self.info.dofs) == self.n
+            else self.info,
+        )
+
+
+def _check_no_inf(arr, name: str) -> None:
+    if concrete(arr) and np.any(np.isinf(np.asarray(arr))):
+        raise ValueError(
+            f"`{name}` contains inf; only NaN marks a missing sample (missing='allow')."
         )
 
 
@@ -153,7 +264,8 @@ class SteadyStateRecord(eqx.Module):
     - `omega`: (K,) excitation frequencies (rad/s).
     - `force_sin`, `force_cos`: (K, r) force amplitudes S_k, C_k.
     - `response_sin`, `response_cos`: (K, n) response amplitudes A_k, B_k.
-    - `kind`: `"displacement"` or `"acceleration"`: what the response amplitudes are.
+    - `quantity`: `"x"` (displacement) or `"a"` (acceleration): what the response
+      amplitudes are. (`kind="displacement"`/`"acceleration"` is the deprecated spelling.)
     - `B`: (n, r) force distribution, default the identity.
     """
 
@@ -162,7 +274,7 @@ class SteadyStateRecord(eqx.Module):
     force_cos: Float[Array, "K r"]
     response_sin: Float[Array, "K n"]
     response_cos: Float[Array, "K n"]
-    kind: str = eqx.field(static=True)
+    quantity: str = eqx.field(static=True)
     B: Float[Array, "n r"]
 
     def __init__(
@@ -172,11 +284,12 @@ class SteadyStateRecord(eqx.Module):
         force_cos,
         response_sin,
         response_cos,
-        kind: str = "displacement",
+        quantity: str = UNSET,
         B=None,
+        *,
+        kind: str = UNSET,
     ):
-        if kind not in ("displacement", "acceleration"):
-            raise ValueError(f"`kind` must be 'displacement' or 'acceleration', got {kind!r}.")
+        quantity = quantity_arg(quantity, kind, where="SteadyStateRecord")
         omega = as_float(omega, "omega", ndim=1)
         K = omega.shape[0]
         check_finite(omega, "omega")
@@ -213,8 +326,18 @@ class SteadyStateRecord(eqx.Module):
         self.omega = omega
         self.force_sin, self.force_cos = arrs["force_sin"], arrs["force_cos"]
         self.response_sin, self.response_cos = arrs["response_sin"], arrs["response_cos"]
-        self.kind = kind
+        self.quantity = quantity
         self.B = B
+
+    @property
+    def kind(self) -> str:
+        """Deprecated: `"displacement"` or `"acceleration"`; use `quantity` ("x" or "a")."""
+        warnings.warn(
+            "SteadyStateRecord.kind is deprecated; use .quantity ('x' or 'a').",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return {"x": "displacement", "a": "acceleration"}[self.quantity]
 
     @property
     def n(self) -> int:
