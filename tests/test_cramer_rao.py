@@ -97,14 +97,8 @@ def test_fisher_matches_finite_differences():
     cov = np.asarray(crb.covariance)
     np.testing.assert_allclose(cov @ F_jax, np.eye(p0.size), atol=1e-6)
     P = 2 * n * n + n * r
-    std_w = np.sqrt(
-        np.einsum(
-            "ip,pq,iq->i",
-            _np_frequency_gradient(p0, n, P),
-            cov[:P, :P],
-            _np_frequency_gradient(p0, n, P),
-        )
-    )
+    std_w = np.sqrt(np.einsum("ip,pq,iq->i", _np_frequency_gradient(p0, n, P), cov[:P, :P],
+                              _np_frequency_gradient(p0, n, P)))
     np.testing.assert_allclose(np.asarray(crb.frequency_std), std_w, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(crb.frequencies), _np_modal(p0[:P], n)[0], rtol=1e-12)
 

@@ -141,11 +141,8 @@ def _cmd_identify(args) -> int:
         }
         print("modal frequency |lambda| (rad/s) +- standard error, damping ratio +- s.e.:")
         for wq, sw, zq, sz in zip(
-            errors["modal_frequencies"],
-            errors["modal_frequency_std"],
-            errors["damping_ratios"],
-            errors["damping_ratio_std"],
-            strict=True,
+            errors["modal_frequencies"], errors["modal_frequency_std"],
+            errors["damping_ratios"], errors["damping_ratio_std"], strict=True,
         ):
             print(f"  {wq:.8f} +- {sw:.2e}   {zq:.6f} +- {sz:.2e}")
     if args.json:

@@ -72,21 +72,19 @@ class Uncertainty(eqx.Module):
     def relative_std(self, name: str) -> jax.Array:
         """RMS relative standard error of a matrix: sqrt(sum std^2) / ||matrix||_F, the
         expected relative Frobenius error of an efficient estimator."""
-        return jnp.sqrt(jnp.sum(self.matrix_std[name] ** 2)) / jnp.linalg.norm(self.matrices[name])
+        return jnp.sqrt(jnp.sum(self.matrix_std[name] ** 2)) / jnp.linalg.norm(
+            self.matrices[name]
+        )
 
     def intervals(self, level: float = 0.95) -> dict[str, tuple[jax.Array, jax.Array]]:
         """Two-sided normal confidence intervals `(low, high)` at `level` for the
         frequencies, damping ratios and matrix entries."""
         z = jss.norm.ppf(0.5 + level / 2)
         out = {
-            "frequencies": (
-                self.frequencies - z * self.frequency_std,
-                self.frequencies + z * self.frequency_std,
-            ),
-            "damping_ratios": (
-                self.damping_ratios - z * self.damping_std,
-                self.damping_ratios + z * self.damping_std,
-            ),
+            "frequencies": (self.frequencies - z * self.frequency_std,
+                            self.frequencies + z * self.frequency_std),
+            "damping_ratios": (self.damping_ratios - z * self.damping_std,
+                               self.damping_ratios + z * self.damping_std),
         }
         for k, v in self.matrices.items():
             s = self.matrix_std[k]

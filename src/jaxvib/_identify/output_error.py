@@ -245,7 +245,8 @@ class OutputError(AbstractIdentifier):
         qs = [tuple(q for q in QUANTITIES if getattr(rec, q) is not None) for rec in records]
         if len(set(qs)) != 1:
             raise ValueError(
-                f"All records must measure the same quantities (x, v, a); got {sorted(set(qs))}."
+                "All records must measure the same quantities (x, v, a); got "
+                f"{sorted(set(qs))}."
             )
         quantities = qs[0]
         channels = {rec.n for rec in records}
@@ -287,7 +288,9 @@ class OutputError(AbstractIdentifier):
             B = jnp.zeros((n, r)).at[np.asarray(dofs)].set(rec.B)
         S = make_structure(self.structure, n=n, r=r, known_mass=self.known_mass, B=B)
         if S.r != r:
-            raise ValueError(f"The structure has {S.r} force channels but the records have {r}.")
+            raise ValueError(
+                f"The structure has {S.r} force channels but the records have {r}."
+            )
         return S, sensors, quantities
 
     def _data(self, records, quantities, r) -> _Data:
@@ -462,10 +465,7 @@ class OutputError(AbstractIdentifier):
         else:
             ic = None
         return Identification(
-            model=S.model(theta),
-            result=result,
-            stats=stats,
-            initial_conditions=ic,
+            model=S.model(theta), result=result, stats=stats, initial_conditions=ic,
             uncertainty=unc,
         )
 
@@ -538,10 +538,9 @@ def _ljung_box(res, mask, lags: int):
     x = x - (jnp.sum(x, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1))[None, :]
     x = jnp.where(mask, x, 0.0)
     c0 = jnp.sum(x * x, axis=0)
-    rho = (
-        jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)])
-        / jnp.where(c0 > 0, c0, 1.0)[None, :]
-    )
+    rho = jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)]) / jnp.where(
+        c0 > 0, c0, 1.0
+    )[None, :]
     ks = jnp.arange(1, L + 1, dtype=res.dtype)[:, None]
     Qlb = m * (m + 2) * jnp.sum(rho**2 / (m - ks), axis=0)
     return jsp.gammaincc(L / 2, Qlb / 2)
