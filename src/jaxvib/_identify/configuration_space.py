@@ -181,7 +181,7 @@ class ConfigurationSpace(AbstractIdentifier):
         n_samples = jnp.sum(rows.w > 0)
 
         def base_code(sol):
-            forces_ok = _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1]
+            forces_ok = lambda: _lstsq.force_rank(rows.f, rows.w, self.rcond) == rows.f.shape[1]
             data_ok = finite(rows.x, rows.v, rows.a, rows.f)
             return _lstsq.result_code(
                 sol, n_samples * (n if self.symmetric else 1), data_ok, forces_ok

@@ -102,7 +102,9 @@ class StateSpace(AbstractIdentifier):
 
         def base_code(sol):
             forces_ok = (
-                None if rows.f is None else _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
+                None
+                if rows.f is None
+                else lambda: _lstsq.force_rank(rows.f, rows.w, self.rcond) == r
             )
             return _lstsq.result_code(
                 sol, n_samples, finite(rows.x, rows.v, rows.a, rows.f), forces_ok

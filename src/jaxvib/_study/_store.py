@@ -58,7 +58,9 @@ class ChunkStore:
     `spec` maps every key a chunk must hold to the shape of one trial's entry; `load`
     checks each chunk against it and against the settings hash and trial range."""
 
-    def __init__(self, path, digest: str, meta: dict, spec: dict | None = None):
+    def __init__(
+        self, path, digest: str, meta: dict, spec: dict | None = None, write: bool = True
+    ):
         self.path = Path(path)
         if self.path.exists() and not self.path.is_dir():
             raise ValueError(f"`path={str(path)!r}` is a file; give a folder for the chunks.")
@@ -87,7 +89,7 @@ class ChunkStore:
                 f"{old['hash'][:12]} != {digest[:12]}): choose a new `path`, or "
                 "delete the folder to start over."
             )
-        if old is None:
+        if old is None and write:
             _atomic_write(mfile, json.dumps(meta, indent=1).encode())
 
     def _file(self, i: int) -> Path:
