@@ -121,11 +121,9 @@ def _stability(lam, shapes, criteria: StabilityCriteria):
         dz = jnp.abs(z[o] - z0) / jnp.abs(z0)
         a1 = jnp.nan_to_num(shapes[o])
         a0 = jnp.nan_to_num(shapes[o - 1])[:, j]
-        mac = jnp.sum(
-            jnp.abs(jnp.sum(jnp.conj(a1) * a0, axis=0)) ** 2
-            / (jnp.sum(jnp.abs(a1) ** 2, 0) * jnp.sum(jnp.abs(a0) ** 2, 0) + 1e-300)[None, :],
-            axis=0,
-        )
+        num = jnp.abs(jnp.sum(jnp.conj(a1) * a0, axis=0)) ** 2
+        den = jnp.sum(jnp.abs(a1) ** 2, axis=0) * jnp.sum(jnp.abs(a0) ** 2, axis=0)
+        mac = num / jnp.where(den > 0, den, 1.0)
         sf.append(dfn < criteria.frequency)
         sd.append(jnp.nan_to_num(dz, nan=jnp.inf) < criteria.damping)
         sm.append(mac > criteria.mac)

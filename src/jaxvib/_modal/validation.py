@@ -201,5 +201,5 @@ def nrmse_fit(y_predicted, y_measured) -> Float[Array, " p"]:
             f"`y_predicted` {y_predicted.shape} and `y_measured` {y_measured.shape} differ."
         )
     num = jnp.linalg.norm(y_measured - y_predicted, axis=0)
-    den = jnp.linalg.norm(y_measured - jnp.mean(y_measured, axis=0), axis=0)
+    den = jnp.linalg.norm(y_measured - jnp.mean(y_measured, axis=0, keepdims=True), axis=0)
     return 100.0 * (1.0 - num / jnp.where(den > 0, den, 1.0))
