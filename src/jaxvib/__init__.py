@@ -28,6 +28,7 @@ from ._identify import (  # noqa: E402
     AbstractIdentifier as AbstractIdentifier,
     Chebyshev as Chebyshev,
     ConfigurationSpace as ConfigurationSpace,
+    FreeForced as FreeForced,
     Identifiability as Identifiability,
     RealisationModel as RealisationModel,
     StateSpace as StateSpace,
@@ -72,7 +73,6 @@ from ._study import (  # noqa: E402
 __version__ = "0.1.0"
 from ._modal import (  # noqa: E402
     DampedModes as DampedModes,
-    FreeForced as FreeForced,
     FRFEstimate as FRFEstimate,
     ModalFit as ModalFit,
     ModePairing as ModePairing,

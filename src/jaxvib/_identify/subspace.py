@@ -22,7 +22,7 @@ from .._checks import concrete
 from .._model import AbstractModel, StateSpaceModel, StructuralModel
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
-from . import _lstsq
+from .. import _lstsq
 from .base import AbstractIdentifier
 
 _QUANTITIES = ("x", "v", "a")
@@ -256,6 +256,7 @@ class Subspace(AbstractIdentifier):
     outputs: tuple[str, ...] | None = eqx.field(static=True, default=None)
 
     cli_name: ClassVar[str] = "subspace"
+    cli_requires: ClassVar[tuple[str, ...]] = ("f",)
     gram_sufficient: ClassVar[bool] = False
     stats_keys: ClassVar[tuple[str, ...]] = (
         "singular_values",

@@ -2,7 +2,6 @@ from ._solution import DampedModes as DampedModes, ModalFit as ModalFit
 from .berman import berman_update as berman_update
 from .era import era as era
 from .fit import fit_damped_modes as fit_damped_modes
-from .free_forced import FreeForced as FreeForced
 from .frf import FRFEstimate as FRFEstimate, frf_estimate as frf_estimate
 from .spectral import spectral_peaks as spectral_peaks
 from .stabilisation import (
