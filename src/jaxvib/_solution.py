@@ -55,8 +55,9 @@ class Identification(eqx.Module):
       `condition_number`, `n_samples` and identifier-specific entries.
     - `initial_conditions`: `(x0, v0)` where the identifier estimates them (Chebyshev),
       else `None`.
-    - `uncertainty`: standard errors or covariances of the estimates where the identifier
-      provides them, else `None`.
+    - `uncertainty`: a [`jaxvib.Uncertainty`][] (parameter covariance, standard errors of
+      matrix entries, eigenvalues, natural frequencies and damping ratios) where the
+      identifier provides one, else `None`.
     """
 
     model: Any
