@@ -154,3 +154,35 @@ def test_unsupported_order_is_a_result_code():
     assert sol.result == jv.RESULTS.rank_deficient
     with pytest.raises(jv.IdentificationError, match="order below 20"):
         jv.identify(rec, jv.Subspace(order=20, physical=False))
+
+
+def test_standard_errors_cover_a_small_monte_carlo():
+    # 2-DOF chain, force at the tip, 3 % white noise on both accelerations, 40 records in
+    # one vmapped call: the predicted standard errors match the spread across records.
+    model = jv.systems.spring_mass_chain(2, c=1.0, B=np.array([[0.0], [1.0]]))
+    m, trials = 1000, 40
+    ts = jnp.arange(m) * 0.25 * np.pi / float(model.natural_frequencies()[-1])
+    rng = np.random.default_rng(7)
+    forces = rng.normal(size=(trials, m, 1))
+    base = jax.vmap(lambda u: simulate_zoh(model, jv.Sampled(ts, u, interpolation="zoh"), ts).a)(
+        jnp.asarray(forces)
+    )
+    a = np.asarray(base)
+    a = a + 0.03 * a.std(axis=1, keepdims=True) * rng.normal(size=a.shape)
+    recs = jax.vmap(lambda a_, f_: jv.TimeRecord(t=ts, a=a_, f=f_, B=model.B))(
+        jnp.asarray(a), jnp.asarray(forces)
+    )
+    ident = jv.Subspace(standard_errors=True)
+    sols = jax.jit(jax.vmap(lambda r: jv.identify(r, ident, throw=False)))(recs)
+    lam = np.asarray(model.eigenvalues())[::2]
+    truth = {"frequencies": np.abs(lam), "damping_ratios": -lam.real / np.abs(lam)}
+    for key, t in truth.items():
+        est = np.asarray(sols.stats[key])
+        sd = np.asarray(sols.uncertainty.std[key])
+        ratio = est.std(axis=0) / sd.mean(axis=0)
+        assert np.all((ratio > 0.6) & (ratio < 1.5)), (key, ratio)
+        coverage = np.mean(np.abs(est - t) < 2 * sd, axis=0)
+        assert np.all(coverage >= 0.85), (key, coverage)
+    # Noise-free data: standard errors at round-off level.
+    exact = jv.identify(random_force_record(tip_chain(), m=800), ident)
+    assert float(np.max(exact.uncertainty.std["frequencies"] / exact.stats["frequencies"])) < 1e-9

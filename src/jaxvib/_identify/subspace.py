@@ -9,20 +9,22 @@ where every DOF is sensed, to $M^{-1}K$, $M^{-1}C$, $D_1$ (Eq. 13).
 """
 
 import math
+from functools import partial
 from typing import ClassVar
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
-from .. import _linalg
+from .. import _linalg, _lstsq
 from .._checks import concrete
-from .._model import AbstractModel, StateSpaceModel, StructuralModel
+from .._model import AbstractModel, StateSpaceModel, StructuralModel, _sort_eigenvalues
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
-from .. import _lstsq
+from .._uncertainty import Uncertainty, propagate
 from .base import AbstractIdentifier
 
 _QUANTITIES = ("x", "v", "a")
@@ -114,16 +116,42 @@ def _block_rows(w, start: int, rows: int, cols: int):
 
 def _po_moesp(u, y, horizon: int, order: int):
     """A, C (and the singular values) of the given order by PO-MOESP."""
-    U, s = _observability_svd(u, y, horizon)
-    A, C = _realise_ac(U, s, order, y.shape[1])
-    return A, C, s
+    L32 = _projected_block(u, y, horizon)
+    U, s_k = _leading_svd(L32, order)
+    A, C = _realise_ac(U, s_k, order, y.shape[1])
+    return A, C, _linalg.svdvals(L32)
 
 
 def _realise_ac(U, s, order: int, p: int):
-    """C (first block row) and A (shift invariance, least squares) from the extended
-    observability matrix of the given order; one SVD serves every order."""
+    """C (first block row) and A (shift invariance, least squares by QR: Gamma has full
+    column rank) from the extended observability matrix of the given order."""
     Gamma = U[:, :order] * jnp.sqrt(s[:order])[None, :]
-    return _lstsq_min_norm(Gamma[:-p], Gamma[p:]), Gamma[:p]
+    R = _linalg.qr_r(jnp.concatenate([Gamma[:-p], Gamma[p:]], axis=1))
+    A = jsl.solve_triangular(R[:order, :order], R[:order, order:], lower=False)
+    return A, Gamma[:p]
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _leading_svd(L, k: int):
+    """The k leading left singular vectors and values of L (rows <= columns), with a
+    derivative that needs only s_i != s_j for i among the k leading ones: JAX's SVD rule
+    couples every pair, and the nearly equal singular values of the noise subspace make
+    it NaN although those vectors are never used."""
+    U, s, _ = _linalg.svd(L)
+    return U[:, :k], s[:k]
+
+
+@_leading_svd.defjvp
+def _leading_svd_jvp(k, primals, tangents):
+    (L,), (dL,) = primals, tangents
+    U, s, Vt = _linalg.svd(L)
+    dP = U.T @ dL @ Vt.T  # (a, a): U is square, Vt's rows span the row space
+    sk = s[:k]
+    num = sk[None, :] * dP[:, :k] + s[:, None] * dP[:k, :].T
+    den = sk[None, :] ** 2 - s[:, None] ** 2
+    same = jnp.arange(s.shape[0])[:, None] == jnp.arange(k)[None, :]
+    omega = jnp.where(same, 0.0, num / jnp.where(same, 1.0, den))
+    return (U[:, :k], sk), (U @ omega, jnp.diag(dP)[:k])
 
 
 def _observability_svd(u, y, horizon: int):
@@ -131,6 +159,11 @@ def _observability_svd(u, y, horizon: int):
     LQ of the stacked block Hankel matrices [U_f; U_p; Y_p; Y_f], SVD of the block L32
     (future outputs projected on past inputs and outputs, future inputs removed); its
     column space is that of the extended observability matrix."""
+    U, s, _ = _linalg.svd(_projected_block(u, y, horizon))
+    return U, s
+
+
+def _projected_block(u, y, horizon: int):
     m, r = u.shape
     p = y.shape[1]
     i = horizon
@@ -146,9 +179,7 @@ def _observability_svd(u, y, horizon: int):
     )
     L = _linalg.qr_r(H).T
     a, b = i * r, i * (r + p)
-    L32 = L[a + b :, a : a + b]
-    U, s, _ = _linalg.svd(L32)
-    return U, s
+    return L[a + b :, a : a + b]
 
 
 def _unit_rms(u, y):
@@ -184,6 +215,52 @@ def _input_regression(A, C, u, y, feedthrough: bool):
     init = (jnp.eye(N), jnp.zeros((N, N * r)))
     _, rows = jax.lax.scan(step, init, u)
     return rows.reshape(m * p, -1), y.reshape(m * p, 1)
+
+
+def _eigenvalues_of(us, ys, horizon: int, order: int, dt):
+    A, _, _ = _po_moesp(us, ys, horizon, order)
+    lam = jnp.log(_linalg.eigvals(A)) / dt
+    return _sort_eigenvalues(lam)
+
+
+def _eigen_uncertainty(us, ys, horizon, order, dt, Z, Yv, ls, p):
+    m = ys.shape[0]
+    resid = (Yv[:, 0] - Z @ ls.P[:, 0]).reshape(m, p)
+    dof = m - Z.shape[1] / p
+    sigma2 = jnp.sum(resid**2, axis=0) / dof
+
+    def parts(y):
+        lam = _eigenvalues_of(us, y, horizon, order, dt)
+        return jnp.concatenate([lam.real, lam.imag])
+
+    J = jax.jacrev(parts)(ys)  # (2N, m, p)
+    Js = (J * jnp.sqrt(sigma2)[None, None, :]).reshape(2 * order, -1)
+    cov = Js @ Js.T
+    lam = _eigenvalues_of(us, ys, horizon, order, dt)
+    theta = jnp.concatenate([lam.real, lam.imag])
+
+    def modal(t):
+        re, im = t[:order], t[order:]
+        w = jnp.sqrt(re**2 + im**2)
+        return {
+            "eigenvalues_re": re,
+            "eigenvalues_im": im,
+            "frequencies": w[::2],
+            "damping_ratios": (-re / w)[::2],
+        }
+
+    sd = propagate(modal, theta, cov)
+    std = {
+        "eigenvalues": sd["eigenvalues_re"] + 1j * sd["eigenvalues_im"],
+        "frequencies": sd["frequencies"],
+        "damping_ratios": sd["damping_ratios"],
+    }
+    names = tuple(f"Re lambda_{k + 1}" for k in range(order)) + tuple(
+        f"Im lambda_{k + 1}" for k in range(order)
+    )
+    return Uncertainty(
+        parameter_names=names, covariance=cov, std=std, noise_variance=sigma2, dof=dof
+    )
 
 
 class Subspace(AbstractIdentifier):
@@ -232,6 +309,20 @@ class Subspace(AbstractIdentifier):
       `False` always gives the `RealisationModel`.
     - `known_mass`: n x n mass matrix: the physical form as a `StructuralModel`.
     - `outputs`: which measured quantities to use (default all of x, v, a present).
+    - `standard_errors`: compute `uncertainty` (default False: the
+      gradient pass costs about 2-4x the fit; pass True for standard errors).
+
+    **Standard errors** (first-order perturbation): the output noise variance of each
+    channel is estimated from the residual of the final output-error fit,
+    $\hat\sigma_c^2 = \|r_c\|^2 / (m - N(1 + r)/p - r)$; the gradients of the real and
+    imaginary parts of every eigenvalue with respect to all output samples (reverse mode
+    through the QR, SVD, least squares and eigen-decomposition) give
+    $\mathrm{cov}(\lambda) = \sum_c \hat\sigma_c^2 J_c J_c^T$ for white output noise, and
+    that is propagated to the natural frequencies $|\lambda|$ and damping ratios
+    $-\mathrm{Re}\lambda/|\lambda|$. Input (force) noise and model-order error are not
+    included. `uncertainty.std` holds `"eigenvalues"` (complex: std of the real part + 1j
+    std of the imaginary part, order of `eigenvalues()` of the realisation),
+    `"frequencies"` and `"damping_ratios"` (one per mode, the order of `stats`).
 
     **stats:** `singular_values` (of L32: the order shows as a gap), `residual_norm`
     (relative output error of the identified model simulated from the measured inputs),
@@ -254,6 +345,7 @@ class Subspace(AbstractIdentifier):
     physical: bool | None = eqx.field(static=True, default=None)
     known_mass: Float[Array, "n n"] | None = None
     outputs: tuple[str, ...] | None = eqx.field(static=True, default=None)
+    standard_errors: bool = eqx.field(static=True, default=False)
 
     cli_name: ClassVar[str] = "subspace"
     cli_requires: ClassVar[tuple[str, ...]] = ("f",)
@@ -440,6 +532,10 @@ class Subspace(AbstractIdentifier):
         shapes = psi / big[None, :]
         participation = Bcm * big[:, None] * lam[:, None] ** k
 
+        uncertainty = None
+        if self.standard_errors:
+            uncertainty = _eigen_uncertainty(us, ys, i, order, dt, Z, Yv, ls, p)
+
         n_samples = jnp.asarray(m)
         finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(y))
         ok_poles = jnp.all(jnp.isfinite(lam))
@@ -465,7 +561,7 @@ class Subspace(AbstractIdentifier):
             "physical_residual": phys_res,
             "realisation": real,
         }
-        return Identification(model=model, result=result, stats=stats)
+        return Identification(model=model, result=result, stats=stats, uncertainty=uncertainty)
 
     def explain(self, data, solution) -> str:
         code = int(np.max(np.asarray(solution.result._value)))
