@@ -99,3 +99,22 @@ def test_only_the_plotting_package_imports_matplotlib():
             if any(n.split(".")[0] == "matplotlib" for n in names):
                 assert "plotting" in path.parts, f"{path} imports matplotlib"
                 assert node not in tree.body, f"{path} imports matplotlib at module level"
+
+
+def test_plot_stabilisation_and_frf_overlay():
+    import jax.numpy as jnp
+
+    model = jv.systems.spring_mass_chain(2, c=1.0, B=np.array([[0.0], [1.0]]))
+    ts = jnp.arange(1024) * 0.5
+    exc = jv.Sampled(ts, np.random.default_rng(0).normal(size=(1024, 1)), interpolation="zoh")
+    rec = jv.simulate(model, exc, ts, method=jv.ZeroOrderHold())
+    rec = jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B)
+    d = jv.stabilisation_diagram(rec, [2, 4, 6, 8])
+    ax = plotting.plot_stabilisation(d)
+    assert len(ax.lines) >= 3 + d.frequencies.shape[0]
+    est = jv.frf_estimate(rec, nperseg=256)
+    sol = jv.identify(rec, jv.Subspace(physical=False))
+    ax = plotting.plot_frf_overlay(est, sol.model, output=1)
+    assert [ln.get_label() for ln in ax.lines] == ["H1", "H2", "identified model"]
+    with pytest.raises(ValueError, match="output"):
+        plotting.plot_frf_overlay(est, output=5)

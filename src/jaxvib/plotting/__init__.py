@@ -9,6 +9,10 @@ from ._eigenvalues import plot_eigenvalues as plot_eigenvalues
 from ._frf import plot_frf as plot_frf
 from ._modes import plot_modes as plot_modes
 from ._record import plot_record as plot_record
+from ._stabilisation import (
+    plot_frf_overlay as plot_frf_overlay,
+    plot_stabilisation as plot_stabilisation,
+)
 from ._study import (
     plot_eigenvalue_errors as plot_eigenvalue_errors,
     plot_error_histogram as plot_error_histogram,
@@ -21,6 +25,8 @@ __all__ = [
     "plot_error_histogram",
     "plot_error_vs",
     "plot_frf",
+    "plot_frf_overlay",
     "plot_modes",
     "plot_record",
+    "plot_stabilisation",
 ]
