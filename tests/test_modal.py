@@ -236,3 +236,29 @@ def test_fit_argument_errors(example2_records):
         jv.fit_damped_modes(free, (jnp.zeros(2), jnp.ones(3)))
     with pytest.raises(TypeError, match="solver"):
         jv.fit_damped_modes(free, solver="gauss-newton")
+
+
+def test_heavily_damped_noisy_chain_returns_the_resolvable_modes():
+    # Fig. 1 chain, c = 45 (zeta 7-74 %), 1 % noise: asking for all 8 modes used to fail
+    # the whole fit (and near-zero spurious modes could pass as successful).
+    model = jv.systems.spring_mass_chain()
+    rec = jv.simulate(model, jv.Impulse(jnp.ones(8)), jnp.arange(1200) * 0.25, method=ZOH)
+    rng = np.random.default_rng(0)
+    x = np.asarray(rec.x)
+    rec = jv.TimeRecord(t=rec.t, x=x + 0.01 * x.std(axis=0) * rng.normal(size=x.shape))
+    era16 = jv.era(rec, order=16)
+    n_era = int(np.sum(np.asarray(era16.stats["stable"])))  # modes ERA resolves (3 here)
+    sol = jv.fit_damped_modes(rec, n_modes=8)
+    assert sol.result == jv.RESULTS.successful
+    k = sol.value.k
+    assert n_era <= k < 8 and int(sol.stats["dropped"]) == 8 - k
+    assert np.all(np.asarray(sol.stats["resolved"]))
+    lam = np.asarray(model.eigenvalues())[1::2]
+    w = np.asarray(sol.value.natural_frequencies())
+    zeta = np.asarray(sol.value.zeta)
+    for j in range(k):  # each returned mode is a true one, within 4 standard errors
+        i = np.argmin(np.abs(np.abs(lam) - w[j]))
+        assert abs(w[j] - abs(lam[i])) / abs(lam[i]) < 0.05
+        assert abs(sol.value.omega[j] - lam[i].imag) < 4 * float(sol.stats["omega_std"][j])
+        assert abs(zeta[j] + lam[i].real / abs(lam[i])) < 0.05
+    assert float(np.min(w)) > 0.1  # no spurious near-zero mode

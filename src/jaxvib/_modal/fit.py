@@ -2,10 +2,14 @@
 projection on optimistix."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import lineax as lx
+import numpy as np
 import optimistix as optx
 
+from .. import _linalg
 from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
 from ._basis import amplitudes, project
 from ._data import free_response
@@ -16,6 +20,9 @@ from .spectral import spectral_peaks
 # Columns of the (column-normalised) modal basis whose QR pivot falls below this fraction
 # of the largest are numerically dependent: two fitted modes have merged.
 _BASIS_RCOND = 1e-11
+# A mode is resolved when the standard errors of its alpha and omega are below this
+# fraction of |lambda|, it is positively damped and shows at least half a cycle.
+_RESOLVED_STD = 0.05
 
 
 def _residual(y, args):
@@ -109,7 +116,16 @@ def fit_damped_modes(
     **Returns:** a [`jaxvib.ModalFit`][]: `value` (a [`jaxvib.DampedModes`][], modes sorted by
     omega), `result` (`RESULTS.fit_not_converged` if the iteration did not converge, or two
     modes merged into a dependent basis), `stats` (`iterations`, `residual_norm`,
-    `basis_pivot_ratio`).
+    `basis_pivot_ratio`, `alpha_std` and `omega_std`: first-order standard errors from the
+    variable-projection Jacobian, `resolved`: per-mode quality flag, True when both
+    standard errors are below 5 % of |lambda|, alpha > 0 and at least half a cycle fits
+    in the record).
+
+    **Resolvable modes only.** With the automatic start (`initial` None or `"era"`, outside
+    jit) the modes that do not resolve are dropped and the rest refitted (when the fit
+    diverges, the highest starting mode goes first), so asking for more modes
+    than heavily damped or noisy data hold returns the ones they do hold (`stats["dropped"]`
+    counts the others); the result fails only when not one mode resolves.
 
     **Example:**
 
@@ -129,6 +145,9 @@ def fit_damped_modes(
     tau, X, w = free_response(record, quantity, "fit_damped_modes")
     alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
     sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped)
+    automatic = initial is None or (isinstance(initial, str) and initial == "era")
+    if automatic and is_concrete(sol.result._value):
+        sol = _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped)
     if throw:
         if is_concrete(sol.result._value):
             if sol.result != RESULTS.successful:
@@ -136,6 +155,33 @@ def fit_damped_modes(
         else:
             sol = error_if_failed(sol, sol.result)
     return sol
+
+
+def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped):
+    # The automatic (ERA) start may hold more modes than the data resolve (heavy damping,
+    # noise, too large an order): refit on the resolved ones; when the fit diverged or
+    # resolved none, drop the highest starting mode (where ERA puts its noise modes and
+    # the most heavily damped ones lie). Each pass has fewer
+    # modes, so this ends; it fails only when not even one mode resolves.
+    n_start = int(omega0.shape[0])
+    a0, w0 = np.asarray(alpha0), np.asarray(omega0)
+    while True:
+        flags = np.asarray(sol.stats["resolved"])
+        ok = bool(sol.result == RESULTS.successful)
+        if ok and flags.all():
+            break
+        if ok and flags.any():
+            a0 = np.asarray(sol.value.alpha)[flags]
+            w0 = np.asarray(sol.value.omega)[flags]
+        elif a0.shape[0] > 1:
+            keep = np.arange(a0.shape[0]) != int(np.argmax(np.hypot(a0, w0)))
+            a0, w0 = a0[keep], w0[keep]
+        else:
+            break
+        sol = _fit(tau, X, w, jnp.asarray(a0), jnp.asarray(w0), solver, max_steps, damped)
+    stats = dict(sol.stats)
+    stats["dropped"] = jnp.asarray(n_start - int(sol.value.omega.shape[0]))
+    return ModalFit(value=sol.value, result=sol.result, stats=stats)
 
 
 def optx_error(sol):
@@ -173,9 +219,37 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & (pivot > _BASIS_RCOND)
     )
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
+    # First-order standard errors of (alpha, omega) from the variable-projection Jacobian
+    # (Golub-Pereyra): cov = s^2 (J^T J)^-1, s^2 the residual variance.
+    J = jax.jacfwd(_residual)(res.value, args)
+    nres, npar = J.shape
+    dof = jnp.maximum(nres - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
+    s2 = resid**2 / dof
+    R = _linalg.qr_r(J)
+    Rinv = jsl.solve_triangular(R, jnp.eye(npar), lower=False)
+    std_y = jnp.sqrt(s2 * jnp.sum(Rinv**2, axis=1)) * scale
+    if damped:
+        k = npar // 2
+        a_std, w_std = std_y[:k][order], std_y[k:][order]
+    else:
+        a_std, w_std = jnp.zeros_like(omega), std_y[order]
+    lam_abs = jnp.sqrt(alpha**2 + omega**2)
+    T = tau[-1] - tau[0]
+    resolved = (
+        jnp.isfinite(omega)
+        & jnp.isfinite(w_std)
+        & jnp.isfinite(a_std)
+        & (omega > jnp.pi / T)  # at least half a cycle in the record
+        & ((alpha > 0) | (not damped))
+        & (w_std < _RESOLVED_STD * lam_abs)
+        & (a_std < _RESOLVED_STD * lam_abs)
+    )
     stats = {
         "iterations": res.stats["num_steps"],
         "residual_norm": resid,
         "basis_pivot_ratio": pivot,
+        "alpha_std": a_std,
+        "omega_std": w_std,
+        "resolved": resolved & ok,
     }
     return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
