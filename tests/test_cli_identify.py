@@ -130,3 +130,34 @@ def test_chebyshev_method_reads_acceleration_only_file(tmp_path, capsys):
     np.testing.assert_allclose(
         np.asarray(data["matrices"]["MinvK"]), np.asarray(ref.MinvK), rtol=0, atol=1e-7
     )
+
+
+def _random_force_file(tmp_path):
+    model = jv.systems.spring_mass_chain(3, c=1.0, B=np.array([[0.0], [0.0], [1.0]]))
+    ts = jnp.arange(800) * 0.5
+    exc = jv.Sampled(ts, np.random.default_rng(0).normal(size=(800, 1)), interpolation="zoh")
+    rec = simulate_zoh(model, exc, ts)
+    path = tmp_path / "shaker.npz"
+    jv.save_record(path, jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B))
+    return model, path
+
+
+def test_subspace_method_and_modes_command(tmp_path, capsys):
+    model, path = _random_force_file(tmp_path)
+    out = tmp_path / "sub.json"
+    assert main(["identify", str(path), "--method", "subspace", "--json", str(out)]) == 0
+    got = json.loads(out.read_text())
+    ref = jv.StateSpaceModel.from_structural(model)
+    assert rel_err(np.array(got["matrices"]["MinvK"]), ref.MinvK) < EIGHT_DIGITS
+    capsys.readouterr()
+    table = tmp_path / "modes.json"
+    png = tmp_path / "stab.png"
+    args = ["modes", str(path), "--orders", "2", "10", "--json", str(table), "--plot", str(png)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "3 stable modes" in text and png.exists()
+    lam = np.asarray(model.eigenvalues())[1::2]
+    np.testing.assert_allclose(
+        json.loads(table.read_text())["frequencies_rad_s"], np.abs(lam), rtol=1e-6
+    )
+    assert main(["modes", str(path), "--orders", "6", "4"]) == 2

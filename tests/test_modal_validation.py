@@ -72,7 +72,7 @@ def test_held_out_prediction_fit():
     model = jv.systems.spring_mass_chain(c=4.0, B=B)
     train, test = _record(model, 1500, 0), _record(model, 1500, 1)
     sol = jv.identify(train, jv.Subspace())
-    real = sol.stats["realisation"]
+    real = jv.RealisationModel.from_stats(sol.stats)
     yp, ym = jv.predict(real, test)
     fit = np.asarray(jv.nrmse_fit(yp, ym))
     assert fit.shape == (8,) and np.all(fit > 100 - 1e-6)
@@ -96,9 +96,9 @@ def test_frf_estimate_matches_scipy_welch_and_model():
     np.testing.assert_allclose(est.coherence[:, 3], (np.abs(Puy) ** 2 / (Puu * Pyy))[1:], rtol=1e-9)
     # Where the coherence is high, H1 is close to the identified model's discrete FRF.
     sol = jv.identify(rec, jv.Subspace())
-    H = np.asarray(sol.stats["realisation"].frequency_response(est.omega))[:, 3, 0]
+    H = np.asarray(jv.RealisationModel.from_stats(sol.stats).frequency_response(est.omega))[:, 3, 0]
     est = jv.frf_estimate(rec, nperseg=512)
-    H = np.asarray(sol.stats["realisation"].frequency_response(est.omega))[:, 3, 0]
+    H = np.asarray(jv.RealisationModel.from_stats(sol.stats).frequency_response(est.omega))[:, 3, 0]
     good = np.asarray(est.coherence[:, 3]) > 0.9
     assert good.sum() > 100
     assert np.median(np.abs(np.asarray(est.H1[:, 3, 0])[good] - H[good]) / np.abs(H[good])) < 0.05

@@ -141,6 +141,53 @@ def _cmd_identify(args) -> int:
     return 0
 
 
+def _cmd_modes(args) -> int:
+    import json
+
+    import numpy as np
+
+    from . import Subspace, load_record, stabilisation_diagram
+
+    try:
+        record = load_record(args.file, require=("f",))
+        lo, hi = args.orders
+        if lo < 2 or hi <= lo:
+            raise ValueError(f"--orders LOW HIGH needs 2 <= LOW < HIGH, got {lo} {hi}.")
+        orders = list(range(lo + lo % 2, hi + 1, 2))
+        diagram = stabilisation_diagram(record, orders, Subspace(horizon=args.horizon))
+    except (ValueError, TypeError) as e:
+        print(f"jaxvib modes: error: {e}", file=sys.stderr)
+        return 2
+    w = np.asarray(diagram.frequencies)
+    z = np.asarray(diagram.damping_ratios)
+    cnt = np.asarray(diagram.counts)
+    print(f"jaxvib modes {args.file}: orders {orders[0]}..{orders[-1]}, {w.size} stable modes")
+    print(f"{'mode':>4} {'f (Hz)':>12} {'omega (rad/s)':>14} {'zeta':>10} {'orders':>7}")
+    for k in range(w.size):
+        print(f"{k + 1:>4} {w[k] / (2 * np.pi):>12.6g} {w[k]:>14.6g} {z[k]:>10.4g} {cnt[k]:>7d}")
+    if args.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        from .plotting import plot_stabilisation
+
+        ax = plot_stabilisation(diagram)
+        ax.figure.savefig(args.plot, dpi=120, bbox_inches="tight")
+        print(f"wrote {args.plot}")
+    if args.json:
+        out = {
+            "file": str(args.file),
+            "orders": orders,
+            "frequencies_rad_s": w.tolist(),
+            "damping_ratios": z.tolist(),
+            "counts": cnt.tolist(),
+        }
+        with open(args.json, "w") as fh:
+            json.dump(out, fh, indent=2)
+        print(f"wrote {args.json}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxvib",
@@ -177,6 +224,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", metavar="OUT", help="also write the results as JSON to OUT")
     p.set_defaults(func=_cmd_identify)
+    p = sub.add_parser(
+        "modes",
+        help="stabilisation diagram and mode table of an input-output record (subspace)",
+        description="Identify a record with measured inputs f by Subspace over a range of "
+        "orders, print the modes that are stable across orders, and optionally draw the "
+        "stabilisation diagram. Exit 2 on a bad file or options.",
+    )
+    p.add_argument("file", help="record file (.npz or .csv) with inputs f")
+    p.add_argument("--orders", nargs=2, type=int, default=(2, 40), metavar=("LOW", "HIGH"))
+    p.add_argument("--horizon", type=int, default=None, help="Hankel block rows")
+    p.add_argument("--plot", metavar="PNG", help="write the stabilisation diagram here")
+    p.add_argument("--json", metavar="OUT", help="also write the mode table as JSON to OUT")
+    p.set_defaults(func=_cmd_modes)
     from ._study_cli import add_parser as _add_study
 
     _add_study(sub)

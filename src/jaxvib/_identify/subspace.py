@@ -72,6 +72,12 @@ class RealisationModel(AbstractModel):
     D: Float[Array, "p r"]
     dt: Float[Array, ""]
 
+    @classmethod
+    def from_stats(cls, stats: dict) -> "RealisationModel":
+        """The realisation of a `Subspace` identification from its `stats` (also when its
+        `model` is the physical form)."""
+        return cls(A=stats["A"], B=stats["B"], C=stats["C"], D=stats["D"], dt=stats["dt"])
+
     @eqx.filter_jit
     def continuous(self):
         """Continuous eigenvalues (sorted as `eigenvalues()`), the eigenvector matrix V of A,
@@ -330,7 +336,8 @@ class Subspace(AbstractIdentifier):
     `mode_shapes` (p x N complex, displacement shapes at the sensors, largest entry 1),
     `participation` (N x r modal participation of the inputs, matching the shapes),
     `physical_residual` (how far $\Phi\Lambda\Phi^{-1}$ is from the second-order
-    structure; NaN when not physical).
+    structure; NaN when not physical), and the discrete realisation `A`, `B`, `C`, `D`,
+    `dt` (`RealisationModel.from_stats(stats)`).
 
     **Example:**
 
@@ -559,7 +566,12 @@ class Subspace(AbstractIdentifier):
             "mode_shapes": shapes,
             "participation": participation,
             "physical_residual": phys_res,
-            "realisation": real,
+            # The discrete realisation as arrays (RealisationModel.from_stats rebuilds it).
+            "A": A,
+            "B": B,
+            "C": C,
+            "D": D,
+            "dt": dt,
         }
         return Identification(model=model, result=result, stats=stats, uncertainty=uncertainty)
 

@@ -157,7 +157,7 @@ def predict(model, record: TimeRecord, *, initial_state: str = "estimate", outpu
     r"""Simulate an identified `RealisationModel` from the measured inputs of `record`.
 
     **Arguments:** `model` a [`jaxvib.RealisationModel`][] (e.g.
-    `solution.stats["realisation"]` of `Subspace`); `record` with the same input channels
+    `RealisationModel.from_stats(solution.stats)` of `Subspace`); `record` with the same input channels
     in `f` and sampled at the model's `dt`; `initial_state`: `"estimate"` (least squares
     from the record, as a held-out comparison usually does) or `"zero"`; `outputs`: the
     measured quantities the model was identified with (default all of x, v, a present).
