@@ -80,7 +80,7 @@ def _cmd_identify(args) -> int:
         identifier = _make_identifier(cls, args)
         files = [args.file] + ([args.forced] if args.forced else [])
         records = [load_record(f, require=cls.cli_requires) for f in files]
-    except ValueError as e:
+    except (ValueError, ImportError) as e:  # a bad file, or a format's extra not installed
         print(f"jaxvib identify: error: {e}", file=sys.stderr)
         return 2
     data = records[0] if len(records) == 1 else tuple(records)
@@ -108,6 +108,9 @@ def _cmd_identify(args) -> int:
     if "n_samples" in stats:
         parts.append(f"{int(stats['n_samples'])} samples")
     print("; ".join(parts))
+    for rec in records:
+        if rec.info is not None:
+            print(rec.info.describe())
     matrices = {nm: np.asarray(v) for nm, v in identifier.estimates(sol).items()}
     for nm, mat in matrices.items():
         print(f"{nm} =\n{np.array2string(mat, precision=6, max_line_width=120)}")
@@ -132,6 +135,8 @@ def _cmd_identify(args) -> int:
             "eigenvalues": {"real": lam.real.tolist(), "imag": lam.imag.tolist()},
             "natural_frequencies": w.tolist(),
             "initial_conditions": None if ics is None else {"x0": ics[0], "v0": ics[1]},
+            "units": None if records[0].info is None else dict(records[0].info.units),
+            "dofs": None if records[0].info is None else list(records[0].info.dofs),
         }
         if args.forced:
             out["forced"] = str(args.forced)
@@ -207,12 +212,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "identify",
         help="identify M, C, K (or M^-1 K, M^-1 C, D1) from a measured record",
-        description="Read a record (.npz with arrays t, x, v, a, f and optional B; or .csv "
-        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF), "
+        description="Read a record (.npz with arrays t, x, v, a, f and optional B; .csv "
+        "with columns t, x1..xn, v1..vn, a1..an, f1..fr, forces at other DOFs as f1@DOF; "
+        "universal file .uff/.unv dataset 58; MATLAB .mat; HDF5 .h5; strong motion .v2/.zip), "
         "identify it and print the matrices, eigenvalues and diagnostics. Exit 2 on a bad "
         "file, 1 when the data do not identify the model.",
     )
-    p.add_argument("file", help="record file (.npz or .csv)")
+    p.add_argument("file", help="record file (.npz, .csv, .uff, .unv, .mat, .h5, .v2, .zip)")
     p.add_argument("--method", required=True, choices=list(_methods()))
     p.add_argument(
         "--forced",

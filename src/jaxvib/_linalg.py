@@ -46,4 +46,21 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+qr = _one_at_a_time(lambda a: tuple(jnp.linalg.qr(a, mode="reduced")))
 eig = _one_at_a_time(lambda a: tuple(jnp.linalg.eig(a)))
+cholesky = _one_at_a_time(jnp.linalg.cholesky)
+
+
+def cond(a):
+    """2-norm condition number (largest over smallest singular value)."""
+    s = svdvals(a)
+    return s[0] / s[-1]
+
+
+# Eigenvectors with derivatives (valid for distinct eigenvalues, as identified systems have
+# generically): the subspace identifier's physical form differentiates through them.
+eig_distinct = _one_at_a_time(
+    lambda a: tuple(
+        jax.lax.linalg.eig(a, compute_left_eigenvectors=False, enable_eigvec_derivs=True)
+    )
+)

@@ -40,7 +40,7 @@ def _modal(A, B, C, dt):
     """Eigen-decomposition of the discrete realisation: continuous eigenvalues (ZOH:
     lambda = log(mu) / dt, principal branch), output and continuous input matrices in
     modal coordinates, all sorted as `AbstractModel.eigenvalues()`."""
-    mu, V = _linalg.eig(A)
+    mu, V = _linalg.eig_distinct(A)
     lam = jnp.log(mu) / dt
     order = _sort_order(lam)
     mu, lam, V = mu[order], lam[order], V[:, order]
@@ -107,7 +107,7 @@ class RealisationModel(AbstractModel):
         r"""$H(j\omega) = C (e^{j\omega\Delta t} I - A)^{-1} B + D$, the discrete
         transfer function on the unit circle (rad/s)."""
         z = jnp.exp(1j * omega * self.dt)
-        lamd, V = _linalg.eig(self.A)
+        lamd, V = _linalg.eig_distinct(self.A)
         Cm = self.C @ V
         Bm = _linalg.solve(V, self.B.astype(V.dtype))
         H = jnp.einsum("pn,kn,nr->kpr", Cm, 1 / (z[:, None] - lamd[None, :]), Bm)
@@ -581,7 +581,7 @@ class Subspace(AbstractIdentifier):
         s = np.asarray(solution.stats["singular_values"])
         order = int(np.asarray(solution.stats["order"]).ravel()[0])
         lines = [f"Subspace: {base}"]
-        if s.ndim == 1 and order <= s.shape[0]:
+        if s.ndim == 1 and order <= s.shape[0] and s[0] > 0:
             lines.append(
                 f"Singular values of the projected Hankel block: s[{order}]/s[1] = "
                 f"{s[order - 1] / s[0]:.3g}; if this is below about 1e-12 the data support "

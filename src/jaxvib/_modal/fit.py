@@ -10,7 +10,8 @@ import numpy as np
 import optimistix as optx
 
 from .. import _linalg
-from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
+from .._checks import concrete
+from .._solution import RESULTS, IdentificationError, error_if_failed, message
 from ._basis import amplitudes, project
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
@@ -41,15 +42,19 @@ def _unpack(y, scale, damped):
 
 def _initial(record, initial, n_modes, damped, quantity):
     if initial is None or (isinstance(initial, str) and initial == "era"):
-        sol = era(record, order=None if n_modes is None else 2 * n_modes, quantity=quantity)
+        sol = era(
+            record, order=None if n_modes is None else 2 * n_modes, quantity=quantity, throw=False
+        )
         return sol.value.alpha, sol.value.omega
     if isinstance(initial, str) and initial == "fft":
-        modes = spectral_peaks(record, n_modes, quantity=quantity)
+        modes = spectral_peaks(record, n_modes, quantity=quantity, throw=False).value
         return modes.alpha, modes.omega
     if isinstance(initial, str):
         raise ValueError(
             f"`initial` must be None, 'era', 'fft', DampedModes or (alpha, omega); got {initial!r}."
         )
+    if isinstance(initial, ModalFit):
+        initial = initial.value
     if isinstance(initial, DampedModes):
         return initial.alpha, initial.omega
     if isinstance(initial, tuple) and len(initial) == 2:
@@ -132,7 +137,7 @@ def fit_damped_modes(
     ```python
     rec = jaxvib.simulate(jaxvib.systems.example2(), jaxvib.Impulse([0.0, 1.0]), ts)
     sol = jaxvib.fit_damped_modes(rec)
-    sol.value.eigenvalues(), sol.value.zeta, sol.stats["iterations"]
+    sol.value.eigenvalues(), sol.value.damping_ratios(), sol.stats["iterations"]
     ```
     """
     if solver is None:
@@ -146,10 +151,10 @@ def fit_damped_modes(
     alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
     sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped)
     automatic = initial is None or (isinstance(initial, str) and initial == "era")
-    if automatic and is_concrete(sol.result._value):
+    if automatic and concrete(sol.result):
         sol = _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped)
     if throw:
-        if is_concrete(sol.result._value):
+        if concrete(sol.result):
             if sol.result != RESULTS.successful:
                 raise optx_error(sol)
         else:
@@ -187,7 +192,7 @@ def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped):
 def optx_error(sol):
     st = sol.stats
     return IdentificationError(
-        f"fit_damped_modes: {RESULTS._index_to_message[int(sol.result._value)]} "
+        f"fit_damped_modes: {message(sol.result)} "
         f"(after {int(st['iterations'])} iterations, relative residual "
         f"{float(st['residual_norm']):.3g}, basis pivot ratio "
         f"{float(st['basis_pivot_ratio']):.3g}; a ratio near 0 means two modes merged: "
