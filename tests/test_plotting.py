@@ -107,7 +107,7 @@ def test_plot_stabilisation_and_frf_overlay():
     model = jv.systems.spring_mass_chain(2, c=1.0, B=np.array([[0.0], [1.0]]))
     ts = jnp.arange(1024) * 0.5
     exc = jv.Sampled(ts, np.random.default_rng(0).normal(size=(1024, 1)), interpolation="zoh")
-    rec = jv.simulate(model, exc, ts, method=jv.ZeroOrderHold())
+    rec = jv.simulate(model, exc, ts, simulator=jv.ZeroOrderHold())
     rec = jv.TimeRecord(t=rec.t, a=rec.a, f=rec.f, B=rec.B)
     d = jv.stabilisation_diagram(rec, [2, 4, 6, 8])
     ax = plotting.plot_stabilisation(d)

@@ -171,9 +171,6 @@ def _cmd_modes(args) -> int:
     for k in range(w.size):
         print(f"{k + 1:>4} {w[k] / (2 * np.pi):>12.6g} {w[k]:>14.6g} {z[k]:>10.4g} {cnt[k]:>7d}")
     if args.plot:
-        import matplotlib
-
-        matplotlib.use("Agg")
         from .plotting import plot_stabilisation
 
         ax = plot_stabilisation(diagram)
