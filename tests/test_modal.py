@@ -248,7 +248,7 @@ def test_heavily_damped_noisy_chain_returns_the_resolvable_modes():
     # Fig. 1 chain, c = 45 (zeta 7-74 %), 1 % noise: asking for all 8 modes used to fail
     # the whole fit (and near-zero spurious modes could pass as successful).
     model = jv.systems.spring_mass_chain()
-    rec = jv.simulate(model, jv.Impulse(jnp.ones(8)), jnp.arange(1200) * 0.25, method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(jnp.ones(8)), jnp.arange(1200) * 0.25, simulator=ZOH)
     rng = np.random.default_rng(0)
     x = np.asarray(rec.x)
     rec = jv.TimeRecord(t=rec.t, x=x + 0.01 * x.std(axis=0) * rng.normal(size=x.shape))
@@ -261,7 +261,7 @@ def test_heavily_damped_noisy_chain_returns_the_resolvable_modes():
     assert np.all(np.asarray(sol.stats["resolved"]))
     lam = np.asarray(model.eigenvalues())[1::2]
     w = np.asarray(sol.value.natural_frequencies())
-    zeta = np.asarray(sol.value.zeta)
+    zeta = np.asarray(sol.value.alpha / sol.value.natural_frequencies())
     for j in range(k):  # each returned mode is a true one, within 4 standard errors
         i = np.argmin(np.abs(np.abs(lam) - w[j]))
         assert abs(w[j] - abs(lam[i])) / abs(lam[i]) < 0.05
