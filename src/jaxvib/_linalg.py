@@ -106,3 +106,12 @@ def cond(a):
     """2-norm condition number (largest over smallest singular value)."""
     s = svdvals(a)
     return s[0] / s[-1]
+
+
+# Eigenvectors with derivatives (valid for distinct eigenvalues, as identified systems have
+# generically): the subspace identifier's physical form differentiates through them.
+eig_distinct = _one_at_a_time(
+    lambda a: tuple(
+        jax.lax.linalg.eig(a, compute_left_eigenvectors=False, enable_eigvec_derivs=True)
+    )
+)

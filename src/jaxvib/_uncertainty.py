@@ -301,3 +301,17 @@ def _noise_std(noise, y, sensors):
             f"{', '.join(sensors.labels())}), got shape {s.shape}."
         )
     return s
+
+
+def propagate(fun, theta, covariance):
+    r"""First-order standard errors of `fun(theta)` (a pytree of real arrays):
+    $\sqrt{\mathrm{diag}(J \Sigma J^T)}$ with $J$ from `jax.jacfwd`."""
+    out = fun(theta)
+    jac = jax.jacfwd(fun)(theta)
+
+    def one(o, J):
+        J2 = J.reshape(-1, theta.shape[0])
+        var = jnp.einsum("ip,pq,iq->i", J2, covariance, J2)
+        return jnp.sqrt(jnp.clip(var, 0.0)).reshape(jnp.shape(o))
+
+    return jax.tree_util.tree_map(one, out, jac)

@@ -157,7 +157,7 @@ def predict(model, record: TimeRecord, *, initial_state: str = "estimate", outpu
     r"""Simulate an identified `RealisationModel` from the measured inputs of `record`.
 
     **Arguments:** `model` a [`jaxvib.RealisationModel`][] (e.g.
-    `solution.stats["realisation"]` of `Subspace`); `record` with the same input channels
+    `RealisationModel.from_stats(solution.stats)` of `Subspace`); `record` with the same input channels
     in `f` and sampled at the model's `dt`; `initial_state`: `"estimate"` (least squares
     from the record, as a held-out comparison usually does) or `"zero"`; `outputs`: the
     measured quantities the model was identified with (default all of x, v, a present).
@@ -201,5 +201,5 @@ def nrmse_fit(y_predicted, y_measured) -> Float[Array, " p"]:
             f"`y_predicted` {y_predicted.shape} and `y_measured` {y_measured.shape} differ."
         )
     num = jnp.linalg.norm(y_measured - y_predicted, axis=0)
-    den = jnp.linalg.norm(y_measured - jnp.mean(y_measured, axis=0), axis=0)
+    den = jnp.linalg.norm(y_measured - jnp.mean(y_measured, axis=0, keepdims=True), axis=0)
     return 100.0 * (1.0 - num / jnp.where(den > 0, den, 1.0))
