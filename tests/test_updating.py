@@ -152,3 +152,29 @@ def test_bad_arguments():
     big = jv.MeasuredModes(data.omega, data.shapes, [0, 5])
     with pytest.raises(ValueError, match="`modes.sensors` must be DOFs 0..2"):
         jv.update_model(pm, big)
+
+
+@pytest.mark.parametrize(
+    "pm, k, solver, rigid",
+    [
+        (jv.fe_beam(30, zones=3), 6, jv.SubspaceModes(), 0),
+        # Free-free: the shift makes K + sM definite; the three rigid-body modes come first.
+        (
+            jv.parametrised_truss(k=[30.0, 36, 42, 48, 40]),
+            6,
+            jv.SubspaceModes(guard=1, block=8, shift=0.1),
+            3,
+        ),
+    ],
+)
+def test_subspace_modes_match_dense_with_derivatives(pm, k, solver, rigid):
+    def f(theta, eig):
+        M, _, K = pm.matrices(theta)
+        lam, Phi = eig(K, M, k)
+        Phi = Phi[:, rigid:] * jnp.sign(Phi[:1, rigid:])
+        return jnp.concatenate([lam[rigid:], Phi.ravel()])
+
+    dense, sub = f(pm.theta, jv.DenseModes()), f(pm.theta, solver)
+    np.testing.assert_allclose(sub, dense, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(dense))))
+    Jd, Js = jax.jacfwd(f)(pm.theta, jv.DenseModes()), jax.jacfwd(f)(pm.theta, solver)
+    np.testing.assert_allclose(Js, Jd, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(Jd))))

@@ -78,8 +78,10 @@ from ._study import (  # noqa: E402
 )
 from ._updating import (  # noqa: E402
     DamageLocalisation as DamageLocalisation,
+    DenseModes as DenseModes,
     MeasuredModes as MeasuredModes,
     ModelUpdate as ModelUpdate,
+    SubspaceModes as SubspaceModes,
     localise_damage as localise_damage,
     lowest_modes as lowest_modes,
     update_model as update_model,

@@ -11,6 +11,7 @@ matrix and runs on its calling thread. Derivatives go through the plain function
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 from jax.custom_batching import custom_vmap
 
 
@@ -46,3 +47,8 @@ svdvals = _one_at_a_time(lambda a: jnp.linalg.svd(a, full_matrices=False, comput
 solve = _one_at_a_time(jnp.linalg.solve)
 eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
+cholesky = _one_at_a_time(jnp.linalg.cholesky)
+solve_lower = _one_at_a_time(lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True))
+solve_upper_t = _one_at_a_time(
+    lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True, trans="T")
+)

@@ -1,4 +1,8 @@
-from ._eigen import lowest_modes as lowest_modes
+from ._eigen import (
+    DenseModes as DenseModes,
+    SubspaceModes as SubspaceModes,
+    lowest_modes as lowest_modes,
+)
 from ._modes import MeasuredModes as MeasuredModes
 from .damage import DamageLocalisation as DamageLocalisation, localise_damage as localise_damage
 from .update import (

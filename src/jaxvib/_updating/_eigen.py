@@ -2,6 +2,7 @@
 
 import functools
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 
@@ -10,6 +11,7 @@ from .. import _linalg
 # Eigenvalue pairs closer than this (relative to the largest) are treated as repeated:
 # the eigenvector derivative within their subspace is not defined and is set to zero.
 _REPEATED = 1e-10
+_SERIES_TOL = 1e-12
 
 
 def _all_modes(K, M):
@@ -64,3 +66,131 @@ def mac(a, b):
     num = (a.T @ b) ** 2
     den = jnp.sum(a * a, axis=0)[:, None] * jnp.sum(b * b, axis=0)[None, :]
     return num / jnp.where(den > 0, den, 1.0)
+
+
+class DenseModes(eqx.Module):
+    """All n modes by two dense symmetric eigendecompositions; the k lowest returned, with
+    exact derivatives from the full modal set. For models up to a few hundred DOFs."""
+
+    def __call__(self, K, M, k: int):
+        return lowest_modes(K, M, k)
+
+
+class SubspaceModes(eqx.Module):
+    r"""The k lowest modes only, by shift-invert subspace iteration (Bathe's method),
+    for large models.
+
+    One Cholesky factorisation of $K_s = K + sM$, then block iterations $Y = K_s^{-1} M X$ with a
+    Rayleigh-Ritz step until none of the k + `guard` lowest (M-normalised) Ritz vectors
+    changes by more than `tol` in the M-norm. The start block is a fixed pseudo-random matrix (key 0: deterministic).
+
+    **Derivatives** are exact without the other modes: the components of $d\phi_j$ on the
+    k + `guard` converged modes come from the modal formula, the rest from the series
+    $-(K_s - \mu_j M)^{-1} = -\sum_p \mu_j^p (K_s^{-1}M)^p K_s^{-1}$ on the complement of
+    those modes ($\mu_j = \lambda_j + s$), which converges with ratio
+    $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-12 of the sum.
+
+    **Arguments:** `guard` (extra converged modes, default max(8, k/2)), `block` (block
+    size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a 1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in
+    rad^2/s^2, default 0: K must be positive definite; for free-free models with
+    rigid-body modes pass a shift of the order of the lowest elastic eigenvalue).
+    """
+
+    guard: int | None = eqx.field(static=True, default=None)
+    block: int | None = eqx.field(static=True, default=None)
+    tol: float = eqx.field(static=True, default=1e-8)
+    max_iter: int = eqx.field(static=True, default=500)
+    shift: float = eqx.field(static=True, default=0.0)
+
+    def sizes(self, n: int, k: int) -> tuple[int, int]:
+        g = max(8, k // 2) if self.guard is None else self.guard
+        s = min(n, k + g)
+        b = min(n, s + 10 if self.block is None else self.block)
+        if b < s:
+            raise ValueError(f"`block` must be at least k + guard = {s}, got {b}.")
+        return s, b
+
+    def __call__(self, K, M, k: int):
+        return _subspace_modes(K, M, k, self)
+
+
+def _subspace_primal(K, M, k, opts):
+    n = K.shape[0]
+    s_count, b = opts.sizes(n, k)
+    s = jnp.asarray(opts.shift, dtype=K.dtype)
+    Ks = K + s * M
+    L = _linalg.cholesky((Ks + Ks.T) / 2)
+
+    def inv(y):
+        return _linalg.solve_upper_t(L, _linalg.solve_lower(L, y))
+
+    X0 = jax.random.normal(jax.random.key(0), (n, b))
+
+    def ritz(X):
+        Y = inv(M @ X)
+        Y = Y / jnp.linalg.norm(Y, axis=0, keepdims=True)
+        mu, Q = _all_modes(Y.T @ Ks @ Y, Y.T @ M @ Y)
+        return mu, Y @ Q
+
+    def change(X, X_old):
+        # M-norm of the change of each of the k + guard lowest Ritz vectors (signs aligned).
+        Xs, Xo = X[:, :s_count], X_old[:, :s_count]
+        sign = jnp.sign(jnp.sum(Xs * (M @ Xo), axis=0))
+        D = Xs - Xo * sign[None, :]
+        return jnp.max(jnp.sqrt(jnp.abs(jnp.sum(D * (M @ D), axis=0))))
+
+    def cond(state):
+        it, _, X, X_old = state
+        return (it < opts.max_iter) & (change(X, X_old) > opts.tol)
+
+    def body(state):
+        it, _, X, _ = state
+        mu, X_new = ritz(X)
+        return it + 1, mu, X_new, X
+
+    mu0, X1 = ritz(X0)
+    mu1, X2 = ritz(X1)
+    it, mu, X, _ = jax.lax.while_loop(cond, body, (jnp.asarray(2), mu1, X2, X1))
+    return mu[:s_count] - s, X[:, :s_count], s, inv, it
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
+def _subspace_modes(K, M, k, opts):
+    lam, Phi, _, _, _ = _subspace_primal(K, M, k, opts)
+    return lam[:k], Phi[:, :k]
+
+
+@_subspace_modes.defjvp
+def _subspace_modes_jvp(k, opts, primals, tangents):
+    K, M = primals
+    dK, dM = tangents
+    lam, Phi, s, inv, _ = _subspace_primal(K, M, k, opts)
+    lk, Pk = lam[:k], Phi[:, :k]
+    r = dK @ Pk - (dM @ Pk) * lk[None, :]  # (dK - lambda_j dM) phi_j
+    G = Phi.T @ r  # on the converged modes
+    B = Phi.T @ (dM @ Pk)
+    dlam = jnp.diagonal(G[:k, :k])
+    diff = lk[None, :] - lam[:, None]
+    sep = jnp.abs(diff) > _REPEATED * jnp.max(jnp.abs(lam))
+    coef = jnp.where(sep, G / jnp.where(sep, diff, 1.0), 0.0)
+    j = jnp.arange(k)
+    coef = coef.at[j, j].set(-0.5 * B[j, j])
+    MPhi = M @ Phi
+
+    def project(t):  # onto the M-orthogonal complement of the converged modes
+        return t - Phi @ (MPhi.T @ t)
+
+    mu = lk + s
+    t0 = project(inv(r - MPhi @ G))
+
+    def cond(state):
+        p, t, y = state
+        return (p < opts.max_iter) & (jnp.max(jnp.abs(t)) > _SERIES_TOL * jnp.max(jnp.abs(y)))
+
+    def body(state):
+        p, t, y = state
+        t = project(inv(M @ t)) * mu[None, :]
+        return p + 1, t, y + t
+
+    _, _, y = jax.lax.while_loop(cond, body, (jnp.asarray(0), t0, t0))
+    return (lk, Pk), (dlam, Phi @ coef - y)

@@ -6,7 +6,6 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from .._model import StructuralModel
-from ._eigen import lowest_modes
 
 
 class MeasuredModes(eqx.Module):
@@ -67,15 +66,25 @@ class MeasuredModes(eqx.Module):
 
     @classmethod
     def from_model(
-        cls, model: StructuralModel, sensors, modes, omega_rel_std=0.01, shape_rel_std=0.01
+        cls,
+        model: StructuralModel,
+        sensors,
+        modes,
+        omega_rel_std=0.01,
+        shape_rel_std=0.01,
+        eigensolver=None,
     ):
         """Exact modes `modes` (0-based indices, ascending frequency) of `model`'s undamped
         problem at DOFs `sensors`, with standard errors `omega_rel_std` times omega and
         `shape_rel_std` times each shape's largest sensor entry. For tests, benchmarks and
-        simulated measurements."""
+        simulated measurements. `eigensolver`: as in `update_model` (default dense up to
+        300 DOFs, subspace iteration above)."""
+        from .update import default_eigensolver
+
         idx = np.asarray(modes)
         sensors = np.asarray(sensors)
-        lam, Phi = lowest_modes(model.K, model.M, int(idx.max()) + 1)
+        solver = default_eigensolver(model.n) if eigensolver is None else eigensolver
+        lam, Phi = solver(model.K, model.M, int(idx.max()) + 1)
         omega = jnp.sqrt(jnp.clip(lam[idx], 0.0))
         shapes = Phi[sensors][:, idx]
         return cls(

@@ -15,7 +15,7 @@ from .._model import StructuralModel
 from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
 from .._parametrised.base import AbstractParametrisedModel
 from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
-from ._eigen import lowest_modes, mac
+from ._eigen import DenseModes, SubspaceModes, mac
 from ._modes import MeasuredModes
 
 _RCOND = 1e-8
@@ -59,14 +59,18 @@ def _default_solver():
     return optx.GaussNewton(rtol=1e-9, atol=1e-9, linear_solver=lx.SVD())
 
 
-def _model_modes(pm, theta, n_candidates):
+def _model_modes(pm, theta, n_candidates, eigensolver):
     M, _, K = pm.matrices(theta)
-    lam, Phi = lowest_modes(K, M, n_candidates)
-    return lam, Phi
+    return eigensolver(K, M, n_candidates)
 
 
-def _pair(pm, theta, modes: MeasuredModes, n_candidates):
-    lam, Phi = _model_modes(pm, theta, n_candidates)
+def default_eigensolver(n: int):
+    """Dense (all modes) up to 300 DOFs, shift-invert subspace iteration above."""
+    return DenseModes() if n <= 300 else SubspaceModes()
+
+
+def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver):
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
     sens = np.asarray(modes.sensors)
     macs = mac(modes.shapes, Phi[sens])
     # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
@@ -76,9 +80,9 @@ def _pair(pm, theta, modes: MeasuredModes, n_candidates):
 
 
 def _residual(z, args):
-    pm, modes, pairs, n_candidates, weight = args
+    pm, modes, pairs, n_candidates, weight, eigensolver = args
     theta = pm.expand(pm.from_unconstrained(z))
-    lam, Phi = _model_modes(pm, theta, n_candidates)
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
     lam, Phi = lam[pairs], Phi[np.asarray(modes.sensors)][:, pairs]
     omega = jnp.sqrt(jnp.clip(lam, 0.0))
     r_omega = (omega - modes.omega) / modes.omega_std
@@ -98,6 +102,7 @@ def update_model(
     solver: optx.AbstractLeastSquaresSolver | None = None,
     max_steps: int = 100,
     n_candidates: int | None = None,
+    eigensolver: DenseModes | SubspaceModes | None = None,
     throw: bool = True,
 ) -> ModelUpdate:
     r"""Update the free parameters of `parametrised` to match measured natural frequencies
@@ -133,6 +138,9 @@ def update_model(
       = 1e-9 on log theta).
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
+    - `eigensolver`: `DenseModes()` (all modes; default up to 300 DOFs) or
+      `SubspaceModes(...)` (only the lowest, shift-invert subspace iteration; default
+      above 300 DOFs), both with exact eigenvalue and eigenvector derivatives.
     - `throw`: raise (with an explanation naming the undetermined parameters) when the
       result is not successful; with `throw=False` the code is in `result`.
 
@@ -167,8 +175,9 @@ def update_model(
     if not k <= nc <= n:
         raise ValueError(f"`n_candidates` must lie in [{k}, {n}], got {n_candidates}.")
     solver = _default_solver() if solver is None else solver
+    eigensolver = default_eigensolver(n) if eigensolver is None else eigensolver
     sol = eqx.filter_jit(_update)(
-        pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc
+        pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc, eigensolver
     )
     if throw:
         if is_concrete(sol.result._value):
@@ -192,9 +201,9 @@ def _without_damping(pm):
     return pm.with_free([nm for nm, f in zip(pm.names, free, strict=True) if f])
 
 
-def _update(pm, modes, weight, solver, max_steps, nc):
-    pairs = _pair(pm, pm.theta, modes, nc)
-    args = (pm, modes, pairs, nc, weight)
+def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
+    pairs = _pair(pm, pm.theta, modes, nc, eigensolver)
+    args = (pm, modes, pairs, nc, weight, eigensolver)
     f = pm.free_index.size
     z0 = jnp.zeros(f)
     res = optx.least_squares(_residual, solver, z0, args, max_steps=max_steps, throw=False)
@@ -221,7 +230,7 @@ def _update(pm, modes, weight, solver, max_steps, nc):
     ok = (res.result == optx.RESULTS.successful) & finite
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
     result = RESULTS.where(jnp.all(determined), result, RESULTS.rank_deficient)
-    lam, Phi = _model_modes(pm, theta, nc)
+    lam, Phi = _model_modes(pm, theta, nc, eigensolver)
     sens = np.asarray(modes.sensors)
     final_mac = mac(modes.shapes, Phi[sens][:, pairs])
     stats = {
@@ -229,7 +238,7 @@ def _update(pm, modes, weight, solver, max_steps, nc):
         "residual_norm": jnp.linalg.norm(r),
         "chi2_per_dof": jnp.sum(r**2) / jnp.maximum(nd - modes.k - f, 1),
         "pairs": pairs,
-        "pairs_final": _pair(pm, theta, modes, nc),
+        "pairs_final": _pair(pm, theta, modes, nc, eigensolver),
         "mac": jnp.diagonal(final_mac),
         "frequency_errors": jnp.sqrt(jnp.clip(lam[pairs], 0.0)) - modes.omega,
         "singular_values": s,
@@ -257,7 +266,8 @@ def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) ->
     if not det.all():
         # Recompute the null space at the solution and name it.
         nc = min(pm.n, 3 * modes.k + 6)
-        args = (pm, modes, st["pairs"], max(nc, int(np.max(st["pairs"])) + 1), jnp.asarray(0.0))
+        nc = max(nc, int(np.max(st["pairs"])) + 1)
+        args = (pm, modes, st["pairs"], nc, jnp.asarray(0.0), default_eigensolver(pm.n))
         z = pm.to_unconstrained(pm.restrict(solution.theta))
         J = jax.jacfwd(lambda zz: _residual(zz, args))(z)[: modes.k * (1 + len(modes.sensors))]
         norms = jnp.linalg.norm(J, axis=0)
