@@ -178,3 +178,19 @@ def test_subspace_modes_match_dense_with_derivatives(pm, k, solver, rigid):
     np.testing.assert_allclose(sub, dense, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(dense))))
     Jd, Js = jax.jacfwd(f)(pm.theta, jv.DenseModes()), jax.jacfwd(f)(pm.theta, solver)
     np.testing.assert_allclose(Js, Jd, rtol=0, atol=1e-8 * float(jnp.max(jnp.abs(Jd))))
+
+
+def test_l_curve_trades_residual_for_solution_norm():
+    # Five stiffness zones from four modes at five sensors, 1 % noise.
+    pm, truth, _, _ = _case("fe_beam")
+    data = jv.MeasuredModes.from_model(truth.model(), [2, 6, 10, 14, 18], range(4))
+    noisy = data.noisy(jax.random.key(0), 0.01, 0.01)
+    lc = jv.l_curve(pm, noisy, jnp.logspace(-4, 2, 7))
+    assert np.all(np.asarray(lc.updates.result._value) == 0)
+    rho, eta = np.asarray(lc.residual_norm), np.asarray(lc.solution_norm)
+    # More weight: larger misfit, smaller change from the prior (Tikhonov monotonicity).
+    assert np.all(np.diff(rho) >= -1e-9 * rho.max())
+    assert np.all(np.diff(eta) <= 1e-9 * eta.max())
+    assert 0 < lc.corner < 6 and lc.weight_at_corner == float(lc.weights[lc.corner])
+    with pytest.raises(ValueError, match="`weights` must be at least 3 positive"):
+        jv.l_curve(pm, noisy, [1.0, 0.1, 0.01])

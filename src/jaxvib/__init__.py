@@ -79,9 +79,11 @@ from ._study import (  # noqa: E402
 from ._updating import (  # noqa: E402
     DamageLocalisation as DamageLocalisation,
     DenseModes as DenseModes,
+    LCurve as LCurve,
     MeasuredModes as MeasuredModes,
     ModelUpdate as ModelUpdate,
     SubspaceModes as SubspaceModes,
+    l_curve as l_curve,
     localise_damage as localise_damage,
     lowest_modes as lowest_modes,
     update_model as update_model,

@@ -6,7 +6,9 @@ from ._eigen import (
 from ._modes import MeasuredModes as MeasuredModes
 from .damage import DamageLocalisation as DamageLocalisation, localise_damage as localise_damage
 from .update import (
+    LCurve as LCurve,
     ModelUpdate as ModelUpdate,
     explain_update as explain_update,
+    l_curve as l_curve,
     update_model as update_model,
 )

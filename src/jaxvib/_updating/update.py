@@ -52,11 +52,12 @@ class ModelUpdate(eqx.Module):
 
 
 def _default_solver():
-    # Steps in log theta below 1e-9 stop it (rounding in the eigen-derivatives keeps
-    # the last steps near 1e-12, so tighter tolerances would never be met).
-    # SVD (minimum-norm steps), so a rank-deficient problem does not produce NaN and the
-    # rank test at the solution can name the undetermined parameters.
-    return optx.GaussNewton(rtol=1e-9, atol=1e-9, linear_solver=lx.SVD())
+    # Steps in log theta below 1e-8 stop it. Gauss-Newton converges quadratically on exact
+    # data, so the last iterate is then at the rounding floor (about 1e-9 for a 100-DOF FE
+    # beam, whose K has condition ~1e9); tighter tolerances are never met there. SVD
+    # (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test at
+    # the solution can name the undetermined parameters.
+    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=lx.SVD())
 
 
 def _model_modes(pm, theta, n_candidates, eigensolver):
@@ -135,7 +136,7 @@ def update_model(
       [`jaxvib.l_curve`][] or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
     - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
-      = 1e-9 on log theta).
+      = 1e-8 on log theta).
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
     - `eigensolver`: `DenseModes()` (all modes; default up to 300 DOFs) or
@@ -278,3 +279,68 @@ def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) ->
             "fix those parameters (with_free), or regularise."
         )
     return " ".join(lines)
+
+
+class LCurve(eqx.Module):
+    """The result of [`jaxvib.l_curve`][]: for each Tikhonov `weight`, the whitened data
+    `residual_norm` and the `solution_norm` ||z|| (z = log(theta / theta_0)), the `corner`
+    index (largest curvature of the log-log curve) and its `weight_at_corner`, and the
+    updates (a vmapped [`jaxvib.ModelUpdate`][])."""
+
+    weights: Float[Array, " w"]
+    residual_norm: Float[Array, " w"]
+    solution_norm: Float[Array, " w"]
+    corner: int
+    weight_at_corner: float
+    updates: ModelUpdate
+
+
+def l_curve(parametrised, modes, weights, *, max_steps: int = 100, eigensolver=None) -> LCurve:
+    r"""Choose the Tikhonov weight of [`jaxvib.update_model`][] by the L-curve.
+
+    Runs the update for every weight (one `jax.vmap`), and returns the point of maximum
+    curvature of $(\log\|r(\mu)\|, \log\|z(\mu)\|)$ (Hansen's corner), curvature from
+    finite differences in $\log\mu$; weights whose update failed (see
+    `updates.result`) are never chosen. `weights`: at least 3, ascending, positive (e.g.
+    `jnp.logspace(-6, 2, 17)`).
+    """
+    w = np.asarray(weights, dtype=float)
+    if w.ndim != 1 or w.size < 3 or np.any(w <= 0) or np.any(np.diff(w) <= 0):
+        raise ValueError(
+            "`weights` must be at least 3 positive, ascending Tikhonov weights, e.g. "
+            f"jnp.logspace(-6, 2, 17); got {weights!r}."
+        )
+    pm = _without_damping(parametrised)
+
+    def one(mu):
+        return update_model(
+            parametrised,
+            modes,
+            regularisation=mu,
+            max_steps=max_steps,
+            eigensolver=eigensolver,
+            throw=False,
+        )
+
+    ups = jax.vmap(one)(jnp.asarray(w))
+    z = jax.vmap(lambda th: pm.to_unconstrained(pm.restrict(th)))(ups.theta)
+    eta = np.linalg.norm(np.asarray(z), axis=1)
+    rho = np.asarray(ups.stats["residual_norm"])
+    t = np.log(w)
+    x, y = np.log(np.maximum(rho, 1e-300)), np.log(np.maximum(eta, 1e-300))
+    dx, dy = np.gradient(x, t), np.gradient(y, t)
+    ddx, ddy = np.gradient(dx, t), np.gradient(dy, t)
+    kappa = (dx * ddy - dy * ddx) / np.maximum((dx**2 + dy**2) ** 1.5, 1e-300)
+    kappa[[0, -1]] = -np.inf  # one-sided differences at the ends
+    # Failed updates (and their neighbours, whose differences use them) cannot be corners.
+    bad = ~np.isfinite(kappa) | (np.asarray(ups.result._value) != 0)
+    kappa[bad | np.r_[bad[1:], False] | np.r_[False, bad[:-1]]] = -np.inf
+    corner = int(np.argmax(kappa))
+    return LCurve(
+        weights=jnp.asarray(w),
+        residual_norm=jnp.asarray(rho),
+        solution_norm=jnp.asarray(eta),
+        corner=corner,
+        weight_at_corner=float(w[corner]),
+        updates=ups,
+    )
