@@ -23,7 +23,7 @@ def _true_eigs(model):
 
 def _freq_err(modes, model):
     lam = _true_eigs(model)
-    got = np.asarray(modes.eigenvalues())
+    got = np.asarray(modes.eigenvalues())[1::2]  # one per conjugate pair
     assert got.shape == lam.shape
     return float(np.max(np.abs(got.imag - lam.imag) / lam.imag)), float(
         np.max(np.abs(got.real - lam.real) / np.abs(lam.real))
@@ -38,9 +38,9 @@ TS_2DOF = jnp.arange(401) * (np.pi / 20)
 @pytest.fixture(scope="module")
 def example2_records():
     model = jv.systems.example2()
-    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
+    free = jv.simulate(model, jv.Impulse([0.0, 1.0]), TS_2DOF, simulator=ZOH)
     # f1 = 0.1 sign(sin 0.2 t) on mass 1 only (B = I, amplitude [0.1, 0]).
-    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
+    forced = jv.simulate(model, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, simulator=ZOH)
     return model, free, forced
 
 
@@ -51,17 +51,19 @@ def test_berman_example1_printed_mass_and_stiffness():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
     w, E = truth.modes()
     upd = jv.berman_update(prior.M, E, w)
-    np.testing.assert_array_equal(np.round(np.asarray(upd.M), 2), [[96.67, 6.67], [6.67, 206.67]])
     np.testing.assert_array_equal(
-        np.round(np.asarray(upd.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
+        np.round(np.asarray(upd.model.M), 2), [[96.67, 6.67], [6.67, 206.67]]
+    )
+    np.testing.assert_array_equal(
+        np.round(np.asarray(upd.model.K), 2), [[68.40, -32.40], [-32.40, 72.00]]
     )
     # The update reproduces the measured modes exactly (the orthogonality conditions).
-    w_upd, _ = jv.StructuralModel(M=upd.M, K=upd.K).modes()
+    w_upd, _ = jv.StructuralModel(M=upd.model.M, K=upd.model.K).modes()
     np.testing.assert_allclose(w_upd, w, rtol=1e-12)
     # The paper's printed K (68.36, -32.52, 71.68) does not: its omega_1^2 is 0.85% low,
     # an arithmetic slip (RECONSTRUCTION.md).
     K_printed = np.array([[68.36, -32.52], [-32.52, 71.68]])
-    w2 = scipy.linalg.eigh(K_printed, np.asarray(upd.M), eigvals_only=True)
+    w2 = scipy.linalg.eigh(K_printed, np.asarray(upd.model.M), eigvals_only=True)
     assert abs(w2[0] - 0.226303) < 5e-6 and abs(float(w[0]) ** 2 - 0.228231) < 5e-6
 
 
@@ -71,9 +73,11 @@ def test_berman_is_not_unique():
     a = jv.berman_update(np.diag([90.0, 220.0]), E, w)
     b = jv.berman_update(np.diag([110.0, 180.0]), E, w)
     for upd in (a, b):
-        En = np.asarray(E) / np.sqrt(np.diag(np.asarray(E).T @ np.asarray(upd.M) @ np.asarray(E)))
-        np.testing.assert_allclose(En.T @ np.asarray(upd.M) @ En, np.eye(2), atol=1e-12)
-    assert rel_err(a.M, b.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
+        En = np.asarray(E) / np.sqrt(
+            np.diag(np.asarray(E).T @ np.asarray(upd.model.M) @ np.asarray(E))
+        )
+        np.testing.assert_allclose(En.T @ np.asarray(upd.model.M) @ En, np.eye(2), atol=1e-12)
+    assert rel_err(a.model.M, b.model.M) > 1e-2  # both satisfy Eq. (34); neither is the true M
 
 
 def test_berman_fewer_modes_needs_prior_stiffness():
@@ -85,7 +89,7 @@ def test_berman_fewer_modes_needs_prior_stiffness():
         np.diag([90.0, 220.0]), E[:, :1], w[:1], K_A=jv.systems.example1_prior().K
     )
     e = np.asarray(E[:, :1])
-    ratio = (e.T @ np.asarray(upd.K) @ e) / (e.T @ np.asarray(upd.M) @ e)
+    ratio = (e.T @ np.asarray(upd.model.K) @ e) / (e.T @ np.asarray(upd.model.M) @ e)
     np.testing.assert_allclose(ratio[0, 0], float(w[0]) ** 2, rtol=1e-12)
 
 
@@ -94,14 +98,14 @@ def test_berman_fewer_modes_needs_prior_stiffness():
 
 def test_free_forced_example1_undamped_eight_digits():
     truth, prior = jv.systems.example1(), jv.systems.example1_prior()
-    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), TS_2DOF, method=ZOH)
-    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, method=ZOH)
-    sol = jv.identify((free, forced), jv.FreeForced(damped=False, prior_mass=prior.M))
+    free = jv.simulate(truth, jv.Impulse([0.0, 1.0]), TS_2DOF, simulator=ZOH)
+    forced = jv.simulate(truth, jv.BangBang([0.1, 0.0], 0.2), TS_2DOF, simulator=ZOH)
+    sol = jv.identify((free, forced), jv.FreeForced(damped=False, known_mass=prior.M))
     assert rel_err(sol.model.M, truth.M) < EIGHT_DIGITS
     assert rel_err(sol.model.K, truth.K) < EIGHT_DIGITS
     assert np.all(np.asarray(sol.model.C) == 0)
     # The undamped special case, Eq. (46): alpha = 0, omega the natural frequencies.
-    lam = np.asarray(sol.stats["eigenvalues"])
+    lam = np.asarray(sol.stats["eigenvalues"])[1::2]
     assert np.all(lam.real == 0)
     np.testing.assert_allclose(lam.imag, truth.natural_frequencies(), rtol=EIGHT_DIGITS)
 
@@ -110,7 +114,7 @@ def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
     model, free, forced = example2_records
     sol = jv.identify((free, forced), jv.FreeForced())
     assert sol.result == jv.RESULTS.successful
-    lam = np.asarray(sol.stats["eigenvalues"])
+    lam = np.asarray(sol.stats["eigenvalues"])[1::2]
     printed = np.array([-0.027406 + 0.545796j, -0.222593 + 2.578255j])
     assert np.max(np.abs(lam - printed)) < 1e-5
     np.testing.assert_allclose(lam, _true_eigs(model), rtol=EIGHT_DIGITS)
@@ -124,9 +128,9 @@ def test_example2_eigenvalues_and_matrices_eight_digits(example2_records):
 
 def test_free_forced_unforced_record_is_a_result_code(example2_records):
     model, free, _ = example2_records
-    still = jv.simulate(model, jv.BangBang([0.0, 0.0], 0.2), TS_2DOF, method=ZOH)
+    still = jv.simulate(model, jv.BangBang([0.0, 0.0], 0.2), TS_2DOF, simulator=ZOH)
     sol = jv.identify((free, still), jv.FreeForced(), throw=False)
-    assert sol.result == jv.RESULTS.rank_deficient
+    assert sol.result == jv.RESULTS.mode_not_forced
     with pytest.raises(jv.IdentificationError, match="do not respond"):
         jv.identify((free, still), jv.FreeForced())
 
@@ -154,7 +158,7 @@ CHAIN_J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
 )
 def test_fit_chain_all_eight_modes_from_era(c):
     model = jv.systems.spring_mass_chain(c=c)
-    rec = jv.simulate(model, jv.Impulse(CHAIN_J), CHAIN_TS, method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(CHAIN_J), CHAIN_TS, simulator=ZOH)
     start = jv.era(rec)
     assert int(start.stats["order"]) == 16 and bool(jnp.all(start.stats["stable"]))
     sol = jv.fit_damped_modes(rec, start.value)
@@ -162,26 +166,27 @@ def test_fit_chain_all_eight_modes_from_era(c):
     w_err, a_err = _freq_err(sol.value, model)
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
     if c == 45.0:
-        assert float(jnp.max(sol.value.zeta)) > 0.7  # the heavily damped top mode
+        assert float(jnp.max(sol.value.damping_ratios())) > 0.7  # the heavily damped top mode
 
 
 def test_fit_membrane_close_modes_from_era():
     model = jv.systems.membrane()
     J = np.array([1.0, -0.7, 0.4, 1.3, -1.1, 0.8])
-    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(600) * 0.02, method=ZOH)
+    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(600) * 0.02, simulator=ZOH)
     sol = jv.fit_damped_modes(rec)  # its own ERA start, order from the singular values
     w_err, a_err = _freq_err(sol.value, model)
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
     # The spectrum cannot separate the three modes near 21 rad/s (their half-power bands
     # overlap): fewer peaks than modes.
-    assert jv.spectral_peaks(rec).k < 6
+    assert jv.spectral_peaks(rec).value.k < 6
 
 
 @pytest.mark.parametrize("solver", ["gn", "lm"])
 def test_fit_from_fft_start(example2_records, solver):
     model, free, _ = example2_records
     start = jv.spectral_peaks(free)
-    assert start.k == 2 and _freq_err(start, model)[0] < 1e-2
+    assert start.result == jv.RESULTS.successful
+    assert start.value.k == 2 and _freq_err(start.value, model)[0] < 1e-2
     kw = {} if solver == "gn" else {"solver": optx.LevenbergMarquardt(rtol=1e-10, atol=1e-12)}
     sol = jv.fit_damped_modes(free, "fft", **kw)
     assert int(sol.stats["iterations"]) > 1
@@ -211,8 +216,9 @@ def test_vmap_over_records_with_throw_false(example2_records):
 
     sols = jax.vmap(one)(X, *starts)
     codes = [jv.RESULTS.successful, jv.RESULTS.successful, jv.RESULTS.fit_not_converged]
-    for i, code in enumerate(codes):
-        assert bool(sols.result._value[i] == code._value)
+    got = [jax.tree.map(lambda v, i=i: v[i], sols.result) for i in range(3)]
+    for g, code in zip(got, codes, strict=True):
+        assert bool(g == code)
     lam = _true_eigs(model)
     np.testing.assert_allclose(sols.value.omega[:2], np.tile(lam.imag, (2, 1)), rtol=EIGHT_DIGITS)
 

@@ -109,7 +109,7 @@ def test_berman_reproduces_the_modes_but_not_the_elements():
     data = jv.MeasuredModes.from_model(truth.model(), range(8), range(4))
     prior = pm.model()
     bm = jv.berman_update(prior.M, data.shapes, data.omega, K_A=prior.K)
-    Mb, Kb, E = np.asarray(bm.M), np.asarray(bm.K), np.asarray(data.shapes)
+    Mb, Kb, E = np.asarray(bm.model.M), np.asarray(bm.model.K), np.asarray(data.shapes)
     E = E / np.sqrt(np.einsum("ik,ij,jk->k", E, Mb, E))
     np.testing.assert_allclose(E.T @ Kb @ E, np.diag(np.asarray(data.omega) ** 2), atol=1e-8)
     K_true = np.asarray(truth.model().K)

@@ -9,6 +9,11 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 from . import systems as systems  # noqa: E402
+from ._exchange import (  # noqa: E402
+    from_control as from_control,
+    to_control as to_control,
+    to_scipy as to_scipy,
+)
 from ._excitation import (  # noqa: E402
     AbstractExcitation as AbstractExcitation,
     BangBang as BangBang,
@@ -17,6 +22,16 @@ from ._excitation import (  # noqa: E402
     Multisine as Multisine,
     Sampled as Sampled,
     SweptSine as SweptSine,
+)
+from ._formats import (  # noqa: E402
+    FrequencyResponse as FrequencyResponse,
+    load_frf as load_frf,
+    load_nodes as load_nodes,
+    load_results as load_results,
+    mode_table as mode_table,
+    save_frf as save_frf,
+    save_modes as save_modes,
+    save_results as save_results,
 )
 from ._harmonic import (  # noqa: E402
     HarmonicAmplitudes as HarmonicAmplitudes,
@@ -54,7 +69,11 @@ from ._parametrised import (  # noqa: E402
     parametrised_truss as parametrised_truss,
     shear_building as shear_building,
 )
-from ._record import SteadyStateRecord as SteadyStateRecord, TimeRecord as TimeRecord  # noqa: E402
+from ._record import (  # noqa: E402
+    RecordInfo as RecordInfo,
+    SteadyStateRecord as SteadyStateRecord,
+    TimeRecord as TimeRecord,
+)
 from ._simulate import (  # noqa: E402
     AbstractSimulator as AbstractSimulator,
     Diffrax as Diffrax,

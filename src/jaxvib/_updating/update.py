@@ -11,10 +11,11 @@ import optimistix as optx
 from jaxtyping import Array, Float
 
 from .. import _linalg
+from .._checks import concrete
 from .._model import StructuralModel
 from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
 from .._parametrised.base import AbstractParametrisedModel
-from .._solution import RESULTS, IdentificationError, error_if_failed, is_concrete
+from .._solution import RESULTS, IdentificationError, error_if_failed, message
 from ._eigen import DenseModes, SubspaceModes, mac
 from ._modes import MeasuredModes
 
@@ -133,7 +134,7 @@ def update_model(
     - `modes`: [`jaxvib.MeasuredModes`][] (frequencies, shapes at sensor DOFs, standard
       errors).
     - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
-      [`jaxvib.l_curve`][] or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
+      [`jaxvib.l_curve`][] (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
     - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
       = 1e-8 on log theta).
@@ -181,7 +182,7 @@ def update_model(
         pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc, eigensolver
     )
     if throw:
-        if is_concrete(sol.result._value):
+        if concrete(sol.result):
             if sol.result != RESULTS.successful:
                 raise IdentificationError(explain_update(parametrised, modes, sol))
         else:
@@ -260,8 +261,7 @@ def _positive(pm):
 def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) -> str:
     """Why an update failed, naming the parameters the modal data do not determine."""
     pm = _without_damping(parametrised)
-    code = int(np.max(np.asarray(solution.result._value)))
-    lines = [f"update_model: {RESULTS._index_to_message[code]}"]
+    lines = [f"update_model: {message(solution.result)}"]
     st = solution.stats
     det = np.asarray(st["determined"])
     if not det.all():
