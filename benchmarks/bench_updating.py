@@ -7,8 +7,8 @@ zones; "measured" = exact modes of the beam with two damaged zones (EI3 -20 %, E
 (frequency and projected mode-shape misfits, each divided by 1 % standard errors) and the
 MAC pairing at the nominal model are identical.
 
-- jaxvib: Gauss-Newton on optimistix with exact JAX sensitivities (dense eigh up to 300
-  DOFs; shift-invert subspace iteration for the lowest modes above), one jit.
+- jaxvib: Gauss-Newton on optimistix with exact JAX sensitivities (shift-invert subspace
+  iteration for the lowest modes, `SubspaceModes`, the default above 50 DOFs), one jit.
 - scipy: `least_squares(method="trf", jac="2-point")`, each residual through
   `scipy.linalg.eigh(K, M, subset_by_index=...)` (LAPACK, the lowest modes only).
 
@@ -40,7 +40,7 @@ def _problem(n_el, zones, n_modes, stride, path):
     dam = b.scaled({"EI3": 0.8, f"EI{zones - 1}": 0.9})
     sensors = list(range(0, b.n, stride))
     M, _, K = dam.matrices(dam.theta)
-    eig = jv.DenseModes() if b.n <= 300 else jv.SubspaceModes()
+    eig = jv.SubspaceModes()
     lam, Phi = eig(K, M, n_modes)
     data = jv.MeasuredModes(jnp.sqrt(lam), Phi[np.asarray(sensors)], sensors)
     np.savez(
@@ -174,7 +174,7 @@ def main(quick: bool = False) -> str:
         "",
         "EI per zone updated from the lowest modes at a sensor subset (exact data of a beam "
         "with two damaged zones). jaxvib `update_model` (Gauss-Newton, exact JAX "
-        "sensitivities; subspace iteration above 300 DOFs) vs scipy `least_squares` (TRF, "
+        "sensitivities; shift-invert subspace iteration for the lowest modes) vs scipy `least_squares` (TRF, "
         "2-point finite differences, `eigh(subset_by_index)` per residual, one BLAS thread). "
         "Each in its own process; peak = max resident set size of that process. jaxvib "
         "'first' includes compilation. Shared 2-core machine: times carry its load.",

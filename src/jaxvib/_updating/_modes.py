@@ -78,7 +78,7 @@ class MeasuredModes(eqx.Module):
         problem at DOFs `sensors`, with standard errors `omega_rel_std` times omega and
         `shape_rel_std` times each shape's largest sensor entry. For tests, benchmarks and
         simulated measurements. `eigensolver`: as in `update_model` (default dense up to
-        300 DOFs, subspace iteration above)."""
+        50 DOFs, subspace iteration above)."""
         from .update import default_eigensolver
 
         idx = np.asarray(modes)

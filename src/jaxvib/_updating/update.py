@@ -67,8 +67,13 @@ def _model_modes(pm, theta, n_candidates, eigensolver):
 
 
 def default_eigensolver(n: int):
-    """Dense (all modes) up to 300 DOFs, shift-invert subspace iteration above."""
-    return DenseModes() if n <= 300 else SubspaceModes()
+    """Dense (all modes) up to 50 DOFs, shift-invert subspace iteration above.
+
+    The dense path reduces to M^-1/2 K M^-1/2, whose low modes carry rounding of about
+    eps lambda_max / lambda_j (1e-7 for a 100-DOF FE beam); shift-invert iteration resolves
+    them to rounding (1e-12 measured on the same beam). Above 50 DOFs K must therefore be
+    positive definite unless `SubspaceModes(shift=...)` is passed."""
+    return DenseModes() if n <= 50 else SubspaceModes()
 
 
 def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver):
@@ -140,9 +145,9 @@ def update_model(
       = 1e-8 on log theta).
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
-    - `eigensolver`: `DenseModes()` (all modes; default up to 300 DOFs) or
+    - `eigensolver`: `DenseModes()` (all modes; default up to 50 DOFs) or
       `SubspaceModes(...)` (only the lowest, shift-invert subspace iteration; default
-      above 300 DOFs), both with exact eigenvalue and eigenvector derivatives.
+      above 50 DOFs: K must be positive definite, or pass `SubspaceModes(shift=...)`), both with exact eigenvalue and eigenvector derivatives.
     - `throw`: raise (with an explanation naming the undetermined parameters) when the
       result is not successful; with `throw=False` the code is in `result`.
 
