@@ -13,6 +13,7 @@ through the plain functions (`custom_jvp`), so `grad` and `jvp` are unchanged.
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg
 from jax.custom_batching import custom_vmap
 
 
@@ -114,4 +115,8 @@ eig_distinct = _one_at_a_time(
     lambda a: tuple(
         jax.lax.linalg.eig(a, compute_left_eigenvectors=False, enable_eigvec_derivs=True)
     )
+)
+solve_lower = _one_at_a_time(lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True))
+solve_upper_t = _one_at_a_time(
+    lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True, trans="T")
 )

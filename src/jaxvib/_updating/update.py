@@ -16,7 +16,7 @@ from .._model import StructuralModel
 from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
 from .._parametrised.base import AbstractParametrisedModel
 from .._solution import RESULTS, IdentificationError, error_if_failed, message
-from ._eigen import lowest_modes, mac
+from ._eigen import DenseModes, SubspaceModes, mac
 from ._modes import MeasuredModes
 
 _RCOND = 1e-8
@@ -53,21 +53,31 @@ class ModelUpdate(eqx.Module):
 
 
 def _default_solver():
-    # Steps in log theta below 1e-9 stop it (rounding in the eigen-derivatives keeps
-    # the last steps near 1e-12, so tighter tolerances would never be met).
-    # SVD (minimum-norm steps), so a rank-deficient problem does not produce NaN and the
-    # rank test at the solution can name the undetermined parameters.
-    return optx.GaussNewton(rtol=1e-9, atol=1e-9, linear_solver=lx.SVD())
+    # Steps in log theta below 1e-8 stop it. Gauss-Newton converges quadratically on exact
+    # data, so the last iterate is then at the rounding floor (about 1e-9 for a 100-DOF FE
+    # beam, whose K has condition ~1e9); tighter tolerances are never met there. SVD
+    # (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test at
+    # the solution can name the undetermined parameters.
+    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=lx.SVD())
 
 
-def _model_modes(pm, theta, n_candidates):
+def _model_modes(pm, theta, n_candidates, eigensolver):
     M, _, K = pm.matrices(theta)
-    lam, Phi = lowest_modes(K, M, n_candidates)
-    return lam, Phi
+    return eigensolver(K, M, n_candidates)
 
 
-def _pair(pm, theta, modes: MeasuredModes, n_candidates):
-    lam, Phi = _model_modes(pm, theta, n_candidates)
+def default_eigensolver(n: int):
+    """Dense (all modes) up to 50 DOFs, shift-invert subspace iteration above.
+
+    The dense path reduces to M^-1/2 K M^-1/2, whose low modes carry rounding of about
+    eps lambda_max / lambda_j (1e-7 for a 100-DOF FE beam); shift-invert iteration resolves
+    them to rounding (1e-12 measured on the same beam). Above 50 DOFs K must therefore be
+    positive definite unless `SubspaceModes(shift=...)` is passed."""
+    return DenseModes() if n <= 50 else SubspaceModes()
+
+
+def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver):
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
     sens = np.asarray(modes.sensors)
     macs = mac(modes.shapes, Phi[sens])
     # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
@@ -77,9 +87,9 @@ def _pair(pm, theta, modes: MeasuredModes, n_candidates):
 
 
 def _residual(z, args):
-    pm, modes, pairs, n_candidates, weight = args
+    pm, modes, pairs, n_candidates, weight, eigensolver = args
     theta = pm.expand(pm.from_unconstrained(z))
-    lam, Phi = _model_modes(pm, theta, n_candidates)
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
     lam, Phi = lam[pairs], Phi[np.asarray(modes.sensors)][:, pairs]
     omega = jnp.sqrt(jnp.clip(lam, 0.0))
     r_omega = (omega - modes.omega) / modes.omega_std
@@ -99,6 +109,7 @@ def update_model(
     solver: optx.AbstractLeastSquaresSolver | None = None,
     max_steps: int = 100,
     n_candidates: int | None = None,
+    eigensolver: DenseModes | SubspaceModes | None = None,
     throw: bool = True,
 ) -> ModelUpdate:
     r"""Update the free parameters of `parametrised` to match measured natural frequencies
@@ -127,13 +138,16 @@ def update_model(
       fixed unless the data say more.
     - `modes`: [`jaxvib.MeasuredModes`][] (frequencies, shapes at sensor DOFs, standard
       errors).
-    - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it by an L-curve
-      (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
+    - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
+      [`jaxvib.l_curve`][] (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
     - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
-      = 1e-9 on log theta).
+      = 1e-8 on log theta).
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
+    - `eigensolver`: `DenseModes()` (all modes; default up to 50 DOFs) or
+      `SubspaceModes(...)` (only the lowest, shift-invert subspace iteration; default
+      above 50 DOFs: K must be positive definite, or pass `SubspaceModes(shift=...)`), both with exact eigenvalue and eigenvector derivatives.
     - `throw`: raise (with an explanation naming the undetermined parameters) when the
       result is not successful; with `throw=False` the code is in `result`.
 
@@ -168,8 +182,9 @@ def update_model(
     if not k <= nc <= n:
         raise ValueError(f"`n_candidates` must lie in [{k}, {n}], got {n_candidates}.")
     solver = _default_solver() if solver is None else solver
+    eigensolver = default_eigensolver(n) if eigensolver is None else eigensolver
     sol = eqx.filter_jit(_update)(
-        pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc
+        pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc, eigensolver
     )
     if throw:
         if concrete(sol.result):
@@ -193,9 +208,9 @@ def _without_damping(pm):
     return pm.with_free([nm for nm, f in zip(pm.names, free, strict=True) if f])
 
 
-def _update(pm, modes, weight, solver, max_steps, nc):
-    pairs = _pair(pm, pm.theta, modes, nc)
-    args = (pm, modes, pairs, nc, weight)
+def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
+    pairs = _pair(pm, pm.theta, modes, nc, eigensolver)
+    args = (pm, modes, pairs, nc, weight, eigensolver)
     f = pm.free_index.size
     z0 = jnp.zeros(f)
     res = optx.least_squares(_residual, solver, z0, args, max_steps=max_steps, throw=False)
@@ -222,7 +237,7 @@ def _update(pm, modes, weight, solver, max_steps, nc):
     ok = (res.result == optx.RESULTS.successful) & finite
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
     result = RESULTS.where(jnp.all(determined), result, RESULTS.rank_deficient)
-    lam, Phi = _model_modes(pm, theta, nc)
+    lam, Phi = _model_modes(pm, theta, nc, eigensolver)
     sens = np.asarray(modes.sensors)
     final_mac = mac(modes.shapes, Phi[sens][:, pairs])
     stats = {
@@ -230,7 +245,7 @@ def _update(pm, modes, weight, solver, max_steps, nc):
         "residual_norm": jnp.linalg.norm(r),
         "chi2_per_dof": jnp.sum(r**2) / jnp.maximum(nd - modes.k - f, 1),
         "pairs": pairs,
-        "pairs_final": _pair(pm, theta, modes, nc),
+        "pairs_final": _pair(pm, theta, modes, nc, eigensolver),
         "mac": jnp.diagonal(final_mac),
         "frequency_errors": jnp.sqrt(jnp.clip(lam[pairs], 0.0)) - modes.omega,
         "singular_values": s,
@@ -257,7 +272,8 @@ def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) ->
     if not det.all():
         # Recompute the null space at the solution and name it.
         nc = min(pm.n, 3 * modes.k + 6)
-        args = (pm, modes, st["pairs"], max(nc, int(np.max(st["pairs"])) + 1), jnp.asarray(0.0))
+        nc = max(nc, int(np.max(st["pairs"])) + 1)
+        args = (pm, modes, st["pairs"], nc, jnp.asarray(0.0), default_eigensolver(pm.n))
         z = pm.to_unconstrained(pm.restrict(solution.theta))
         J = jax.jacfwd(lambda zz: _residual(zz, args))(z)[: modes.k * (1 + len(modes.sensors))]
         norms = jnp.linalg.norm(J, axis=0)
@@ -268,3 +284,68 @@ def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) ->
             "fix those parameters (with_free), or regularise."
         )
     return " ".join(lines)
+
+
+class LCurve(eqx.Module):
+    """The result of [`jaxvib.l_curve`][]: for each Tikhonov `weight`, the whitened data
+    `residual_norm` and the `solution_norm` ||z|| (z = log(theta / theta_0)), the `corner`
+    index (largest curvature of the log-log curve) and its `weight_at_corner`, and the
+    updates (a vmapped [`jaxvib.ModelUpdate`][])."""
+
+    weights: Float[Array, " w"]
+    residual_norm: Float[Array, " w"]
+    solution_norm: Float[Array, " w"]
+    corner: int
+    weight_at_corner: float
+    updates: ModelUpdate
+
+
+def l_curve(parametrised, modes, weights, *, max_steps: int = 100, eigensolver=None) -> LCurve:
+    r"""Choose the Tikhonov weight of [`jaxvib.update_model`][] by the L-curve.
+
+    Runs the update for every weight (one `jax.vmap`), and returns the point of maximum
+    curvature of $(\log\|r(\mu)\|, \log\|z(\mu)\|)$ (Hansen's corner), curvature from
+    finite differences in $\log\mu$; weights whose update failed (see
+    `updates.result`) are never chosen. `weights`: at least 3, ascending, positive (e.g.
+    `jnp.logspace(-6, 2, 17)`).
+    """
+    w = np.asarray(weights, dtype=float)
+    if w.ndim != 1 or w.size < 3 or np.any(w <= 0) or np.any(np.diff(w) <= 0):
+        raise ValueError(
+            "`weights` must be at least 3 positive, ascending Tikhonov weights, e.g. "
+            f"jnp.logspace(-6, 2, 17); got {weights!r}."
+        )
+    pm = _without_damping(parametrised)
+
+    def one(mu):
+        return update_model(
+            parametrised,
+            modes,
+            regularisation=mu,
+            max_steps=max_steps,
+            eigensolver=eigensolver,
+            throw=False,
+        )
+
+    ups = jax.vmap(one)(jnp.asarray(w))
+    z = jax.vmap(lambda th: pm.to_unconstrained(pm.restrict(th)))(ups.theta)
+    eta = np.linalg.norm(np.asarray(z), axis=1)
+    rho = np.asarray(ups.stats["residual_norm"])
+    t = np.log(w)
+    x, y = np.log(np.maximum(rho, 1e-300)), np.log(np.maximum(eta, 1e-300))
+    dx, dy = np.gradient(x, t), np.gradient(y, t)
+    ddx, ddy = np.gradient(dx, t), np.gradient(dy, t)
+    kappa = (dx * ddy - dy * ddx) / np.maximum((dx**2 + dy**2) ** 1.5, 1e-300)
+    kappa[[0, -1]] = -np.inf  # one-sided differences at the ends
+    # Failed updates (and their neighbours, whose differences use them) cannot be corners.
+    bad = ~np.isfinite(kappa) | (np.asarray(ups.result._value) != 0)
+    kappa[bad | np.r_[bad[1:], False] | np.r_[False, bad[:-1]]] = -np.inf
+    corner = int(np.argmax(kappa))
+    return LCurve(
+        weights=jnp.asarray(w),
+        residual_norm=jnp.asarray(rho),
+        solution_norm=jnp.asarray(eta),
+        corner=corner,
+        weight_at_corner=float(w[corner]),
+        updates=ups,
+    )
