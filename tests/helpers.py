@@ -268,5 +268,4 @@ IDENTIFIERS = {
     "output-error": (jv.OutputError, exact_full_case),
     "subspace": (jv.Subspace, exact_full_case),
     "toy-ridge": (RidgeConfigurationSpace, exact_full_case),  # tests/_toy_identifier.py
-    "subspace": (jv.Subspace, exact_full_case),
 }

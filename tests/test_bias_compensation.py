@@ -30,7 +30,7 @@ TS = jnp.arange(600) * 0.05
 @pytest.fixture(scope="module")
 def chain_record():
     model = _chain()
-    return model, jv.simulate(model, _excitation(), TS, method=jv.ZeroOrderHold())
+    return model, jv.simulate(model, _excitation(), TS, simulator=jv.ZeroOrderHold())
 
 
 def _code(sol) -> int:
@@ -169,7 +169,7 @@ def test_reported_standard_errors_match_spread():
     # The compensated fit's first-order standard errors describe its Monte Carlo spread,
     # and plain least squares on noisy data says its covariance is biased.
     model = _chain()
-    rec = jv.simulate(model, _excitation(), TS, method=jv.ZeroOrderHold())
+    rec = jv.simulate(model, _excitation(), TS, simulator=jv.ZeroOrderHold())
     noise = jv.GaussianNoise(relative=0.02)
     ident = jv.ConfigurationSpace(noise=noise)
     keys = jax.random.split(jax.random.key(5), 64)
@@ -202,7 +202,7 @@ def test_reported_standard_errors_match_spread():
 def test_several_records_and_weights(chain_record):
     # Relative noise is relative to each record's own RMS; zero-weight samples do not count.
     model, rec = chain_record
-    rec2 = jv.simulate(model, _excitation(seed=1), TS, method=jv.ZeroOrderHold())
+    rec2 = jv.simulate(model, _excitation(seed=1), TS, simulator=jv.ZeroOrderHold())
     noise = jv.GaussianNoise(relative=0.01)
     d1 = noise(rec, key=jax.random.key(7))
     d2 = noise(

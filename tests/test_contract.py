@@ -21,26 +21,10 @@ SLOW = {"free-forced"}
 SLOW_NAMES = [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in NAMES]
 
 
-def _known_gaps(reasons: dict[str, str]):
-    """NAMES with a strict xfail on the identifiers that do not meet this part of the
-    contract yet (found by these tests after OutputError and Subspace landed): the gap is
-    visible, and the test flags it when it is fixed."""
-    return [
-        pytest.param(n, marks=pytest.mark.xfail(reason=reasons[n], strict=True))
-        if n in reasons
-        else n
-        for n in NAMES
-    ]
-
-
-_EIGVEC_GRAD = (
-    "its estimates differentiate through non-symmetric eigenvectors (jnp.linalg.eig), "
-    "which JAX does not differentiate by default (NotImplementedError)"
-)
-GRAD_NAMES = _known_gaps({"output-error": _EIGVEC_GRAD, "subspace": _EIGVEC_GRAD})
-THROW_NAMES = _known_gaps(
-    {"subspace": "explain() divides by zero (RuntimeWarning) on all-zero responses"}
-)
+# OutputError and Subspace differentiate through eigenvectors (distinct eigenvalues):
+# every registered identifier meets the whole contract.
+GRAD_NAMES = NAMES
+THROW_NAMES = NAMES
 
 
 def _records(data):

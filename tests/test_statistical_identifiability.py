@@ -167,7 +167,7 @@ def white_chain():
     model = _chain(4)
     ts = jnp.arange(2000) * 0.05
     u = jax.random.normal(jax.random.key(0), (2000, 4))
-    return model, jv.simulate(model, jv.Sampled(ts, u), ts, method=jv.ZeroOrderHold())
+    return model, jv.simulate(model, jv.Sampled(ts, u), ts, simulator=jv.ZeroOrderHold())
 
 
 @pytest.mark.parametrize("rel", [1e-3, 1e-2])

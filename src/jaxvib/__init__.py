@@ -14,6 +14,19 @@ _jax.config.update("jax_enable_x64", True)
 _runtime.setup()
 
 from . import systems as systems  # noqa: E402
+from ._design import (  # noqa: E402
+    AOptimal as AOptimal,
+    DOptimal as DOptimal,
+    EOptimal as EOptimal,
+    ExcitationDesign as ExcitationDesign,
+    ForcePeak as ForcePeak,
+    ForceRMS as ForceRMS,
+    MultisineFamily as MultisineFamily,
+    SweptSineFamily as SweptSineFamily,
+    TotalPower as TotalPower,
+    design_excitation as design_excitation,
+    excitation_criterion as excitation_criterion,
+)
 from ._exchange import (  # noqa: E402
     from_control as from_control,
     to_control as to_control,
@@ -98,20 +111,6 @@ from ._solution import (  # noqa: E402
     Identification as Identification,
     IdentificationError as IdentificationError,
 )
-from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
-from ._design import (  # noqa: E402
-    AOptimal as AOptimal,
-    DOptimal as DOptimal,
-    EOptimal as EOptimal,
-    ExcitationDesign as ExcitationDesign,
-    ForcePeak as ForcePeak,
-    ForceRMS as ForceRMS,
-    MultisineFamily as MultisineFamily,
-    SweptSineFamily as SweptSineFamily,
-    TotalPower as TotalPower,
-    design_excitation as design_excitation,
-    excitation_criterion as excitation_criterion,
-)
 from ._study import (  # noqa: E402
     MonteCarloResult as MonteCarloResult,
     StoreWarning as StoreWarning,
@@ -121,6 +120,7 @@ from ._study import (  # noqa: E402
     sweep as sweep,
     use_host_devices as use_host_devices,
 )
+from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
 from ._updating import (  # noqa: E402
     DamageLocalisation as DamageLocalisation,
     DenseModes as DenseModes,

@@ -2,6 +2,7 @@ from ._identifiability import (
     Identifiability as Identifiability,
     identifiability as identifiability,
 )
+from ._noise import EstimatedNoise as EstimatedNoise, FitChecks as FitChecks
 from .base import (
     AbstractIdentifier as AbstractIdentifier,
     identify as identify,
@@ -13,5 +14,4 @@ from .free_forced import FreeForced as FreeForced
 from .output_error import OutputError as OutputError, levenberg_marquardt as levenberg_marquardt
 from .parametrised import ParametrisedLeastSquares as ParametrisedLeastSquares
 from .state_space import StateSpace as StateSpace
-from ._noise import EstimatedNoise as EstimatedNoise, FitChecks as FitChecks
 from .subspace import RealisationModel as RealisationModel, Subspace as Subspace

@@ -135,10 +135,10 @@ def explain_regression(
         return " ".join(msg)
     if code == RESULTS.nonfinite_data:
         return " ".join(msg)
-    if code == RESULTS.inconsistent_fit._value:
+    if code == RESULTS.inconsistent_fit:
         return " ".join(msg + [_inconsistency(st)])
-    noisy = code in (RESULTS.poorly_determined._value, RESULTS.noise_dominated._value) or (
-        code == RESULTS.dependent_excitations._value
+    noisy = code in (RESULTS.poorly_determined, RESULTS.noise_dominated) or (
+        code == RESULTS.dependent_excitations
         and "statistical_rank" in st
         and int(st["rank"]) >= p
     )
