@@ -104,7 +104,7 @@ def _study(identifier, noise, trials, method, key=0):
         identifier=identifier,
         simulator=jv.ZeroOrderHold(),
     )
-    return jv.monte_carlo(st, trials=trials, key=jax.random.key(key), method=method, progress=False)
+    return jv.monte_carlo(st, trials=trials, key=jax.random.key(key), sampler=method, progress=False)
 
 
 def _bias_over_spread(res, name):

@@ -51,8 +51,9 @@ def _run(code: str, **env_overrides) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_cache_defaults_to_a_per_user_folder(tmp_path):
-    got = _run(PROBE, XDG_CACHE_HOME=str(tmp_path))
+def test_cache_is_opt_in_and_defaults_to_a_per_user_folder(tmp_path):
+    assert _run(PROBE, XDG_CACHE_HOME=str(tmp_path))["cache_dir"] is None
+    got = _run(PROBE, XDG_CACHE_HOME=str(tmp_path), JAXVIB_CACHE="1")
     assert got["cache_dir"] == str(tmp_path / "jaxvib" / "jax")
     assert (tmp_path / "jaxvib" / "jax").is_dir()
 
@@ -80,9 +81,10 @@ def test_second_process_reuses_the_persistent_cache(tmp_path):
     assert second["K_error"] == first["K_error"] < 1e-8
 
 
-def test_one_cpu_device_per_core_unless_told_otherwise():
+def test_one_cpu_device_per_core_on_request():
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert _run(PROBE)["cpu_devices"] == cores
+    assert _run(PROBE)["cpu_devices"] == 1
+    assert _run(PROBE, JAXVIB_HOST_DEVICES="auto")["cpu_devices"] == cores
     assert _run(PROBE, JAXVIB_HOST_DEVICES="1")["cpu_devices"] == 1
     assert _run(PROBE, JAXVIB_HOST_DEVICES="3")["cpu_devices"] == 3
     # The user's own JAX setting wins over jaxvib's default and over JAXVIB_HOST_DEVICES.
@@ -92,12 +94,12 @@ def test_one_cpu_device_per_core_unless_told_otherwise():
 
 
 def test_bad_host_device_count_names_the_variable():
-    env = dict(os.environ, PYTHONPATH=SRC, JAXVIB_HOST_DEVICES="all")
+    env = dict(os.environ, PYTHONPATH=SRC, JAXVIB_HOST_DEVICES="many")
     out = subprocess.run(
         [sys.executable, "-c", "import jaxvib"], env=env, capture_output=True, text=True
     )
     assert out.returncode != 0
-    assert "JAXVIB_HOST_DEVICES must be a positive integer" in out.stderr
+    assert "JAXVIB_HOST_DEVICES must be" in out.stderr
 
 
 @pytest.mark.parametrize("count", [1, 3])

@@ -92,7 +92,7 @@ def test_monte_carlo_study_of_reproducer(one_force):
         identifier=jv.ConfigurationSpace(),
     )
     for method in ("explicit", "wishart"):
-        res = jv.monte_carlo(study, trials=8, key=jax.random.key(1), method=method, progress=False)
+        res = jv.monte_carlo(study, trials=8, key=jax.random.key(1), sampler=method, progress=False)
         assert res.summary["successful"] == 0, method
         assert set(res.result_names()) <= {"poorly_determined", "rank_deficient"}
 
@@ -153,8 +153,8 @@ def test_harmonic_amplitudes_at_wrong_frequencies():
     assert _code(jv.identify(right.record, jv.ConfigurationSpace(), throw=False)) == 0
     wrong = jv.harmonic_amplitudes(records, 1.1 * omega, model=m)
     assert bool(jnp.all(wrong.result == jv.RESULTS.inconsistent_fit))
-    with pytest.raises(ValueError, match="amplitude fit failed"):
-        _ = wrong.record
+    # The amplitudes carry the code; identifying them is never successful.
+    assert _code(jv.identify(wrong.record, jv.ConfigurationSpace(), throw=False)) != 0
 
 
 def _chain(n, B=None):

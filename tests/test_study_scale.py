@@ -102,22 +102,20 @@ def _as_result(path):
         return {k: z[k] for k in z.files}
 
 
-def test_all_core_default_does_not_change_any_statistic(tmp_path):
+def test_all_core_setting_does_not_change_any_statistic(tmp_path):
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     here = jv.monte_carlo(study(), trials=100, key=KEY, chunk_size=32, progress=False)
-    if "XLA_FLAGS" not in os.environ and "JAX_NUM_CPU_DEVICES" not in os.environ:
-        assert here.stats["devices"] == cores  # the default: every core
     out = tmp_path / "one.npz"
     code = ONE.format(tests=TESTS, out=str(out))
     run = subprocess.run(
         [sys.executable, "-c", code],
-        env=_env(JAXVIB_HOST_DEVICES="1"),
+        env=_env(JAXVIB_HOST_DEVICES="auto"),
         capture_output=True,
         text=True,
         timeout=600,
     )
     assert run.returncode == 0, run.stderr[-3000:]
-    assert json.loads(run.stdout.splitlines()[-1])["devices"] == 1
+    assert json.loads(run.stdout.splitlines()[-1])["devices"] == cores
     one = _as_result(out)
     np.testing.assert_array_equal(one["result"], here.result)
     # Equal to rounding (XLA may vectorise differently on another device count).

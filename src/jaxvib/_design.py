@@ -440,7 +440,7 @@ def design_excitation(
     *,
     noise,
     criterion: AbstractCriterion = AOptimal(),
-    constraint: AbstractConstraint = ForceRMS(1.0),
+    constraint: AbstractConstraint | None = None,
     quantities=("a",),
     dofs=None,
     structure: str = "state-space",
@@ -497,6 +497,8 @@ def design_excitation(
     des.excitation            # a Multisine with 1 N RMS held samples
     ```
     """
+    if constraint is None:  # built here: no JAX array at import time
+        constraint = ForceRMS(1.0)
     if not isinstance(family, AbstractExcitationFamily):
         raise TypeError(
             f"`family` must be a jaxvib excitation family (e.g. MultisineFamily), got "

@@ -159,8 +159,11 @@ class HarmonicAmplitudes(eqx.Module):
         `result`."""
         lead = lambda x, d: x[None] if x.ndim == d else x
         B = self.B if self.B.ndim == 2 else self.B[0]
+        # A failed fit (inconsistent: wrong frequency, not steady) must not reach an
+        # identification as numbers: its amplitudes go in as NaN.
+        failed = jnp.atleast_1d(self.result != RESULTS.successful)[:, None]
         amps = tuple(
-            lead(a, 1)
+            jnp.where(failed, jnp.nan, lead(a, 1))
             for a in (self.force_sin, self.force_cos, self.response_sin, self.response_cos)
         )
         # Built on finite placeholders of the same shapes, then filled: the record's value
@@ -367,7 +370,10 @@ def harmonic_amplitudes(
 def _raise_if_failed(amps: HarmonicAmplitudes) -> HarmonicAmplitudes:
     if not concrete(amps.result):
         return error_if_failed(amps, amps.result)
-    bad = np.flatnonzero(~np.atleast_1d(np.asarray(amps.result == RESULTS.successful)))
+    # An inconsistent fit (wrong frequency, far from steady state) is not raised: its
+    # amplitudes are returned with the code, and `.record` refuses them.
+    ok = (amps.result == RESULTS.successful) | (amps.result == RESULTS.inconsistent_fit)
+    bad = np.flatnonzero(~np.atleast_1d(np.asarray(ok)))
     if bad.size:
         raise IdentificationError(
             f"harmonic_amplitudes: the amplitude fit failed for record(s) "

@@ -9,9 +9,9 @@ def use_host_devices(count: int | None = None) -> int:
     """Ask JAX for `count` CPU devices (default: one per core), so that
     [`jaxvib.monte_carlo`][] shards trials across them.
 
-    `import jaxvib` already does this with one device per core (unless the user chose a
-    count, or `JAXVIB_HOST_DEVICES` says otherwise), so this is only needed to choose
-    another count. JAX reads the setting (`jax_num_cpu_devices`) once, when it starts its
+    `import jaxvib` does this only when `JAXVIB_HOST_DEVICES` asks for it (`auto`: one device
+    per core; or a count); by default JAX keeps one CPU device (see the README on batched
+    LAPACK deadlocks). JAX reads the setting (`jax_num_cpu_devices`) once, when it starts its
     backends: call it **before any JAX computation** (right after `import jaxvib`, before
     creating an array or calling `jax.devices()`). On a GPU or a cluster
     (`jax.distributed.initialize()`) this is not needed: `monte_carlo` uses `jax.devices()`
