@@ -227,12 +227,7 @@ def test_flipped_bytes_never_escape_as_tracebacks(tmp_path_factory, data):
 
 
 # ------------------------------------------------------------ noisy rank deficiency
-@pytest.mark.xfail(
-    strict=False,
-    reason="statistical identifiability (poorly_determined) is issue 18 Deliver 1, done on "
-    "branch issue12b; not on main yet",
-)
-@_examples(3, phases=(Phase.explicit, Phase.generate))  # expected to fail now: no shrinking
+@_examples(3, phases=(Phase.explicit, Phase.generate))
 @given(structural_models(n=st.just(3)), st.integers(0, 2**31 - 1))
 def test_noisy_rank_deficient_data_never_successful(model, seed):
     one_force = jv.StructuralModel(model.M, model.C, model.K, B=np.eye(3)[:, :1], check=False)

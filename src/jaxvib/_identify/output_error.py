@@ -44,10 +44,16 @@ class _LeastSquaresQR(lx.AbstractLinearSolver):
         return unravel(x), lx.RESULTS.successful, {}
 
     def transpose(self, state, options):
-        raise NotImplementedError("OutputError's least-squares steps are not transposed.")
+        # Never reached: optimistix differentiates Gauss-Newton's fixed point by the
+        # implicit function theorem, not through the steps' linear solves (the contract
+        # test checks grad through OutputError against finite differences).
+        raise NotImplementedError(
+            "OutputError's Gauss-Newton step solver has no transpose; differentiate the "
+            "fitted estimate (optimistix's implicit adjoint), not the step."
+        )
 
     def conj(self, state, options):
-        raise NotImplementedError("OutputError's least-squares steps are real.")
+        return state, options  # real Jacobians: the conjugate solve is the same solve
 
     def assume_full_rank(self):
         return True
@@ -84,10 +90,16 @@ class _NormalEquations(lx.AbstractLinearSolver):
         return unravel(x / d), lx.RESULTS.successful, {}
 
     def transpose(self, state, options):
-        raise NotImplementedError("OutputError's least-squares steps are not transposed.")
+        # Never reached: optimistix differentiates Gauss-Newton's fixed point by the
+        # implicit function theorem, not through the steps' linear solves (the contract
+        # test checks grad through OutputError against finite differences).
+        raise NotImplementedError(
+            "OutputError's Gauss-Newton step solver has no transpose; differentiate the "
+            "fitted estimate (optimistix's implicit adjoint), not the step."
+        )
 
     def conj(self, state, options):
-        raise NotImplementedError("OutputError's least-squares steps are real.")
+        return state, options  # real Jacobians: the conjugate solve is the same solve
 
     def assume_full_rank(self):
         return True
