@@ -1,0 +1,443 @@
+"""Subspace identification (issue 13): jaxvib `Subspace` against mdof SRIM and OKID-ERA,
+nfoursid, SIPPY N4SID / MOESP and pyOMA2 SSI, and on a real earthquake record.
+
+**Shaker records.** The 8-DOF chain of bench_output_error.py (m = 100 kg, k = 36 N/m,
+modal damping 2-7 % plus a grounded dashpot at DOF 1: non-proportional), one white random
+force held over each sample (ZOH) at the tip, accelerations at all 8 DOFs, 4800 samples
+at dt = 0.5 s, a new force record per seed, output noise 0, 1 and 5 % of each channel's
+RMS (white, independent per seed). Every tool is given the true order 16 and its own
+horizon / block-row setting, **tuned** per noise level: the setting of the tool's grid
+(`GRIDS`, printed in the output) with the smallest median worst frequency error on the
+first `TUNE` seeds; then all seeds are run with it.
+
+Per record: for each of the 8 true modes the identified pole (Im > 0) nearest in
+|lambda|; the worst relative error of |lambda| over the 8 modes, the worst **absolute**
+error of the damping ratio (zeta is 0.02-0.07), and "modes recovered": true modes whose
+nearest pole is within 1 % in frequency and 0.01 in damping ratio. Medians over seeds.
+
+**Timing.** Wall-clock and process CPU seconds per record, medians over seeds; jaxvib
+after compilation (jit of `identify(record, Subspace(...))`, compile time reported
+separately), peers inside one subprocess in the peer venv (numpy BLAS on one thread).
+Both run in this one benchmark run, one after the other, on a shared machine: the load
+average is printed, and the CPU seconds are the figure to compare.
+
+**Peer venv.** Peers never enter the project env. `JAXVIB_PEER_VENV` names the venv
+(default: `<tempdir>/jaxvib-peer-venv`); if it has no python, it is created with
+`python -m venv` and the peers of the `bench` extra (mdof, nfoursid, sippy_unipi, pyOMA_2)
+are installed with pip. A peer that fails to install or crashes is reported in the table
+with its error.
+
+**Painter Street Overpass** (CSMIP CE89324, Ferndale 2015, /work/shared/data or
+`JAXVIB_DATA`): 3 support accelerations in, 3 deck accelerations out, decimated 100 ->
+`PS_RATE` Hz (scipy FIR, zero phase) for every tool. Fit on the first `PS_SPLIT` s
+(pre-event and the first half of the strong motion), predict the rest from the measured
+support motion (initial state by least squares for every model, jaxvib `predict`), and
+`nrmse_fit` per deck channel; beside it mdof SRIM and OKID-ERA at the same order, and a
+trivial predictor (deck = least-squares static combination of the support inputs).
+The order comes from jaxvib's stabilisation diagram (number of selected modes x 2).
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxvib as jv  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+DT = 0.5
+M_SAMPLES = 4800
+ORDER = 16
+LEVELS = (0.0, 0.01, 0.05)
+TUNE = 3
+PEER_SCRIPT = HERE / "_subspace_peers.py"
+PEER_PACKAGES = ("mdof>=0.0.23", "nfoursid>=1.0", "sippy_unipi>=1.0", "pyOMA_2>=1.4")
+
+# Settings tried per tool (the true order 16 is always given).
+GRIDS = {
+    "jaxvib Subspace": [{"horizon": h} for h in (6, 10, 15, 20, 30, 40)],
+    "mdof SRIM": [{"horizon": h} for h in (10, 20, 40)],
+    "mdof OKID-ERA": [{"markov": m, "horizon": m // 2} for m in (60, 120, 200)],
+    "nfoursid": [{"block_rows": h} for h in (5, 10, 20)],
+    "SIPPY N4SID": [{"f": h} for h in (17, 20, 30)],
+    "SIPPY MOESP": [{"f": h} for h in (17, 20, 30)],
+    "pyOMA2 SSI-IOcov": [{"br": h} for h in (10, 20, 40, 60)],
+}
+PEERS = [k for k in GRIDS if not k.startswith("jaxvib")]
+
+
+def chain8():
+    import scipy.linalg as sla
+
+    base = jv.systems.spring_mass_chain(8, m=100.0, k=36.0, c=0.0, B=np.eye(8)[:, 7:])
+    M, K = np.asarray(base.M), np.asarray(base.K)
+    w2, E = sla.eigh(K, M)
+    C = M @ E @ np.diag(2 * np.linspace(0.02, 0.07, 8) * np.sqrt(w2)) @ E.T @ M
+    C[0, 0] += 3.0  # grounded dashpot at DOF 1: non-proportional damping
+    return jv.StructuralModel(M, (C + C.T) / 2, K, base.B)
+
+
+def records(model, seeds: int):
+    ts = jnp.arange(M_SAMPLES) * DT
+
+    @jax.jit
+    def one(key):
+        u = jax.random.normal(key, (M_SAMPLES, model.r))
+        rec = jv.simulate(
+            model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold()
+        )
+        return jv.measure(rec, quantities=("a", "f"))
+
+    return [one(jax.random.key(s)) for s in range(seeds)]
+
+
+def _truth(model):
+    lam = np.asarray(model.eigenvalues())
+    up = lam[lam.imag > 0]
+    up = up[np.argsort(np.abs(up))]
+    return np.abs(up), -up.real / np.abs(up)
+
+
+def errors(lam, w0, z0):
+    """(worst rel. frequency error, worst abs. damping error, modes recovered)."""
+    lam = np.asarray(lam)
+    lam = lam[np.isfinite(lam) & (lam.imag > 0)]
+    if lam.size == 0:
+        return np.inf, np.inf, 0
+    w, z = np.abs(lam), -lam.real / np.abs(lam)
+    j = np.argmin(np.abs(w[None, :] - w0[:, None]), axis=1)
+    ew = np.abs(w[j] - w0) / w0
+    ez = np.abs(z[j] - z0)
+    return float(ew.max()), float(ez.max()), int(np.sum((ew < 0.01) & (ez < 0.01)))
+
+
+# --- peers in their venv -----------------------------------------------------------------
+def peer_python() -> tuple[str | None, str]:
+    """The peer venv's python (created when absent) or None and the reason."""
+    venv = Path(os.environ.get("JAXVIB_PEER_VENV", Path(tempfile.gettempdir()) / "jaxvib-peer-venv"))
+    py = venv / "bin" / "python"
+    if py.exists():
+        return str(py), f"peer venv {venv}"
+    try:
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, capture_output=True)
+        log = []
+        for pkg in ("numpy", "scipy", "pandas", *PEER_PACKAGES):
+            out = subprocess.run(
+                [str(py), "-m", "pip", "install", pkg], capture_output=True, text=True
+            )
+            if out.returncode:
+                log.append(f"{pkg}: {out.stderr.strip().splitlines()[-1:]}")
+        return str(py), f"peer venv {venv} (created; install failures: {log or 'none'})"
+    except (subprocess.CalledProcessError, OSError) as e:
+        return None, f"could not create the peer venv {venv}: {e}"
+
+
+def run_peers(py, u, y, dt, order, configs, keep_abcd=False):
+    """Run `configs` on records u (S, m, r), y (S, m, p) in the peer venv."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
+        np.savez(src, u=u, y=y, dt=dt, order=order, configs=json.dumps(configs),
+                 keep_abcd=keep_abcd)
+        out = subprocess.run([py, str(PEER_SCRIPT), str(src), str(dst)],
+                             capture_output=True, text=True)
+        if out.returncode:
+            tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
+            return None, f"peer process failed: {tail[0][:200]}"
+        d = np.load(dst)
+        return {k: d[k] for k in d.files}, None
+
+
+# --- the shaker comparison ---------------------------------------------------------------
+def _jaxvib_fit(setting):
+    ident = jv.Subspace(order=ORDER, physical=False, **setting)
+    return jax.jit(lambda r: jv.identify(r, ident, throw=False).model.eigenvalues())
+
+
+def _time_jaxvib(fit, recs):
+    lams, wall, cpu = [], [], []
+    for r in recs:
+        t0, c0 = time.perf_counter(), time.process_time()
+        lam = fit(r).block_until_ready()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+        lams.append(np.asarray(lam))
+    return lams, wall, cpu
+
+
+def _fmt(x):
+    return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
+
+
+def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
+    model = chain8()
+    w0, z0 = _truth(model)
+    clean = records(model, seeds)
+    rows, summary = [], {}
+    for level in LEVELS:
+        if level:
+            noise = jv.GaussianNoise(relative=level, on=("a",))
+            recs = [noise(r, key=jax.random.key(1000 + s)) for s, r in enumerate(clean)]
+        else:
+            recs = clean
+        res = {}
+        # jaxvib: tune the horizon on the first TUNE seeds, then all seeds.
+        best = None
+        for setting in GRIDS["jaxvib Subspace"]:
+            fit = _jaxvib_fit(setting)
+            t0 = time.perf_counter()
+            jax.block_until_ready(fit(recs[0]))
+            compile_s = time.perf_counter() - t0
+            lams, _, _ = _time_jaxvib(fit, recs[:TUNE])
+            med = np.median([errors(lam, w0, z0)[0] for lam in lams])
+            if best is None or med < best[0]:
+                best = (med, setting, fit, compile_s)
+        _, setting, fit, compile_s = best
+        lams, wall, cpu = _time_jaxvib(fit, recs)
+        res["jaxvib Subspace"] = dict(
+            setting=setting, err=[errors(lam, w0, z0) for lam in lams], wall=wall, cpu=cpu,
+            compile=compile_s, error=None,
+        )
+        # Peers: the whole grid on the first TUNE seeds, then the best setting on all seeds.
+        u = np.stack([np.asarray(r.f) for r in recs])
+        y = np.stack([np.asarray(r.a) for r in recs])
+        if py is None:
+            for name in PEERS:
+                res[name] = dict(setting=None, err=[], wall=[], cpu=[], error=venv_note)
+        else:
+            configs = [dict(tool=n, setting=s) for n in PEERS for s in GRIDS[n]]
+            out, fail = run_peers(py, u[:TUNE], y[:TUNE], DT, ORDER, configs)
+            errs = json.loads(str(out["errors"])) if out else {}
+            chosen = []
+            for name in PEERS:
+                cands = [(c, cfg) for c, cfg in enumerate(configs) if cfg["tool"] == name]
+                scored = []
+                for c, cfg in cands:
+                    if out is None:
+                        continue
+                    med = np.median([errors(lam, w0, z0)[0] for lam in out[f"lam_{c}"]])
+                    scored.append((med if np.isfinite(med) else np.inf, c, cfg))
+                if not scored:
+                    res[name] = dict(setting=None, err=[], wall=[], cpu=[], error=fail)
+                    continue
+                med, c, cfg = min(scored, key=lambda t: t[0])
+                if not np.isfinite(med):
+                    msg = next((errs[str(c)] for _, c, _ in scored if str(c) in errs), None)
+                    res[name] = dict(setting=cfg["setting"], err=[], wall=[], cpu=[],
+                                     error=msg or "no setting recovered the 8 modes")
+                    continue
+                chosen.append(cfg)
+            out, fail = run_peers(py, u, y, DT, ORDER, chosen)
+            errs = json.loads(str(out["errors"])) if out else {}
+            for c, cfg in enumerate(chosen):
+                name = cfg["tool"]
+                if out is None:
+                    res[name] = dict(setting=cfg["setting"], err=[], wall=[], cpu=[], error=fail)
+                    continue
+                res[name] = dict(
+                    setting=cfg["setting"],
+                    err=[errors(lam, w0, z0) for lam in out[f"lam_{c}"]],
+                    wall=out[f"wall_{c}"], cpu=out[f"cpu_{c}"], error=errs.get(str(c)),
+                )
+        summary[level] = res
+        for name, r in res.items():
+            if r["err"]:
+                e = np.asarray(r["err"], dtype=float)
+                ew, ez, nm = (float(np.median(e[:, k])) for k in range(3))
+                wall = f"{np.nanmedian(r['wall']) * 1e3:.0f} / {np.nanmedian(r['cpu']) * 1e3:.0f}"
+                if "compile" in r:
+                    wall += f" (compile {r['compile']:.1f} s)"
+                r["median"] = (ew, ez, nm, float(np.nanmedian(r["cpu"])))
+                note = f" ({r['error']})" if r["error"] else ""
+                rows.append(
+                    f"| {level:.0%} | {name} | {json.dumps(r['setting'])} | {_fmt(ew)} | "
+                    f"{_fmt(ez)} | {nm:g} | {wall} |{note}"
+                )
+            else:
+                rows.append(f"| {level:.0%} | {name} | {json.dumps(r['setting'])} | failed | "
+                            f"failed | 0 | {r['error']} |")
+    head = [
+        "| noise | tool | tuned setting | median worst rel. freq. error | "
+        "median worst abs. damping error | median modes recovered (of 8) | "
+        "ms per record, wall / CPU |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    return "\n".join(head + rows), summary
+
+
+def verdict(summary) -> str:
+    """The issue's goal, case by case: at least the best peer's accuracy (frequency and
+    damping medians) at 1/5 of the most accurate peer's CPU time."""
+    lines = []
+    for level, res in summary.items():
+        jx = res["jaxvib Subspace"].get("median")
+        peers = {k: v["median"] for k, v in res.items() if "median" in v and k in PEERS}
+        if jx is None or not peers:
+            lines.append(f"- {level:.0%}: no comparison (jaxvib or every peer failed).")
+            continue
+        bf = min(peers.items(), key=lambda kv: kv[1][0])
+        bz = min(peers.items(), key=lambda kv: kv[1][1])
+        ok_f, ok_z = jx[0] <= bf[1][0], jx[1] <= bz[1][1]
+        ratio = jx[3] / bf[1][3]
+        lines.append(
+            f"- {level:.0%}: frequency {_fmt(jx[0])} vs best peer {bf[0]} {_fmt(bf[1][0])} "
+            f"({'met' if ok_f else 'NOT met'}); damping {_fmt(jx[1])} vs best {bz[0]} "
+            f"{_fmt(bz[1][1])} ({'met' if ok_z else 'NOT met'}); CPU time "
+            f"{ratio:.2f}x the most accurate peer's ({'met' if ratio <= 0.2 else 'NOT met'}: "
+            "goal <= 0.2x)."
+        )
+    return "\n".join(lines)
+
+
+# --- Painter Street ----------------------------------------------------------------------
+PS_RATE = 25.0  # Hz after decimation
+PS_SPLIT = 35.0  # s: fit before, predict after
+
+
+def painter_street_record(path=None, rate: float = PS_RATE):
+    """The Painter Street record as a TimeRecord (support accelerations in `f`, deck
+    accelerations in `a`, cm/s^2), decimated to `rate` Hz."""
+    import scipy.signal as ss
+
+    if path is None:
+        root = Path(os.environ.get("JAXVIB_DATA", "/work/shared/data"))
+        path = root / "painter_street_ferndale_2015.npz"
+    d = np.load(path)
+    t, u, y = d["t"], d["inputs"], d["outputs"]
+    q = int(round(1 / ((t[1] - t[0]) * rate)))
+    if q > 1:
+        u = ss.decimate(u, q, ftype="fir", axis=0, zero_phase=True)
+        y = ss.decimate(y, q, ftype="fir", axis=0, zero_phase=True)
+    ts = np.arange(u.shape[0]) * (t[1] - t[0]) * q
+    return jv.TimeRecord(t=jnp.asarray(ts), a=jnp.asarray(y), f=jnp.asarray(u))
+
+
+def split(rec, at: float):
+    k = int(np.searchsorted(np.asarray(rec.t), at))
+    first = jv.TimeRecord(t=rec.t[:k], a=rec.a[:k], f=rec.f[:k])
+    rest = jv.TimeRecord(t=rec.t[k:] - rec.t[k], a=rec.a[k:], f=rec.f[k:])
+    return first, rest
+
+
+def static_fit(first, rest):
+    """Trivial predictor: deck = least-squares static combination of the support inputs."""
+    G, *_ = np.linalg.lstsq(np.asarray(first.f), np.asarray(first.a), rcond=None)
+    return np.asarray(jv.nrmse_fit(np.asarray(rest.f) @ G, rest.a))
+
+
+def identify_painter(first, horizon: int, max_order: int):
+    """Order from the stabilisation diagram, then Subspace with standard errors."""
+    ident = jv.Subspace(horizon=horizon, physical=False)
+    diag = jv.stabilisation_diagram(first, range(2, max_order + 1, 2), ident)
+    order = max(2, 2 * int(np.asarray(diag.frequencies).size))
+    sol = jv.identify(
+        first, jv.Subspace(order=order, horizon=horizon, physical=False, standard_errors=True),
+        throw=False,
+    )
+    return diag, order, sol
+
+
+def painter_street(py, quick: bool) -> str:
+    rec = painter_street_record()
+    first, rest = split(rec, PS_SPLIT)
+    dt = float(rec.t[1] - rec.t[0])
+    horizon = 20
+    t0 = time.perf_counter()
+    diag, order, sol = identify_painter(first, horizon, 30 if quick else 40)
+    jx_time = time.perf_counter() - t0
+    real = jv.RealisationModel.from_stats(sol.stats)
+    fits = {"jaxvib Subspace": np.asarray(jv.nrmse_fit(*jv.predict(real, rest)))}
+    unc = sol.uncertainty
+    f = np.asarray(unc.frequencies) / (2 * np.pi)
+    fs = np.asarray(unc.frequency_std) / (2 * np.pi)
+    z, zs = np.asarray(unc.damping_ratios), np.asarray(unc.damping_std)
+    notes = []
+    if py is not None:
+        cfg = [dict(tool="mdof SRIM", setting={"horizon": horizon}),
+               dict(tool="mdof OKID-ERA", setting={"markov": 2 * horizon, "horizon": horizon})]
+        out, fail = run_peers(py, np.asarray(first.f)[None], np.asarray(first.a)[None], dt,
+                              order, cfg, keep_abcd=True)
+        errs = json.loads(str(out["errors"])) if out else {}
+        for c, cf in enumerate(cfg):
+            if out is None or f"A_{c}_0" not in out:
+                notes.append(f"{cf['tool']}: {fail or errs.get(str(c))}")
+                continue
+            pr = jv.RealisationModel(A=out[f"A_{c}_0"], B=out[f"B_{c}_0"], C=out[f"C_{c}_0"],
+                                     D=out[f"D_{c}_0"], dt=jnp.asarray(dt))
+            fits[f"{cf['tool']} ({json.dumps(cf['setting'])})"] = np.asarray(
+                jv.nrmse_fit(*jv.predict(pr, rest)))
+            lam = out[f"lam_{c}"][0]
+            lam = lam[lam.imag > 0]
+            lam = lam[np.argsort(np.abs(lam))]
+            notes.append(
+                f"{cf['tool']} modes (Hz, zeta): " + ", ".join(
+                    f"{abs(x) / 2 / np.pi:.2f} ({-x.real / abs(x):.3f})" for x in lam)
+            )
+    else:
+        notes.append("mdof: no peer venv")
+    fits["static (deck = G x supports, least squares)"] = static_fit(first, rest)
+    lines = [
+        f"Record: {rec.m} samples at {1 / dt:.0f} Hz (decimated from 100 Hz), 3 support "
+        f"inputs, 3 deck outputs; fit on 0-{PS_SPLIT:.0f} s ({first.m} samples), held out "
+        f"{PS_SPLIT:.0f}-{float(rec.t[-1]):.0f} s ({rest.m} samples). Stabilisation diagram "
+        f"orders 2-{int(np.asarray(diag.orders)[-1])}, horizon {horizon}: "
+        f"{np.asarray(diag.frequencies).size} modes selected, order {order}; jaxvib "
+        f"diagram + fit + standard errors {jx_time:.1f} s (with compilation); result "
+        f"`{jv.RESULTS._index_to_message[int(np.max(np.asarray(sol.result._value)))] or 'successful'}`.",
+        "",
+        "| mode | frequency (Hz) | std (Hz) | damping ratio | std | period (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for k in range(f.size):
+        lines.append(f"| {k + 1} | {f[k]:.3f} | {fs[k]:.3f} | {z[k]:.4f} | {zs[k]:.4f} | "
+                     f"{1 / f[k]:.3f} |")
+    lines += ["", "| model | held-out fit, % per deck channel (7, 9, 4) | mean |", "|---|---|---|"]
+    for name, v in fits.items():
+        lines.append(f"| {name} | {', '.join(f'{x:.1f}' for x in v)} | {np.mean(v):.1f} |")
+    lines += [""] + [f"- {n}" for n in notes]
+    return "\n".join(lines)
+
+
+def main(quick: bool = False) -> str:
+    seeds = 4 if quick else 20
+    py, venv_note = peer_python()
+    load0 = os.getloadavg()
+    table, summary = comparison(seeds, py, venv_note)
+    load1 = os.getloadavg()
+    out = [
+        "## Subspace identification (issue 13): jaxvib Subspace vs mdof, nfoursid, SIPPY, "
+        "pyOMA2",
+        "",
+        f"8-DOF chain (non-proportional damping), 1 white ZOH force at the tip, accelerations "
+        f"at all 8 DOFs, {M_SAMPLES} samples, a new force record per seed, {seeds} seeds per "
+        f"noise level; true order {ORDER} given to every tool, horizon tuned per level on "
+        f"{TUNE} seeds (grids: {json.dumps(GRIDS)}). Damping error is absolute (zeta "
+        f"0.02-0.07). {venv_note}. Load average (1, 5, 15 min) {load0[0]:.1f}, "
+        f"{load0[1]:.1f}, {load0[2]:.1f} before and {load1[0]:.1f}, {load1[1]:.1f}, "
+        f"{load1[2]:.1f} after, on {os.cpu_count()} cores: wall times are inflated by other "
+        "jobs; compare CPU times.",
+        "",
+        table,
+        "",
+        "Goal (at least the best peer's accuracy in every case, at 1/5 of the most accurate "
+        "peer's time, CPU seconds):",
+        "",
+        verdict(summary),
+        "",
+        "### Painter Street Overpass, Ferndale 2015 (real record, no ground truth)",
+        "",
+        painter_street(py, quick),
+    ]
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(main(quick="--quick" in sys.argv))
