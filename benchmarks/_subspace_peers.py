@@ -57,7 +57,13 @@ def _sippy(method):
         from sippy_unipi import system_identification
 
         sys_id = system_identification(
-            y.T, u.T, method, SS_fixed_order=order, SS_f=f, SS_p=f, SS_D_required=True,
+            y.T,
+            u.T,
+            method,
+            SS_fixed_order=order,
+            SS_f=f,
+            SS_p=f,
+            SS_D_required=True,
             tsample=dt,
         )
         return sys_id.A, sys_id.B, sys_id.C, sys_id.D

@@ -29,12 +29,13 @@ with its error.
 
 **Painter Street Overpass** (CSMIP CE89324, Ferndale 2015, /work/shared/data or
 `JAXVIB_DATA`): 3 support accelerations in, 3 deck accelerations out, decimated 100 ->
-`PS_RATE` Hz (scipy FIR, zero phase) for every tool. Fit on the first `PS_SPLIT` s
-(pre-event and the first half of the strong motion), predict the rest from the measured
-support motion (initial state by least squares for every model, jaxvib `predict`), and
-`nrmse_fit` per deck channel; beside it mdof SRIM and OKID-ERA at the same order, and a
-trivial predictor (deck = least-squares static combination of the support inputs).
-The order comes from jaxvib's stabilisation diagram (number of selected modes x 2).
+`PS_RATE` Hz (scipy FIR, zero phase) for every tool. Fit on `PS_FIT` (onset and first
+half of the strong motion), predict the rest from the measured support motion (initial
+state by least squares for every model, jaxvib `predict`), and `nrmse_fit` per deck
+channel; beside it mdof SRIM and OKID-ERA at the same orders, and a trivial predictor
+(deck = least-squares static combination of the support inputs). jaxvib's order comes
+from its stabilisation diagram (2 x the number of selected modes); orders `PS_ORDERS`
+are shown for every tool as well.
 """
 
 import json
@@ -123,7 +124,9 @@ def errors(lam, w0, z0):
 # --- peers in their venv -----------------------------------------------------------------
 def peer_python() -> tuple[str | None, str]:
     """The peer venv's python (created when absent) or None and the reason."""
-    venv = Path(os.environ.get("JAXVIB_PEER_VENV", Path(tempfile.gettempdir()) / "jaxvib-peer-venv"))
+    venv = Path(
+        os.environ.get("JAXVIB_PEER_VENV", Path(tempfile.gettempdir()) / "jaxvib-peer-venv")
+    )
     py = venv / "bin" / "python"
     if py.exists():
         return str(py), f"peer venv {venv}"
@@ -145,10 +148,12 @@ def run_peers(py, u, y, dt, order, configs, keep_abcd=False):
     """Run `configs` on records u (S, m, r), y (S, m, p) in the peer venv."""
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
-        np.savez(src, u=u, y=y, dt=dt, order=order, configs=json.dumps(configs),
-                 keep_abcd=keep_abcd)
-        out = subprocess.run([py, str(PEER_SCRIPT), str(src), str(dst)],
-                             capture_output=True, text=True)
+        np.savez(
+            src, u=u, y=y, dt=dt, order=order, configs=json.dumps(configs), keep_abcd=keep_abcd
+        )
+        out = subprocess.run(
+            [py, str(PEER_SCRIPT), str(src), str(dst)], capture_output=True, text=True
+        )
         if out.returncode:
             tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
             return None, f"peer process failed: {tail[0][:200]}"
@@ -203,8 +208,12 @@ def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
         _, setting, fit, compile_s = best
         lams, wall, cpu = _time_jaxvib(fit, recs)
         res["jaxvib Subspace"] = dict(
-            setting=setting, err=[errors(lam, w0, z0) for lam in lams], wall=wall, cpu=cpu,
-            compile=compile_s, error=None,
+            setting=setting,
+            err=[errors(lam, w0, z0) for lam in lams],
+            wall=wall,
+            cpu=cpu,
+            compile=compile_s,
+            error=None,
         )
         # Peers: the whole grid on the first TUNE seeds, then the best setting on all seeds.
         u = np.stack([np.asarray(r.f) for r in recs])
@@ -231,8 +240,13 @@ def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
                 med, c, cfg = min(scored, key=lambda t: t[0])
                 if not np.isfinite(med):
                     msg = next((errs[str(c)] for _, c, _ in scored if str(c) in errs), None)
-                    res[name] = dict(setting=cfg["setting"], err=[], wall=[], cpu=[],
-                                     error=msg or "no setting recovered the 8 modes")
+                    res[name] = dict(
+                        setting=cfg["setting"],
+                        err=[],
+                        wall=[],
+                        cpu=[],
+                        error=msg or "no setting recovered the 8 modes",
+                    )
                     continue
                 chosen.append(cfg)
             out, fail = run_peers(py, u, y, DT, ORDER, chosen)
@@ -245,7 +259,9 @@ def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
                 res[name] = dict(
                     setting=cfg["setting"],
                     err=[errors(lam, w0, z0) for lam in out[f"lam_{c}"]],
-                    wall=out[f"wall_{c}"], cpu=out[f"cpu_{c}"], error=errs.get(str(c)),
+                    wall=out[f"wall_{c}"],
+                    cpu=out[f"cpu_{c}"],
+                    error=errs.get(str(c)),
                 )
         summary[level] = res
         for name, r in res.items():
@@ -262,8 +278,10 @@ def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
                     f"{_fmt(ez)} | {nm:g} | {wall} |{note}"
                 )
             else:
-                rows.append(f"| {level:.0%} | {name} | {json.dumps(r['setting'])} | failed | "
-                            f"failed | 0 | {r['error']} |")
+                rows.append(
+                    f"| {level:.0%} | {name} | {json.dumps(r['setting'])} | failed | "
+                    f"failed | 0 | {r['error']} |"
+                )
     head = [
         "| noise | tool | tuned setting | median worst rel. freq. error | "
         "median worst abs. damping error | median modes recovered (of 8) | "
@@ -299,7 +317,11 @@ def verdict(summary) -> str:
 
 # --- Painter Street ----------------------------------------------------------------------
 PS_RATE = 25.0  # Hz after decimation
-PS_SPLIT = 35.0  # s: fit before, predict after
+PS_FIT = (20.0, 35.0)  # s: the fit window (onset and first half of the strong motion)
+PS_HORIZON = 20
+PS_ORDERS = (2, 4, 6, 8)  # held-out comparison at each of these orders, every tool
+# Real data: relaxed stability criteria (2 % frequency, 30 % damping, MAC 0.9).
+PS_CRITERIA = dict(frequency=0.02, damping=0.3, mac=0.9, cluster_frequency=0.03)
 
 
 def painter_street_record(path=None, rate: float = PS_RATE):
@@ -320,10 +342,12 @@ def painter_street_record(path=None, rate: float = PS_RATE):
     return jv.TimeRecord(t=jnp.asarray(ts), a=jnp.asarray(y), f=jnp.asarray(u))
 
 
-def split(rec, at: float):
-    k = int(np.searchsorted(np.asarray(rec.t), at))
-    first = jv.TimeRecord(t=rec.t[:k], a=rec.a[:k], f=rec.f[:k])
-    rest = jv.TimeRecord(t=rec.t[k:] - rec.t[k], a=rec.a[k:], f=rec.f[k:])
+def split(rec, window):
+    """(fit part: t in window, held-out part: t after the window)."""
+    t = np.asarray(rec.t)
+    k0, k1 = (int(np.searchsorted(t, x)) for x in window)
+    first = jv.TimeRecord(t=rec.t[k0:k1] - rec.t[k0], a=rec.a[k0:k1], f=rec.f[k0:k1])
+    rest = jv.TimeRecord(t=rec.t[k1:] - rec.t[k1], a=rec.a[k1:], f=rec.f[k1:])
     return first, rest
 
 
@@ -333,75 +357,132 @@ def static_fit(first, rest):
     return np.asarray(jv.nrmse_fit(np.asarray(rest.f) @ G, rest.a))
 
 
-def identify_painter(first, horizon: int, max_order: int):
-    """Order from the stabilisation diagram, then Subspace with standard errors."""
-    ident = jv.Subspace(horizon=horizon, physical=False)
-    diag = jv.stabilisation_diagram(first, range(2, max_order + 1, 2), ident)
-    order = max(2, 2 * int(np.asarray(diag.frequencies).size))
-    sol = jv.identify(
-        first, jv.Subspace(order=order, horizon=horizon, physical=False, standard_errors=True),
-        throw=False,
+def _held_out(A, B, C, D, dt, rest):
+    model = jv.RealisationModel(
+        A=jnp.asarray(A), B=jnp.asarray(B), C=jnp.asarray(C), D=jnp.asarray(D), dt=jnp.asarray(dt)
     )
-    return diag, order, sol
+    fit = np.asarray(jv.nrmse_fit(*jv.predict(model, rest)))
+    return np.where(np.isfinite(fit), fit, -np.inf)
+
+
+def _modes(lam):
+    lam = np.asarray(lam)
+    lam = lam[np.isfinite(lam) & (lam.imag > 0)]
+    lam = lam[np.argsort(np.abs(lam))]
+    return ", ".join(f"{abs(x) / 2 / np.pi:.2f} ({-x.real / abs(x):+.3f})" for x in lam)
+
+
+def _fit_cell(v):
+    if not np.all(np.isfinite(v)) or np.min(v) < -1000:
+        return "diverges (unstable model: fit below -1000 %)"
+    return f"{', '.join(f'{x:.1f}' for x in v)} (mean {np.mean(v):.1f})"
 
 
 def painter_street(py, quick: bool) -> str:
     rec = painter_street_record()
-    first, rest = split(rec, PS_SPLIT)
+    first, rest = split(rec, PS_FIT)
     dt = float(rec.t[1] - rec.t[0])
-    horizon = 20
+    h = PS_HORIZON
     t0 = time.perf_counter()
-    diag, order, sol = identify_painter(first, horizon, 30 if quick else 40)
-    jx_time = time.perf_counter() - t0
-    real = jv.RealisationModel.from_stats(sol.stats)
-    fits = {"jaxvib Subspace": np.asarray(jv.nrmse_fit(*jv.predict(real, rest)))}
-    unc = sol.uncertainty
-    f = np.asarray(unc.frequencies) / (2 * np.pi)
-    fs = np.asarray(unc.frequency_std) / (2 * np.pi)
-    z, zs = np.asarray(unc.damping_ratios), np.asarray(unc.damping_std)
+    diag = jv.stabilisation_diagram(
+        first,
+        range(2, (24 if quick else 30) + 1, 2),
+        jv.Subspace(horizon=h, physical=False),
+        jv.StabilityCriteria(**PS_CRITERIA),
+    )
+    sel = np.asarray(diag.frequencies)
+    chosen = max(2, 2 * int(sel.size))
+    t_diag = time.perf_counter() - t0
+    orders = sorted({chosen, *PS_ORDERS})
+    rows, sol_chosen, t_fit = {}, None, None
+    for o in orders:
+        t0 = time.perf_counter()
+        sol = jv.identify(
+            first,
+            jv.Subspace(order=o, horizon=h, physical=False, standard_errors=True),
+            throw=False,
+        )
+        jax.block_until_ready(sol.stats["A"])
+        if o == chosen:
+            sol_chosen, t_fit = sol, time.perf_counter() - t0
+        st = sol.stats
+        rows.setdefault(o, {})["jaxvib Subspace"] = (
+            _held_out(st["A"], st["B"], st["C"], st["D"], dt, rest),
+            _modes(sol.model.eigenvalues()),
+        )
+    peer_cfg = [
+        dict(tool="mdof SRIM", setting={"horizon": h}),
+        dict(tool="mdof OKID-ERA", setting={"markov": 2 * h, "horizon": h}),
+    ]
     notes = []
-    if py is not None:
-        cfg = [dict(tool="mdof SRIM", setting={"horizon": horizon}),
-               dict(tool="mdof OKID-ERA", setting={"markov": 2 * horizon, "horizon": horizon})]
-        out, fail = run_peers(py, np.asarray(first.f)[None], np.asarray(first.a)[None], dt,
-                              order, cfg, keep_abcd=True)
+    for o in orders:
+        if py is None:
+            notes.append("mdof: no peer venv")
+            break
+        out, fail = run_peers(
+            py,
+            np.asarray(first.f)[None],
+            np.asarray(first.a)[None],
+            dt,
+            o,
+            peer_cfg,
+            keep_abcd=True,
+        )
         errs = json.loads(str(out["errors"])) if out else {}
-        for c, cf in enumerate(cfg):
+        for c, cf in enumerate(peer_cfg):
             if out is None or f"A_{c}_0" not in out:
-                notes.append(f"{cf['tool']}: {fail or errs.get(str(c))}")
+                notes.append(f"{cf['tool']} order {o}: {fail or errs.get(str(c))}")
                 continue
-            pr = jv.RealisationModel(A=out[f"A_{c}_0"], B=out[f"B_{c}_0"], C=out[f"C_{c}_0"],
-                                     D=out[f"D_{c}_0"], dt=jnp.asarray(dt))
-            fits[f"{cf['tool']} ({json.dumps(cf['setting'])})"] = np.asarray(
-                jv.nrmse_fit(*jv.predict(pr, rest)))
-            lam = out[f"lam_{c}"][0]
-            lam = lam[lam.imag > 0]
-            lam = lam[np.argsort(np.abs(lam))]
-            notes.append(
-                f"{cf['tool']} modes (Hz, zeta): " + ", ".join(
-                    f"{abs(x) / 2 / np.pi:.2f} ({-x.real / abs(x):.3f})" for x in lam)
+            rows[o][cf["tool"]] = (
+                _held_out(*(out[f"{k}_{c}_0"] for k in "ABCD"), dt, rest),
+                _modes(out[f"lam_{c}"][0]),
             )
-    else:
-        notes.append("mdof: no peer venv")
-    fits["static (deck = G x supports, least squares)"] = static_fit(first, rest)
+    unc = sol_chosen.uncertainty
+    f, fs = np.asarray(unc.frequencies) / (2 * np.pi), np.asarray(unc.frequency_std) / (2 * np.pi)
+    z, zs = np.asarray(unc.damping_ratios), np.asarray(unc.damping_std)
+    code = int(np.max(np.asarray(sol_chosen.result._value)))
     lines = [
-        f"Record: {rec.m} samples at {1 / dt:.0f} Hz (decimated from 100 Hz), 3 support "
-        f"inputs, 3 deck outputs; fit on 0-{PS_SPLIT:.0f} s ({first.m} samples), held out "
-        f"{PS_SPLIT:.0f}-{float(rec.t[-1]):.0f} s ({rest.m} samples). Stabilisation diagram "
-        f"orders 2-{int(np.asarray(diag.orders)[-1])}, horizon {horizon}: "
-        f"{np.asarray(diag.frequencies).size} modes selected, order {order}; jaxvib "
-        f"diagram + fit + standard errors {jx_time:.1f} s (with compilation); result "
-        f"`{jv.RESULTS._index_to_message[int(np.max(np.asarray(sol.result._value)))] or 'successful'}`.",
+        f"Record: {rec.m} samples at {1 / dt:.0f} Hz (decimated from 100 Hz, FIR, zero "
+        f"phase), 3 support inputs (channels 3, 17, 20), 3 deck outputs (7, 9, 4). Fit on "
+        f"{PS_FIT[0]:.0f}-{PS_FIT[1]:.0f} s ({first.m} samples: onset and first half of the "
+        f"strong motion; the quiet pre-event part is left out), held out "
+        f"{PS_FIT[1]:.0f}-{float(rec.t[-1]):.0f} s ({rest.m} samples: the rest of the strong "
+        f"motion and the coda), predicted from the measured support motion with the initial "
+        f"state by least squares (jaxvib `predict`, the same for every model). Horizon {h} "
+        f"for every tool (OKID-ERA: {2 * h} observer Markov parameters). Stabilisation "
+        f"diagram, orders 2-{int(np.asarray(diag.orders)[-1])}, criteria {PS_CRITERIA}: "
+        f"{sel.size} mode(s) selected at {', '.join(f'{x / 2 / np.pi:.2f}' for x in sel)} Hz "
+        f"-> order {chosen} ({t_diag:.1f} s with compilation; the fit with standard errors "
+        f"{t_fit:.1f} s with compilation), result "
+        f"`{'successful' if code == 0 else jv.RESULTS._index_to_message[code]}`.",
+        "",
+        f"jaxvib `Subspace` modes at order {chosen} (standard errors: first order, white "
+        "output noise from the residual):",
         "",
         "| mode | frequency (Hz) | std (Hz) | damping ratio | std | period (s) |",
         "|---|---|---|---|---|---|",
     ]
     for k in range(f.size):
-        lines.append(f"| {k + 1} | {f[k]:.3f} | {fs[k]:.3f} | {z[k]:.4f} | {zs[k]:.4f} | "
-                     f"{1 / f[k]:.3f} |")
-    lines += ["", "| model | held-out fit, % per deck channel (7, 9, 4) | mean |", "|---|---|---|"]
-    for name, v in fits.items():
-        lines.append(f"| {name} | {', '.join(f'{x:.1f}' for x in v)} | {np.mean(v):.1f} |")
+        lines.append(
+            f"| {k + 1} | {f[k]:.3f} | {fs[k]:.3f} | {z[k]:.4f} | {zs[k]:.4f} | {1 / f[k]:.3f} |"
+        )
+    lines += [
+        "",
+        "Held-out fit (`nrmse_fit`, % per deck channel 7, 9, 4; 100 perfect, 0 = the mean) "
+        "and the modes each model gives (Hz (damping ratio); a negative ratio is an unstable "
+        "mode):",
+        "",
+        "| order | model | held-out fit % | modes |",
+        "|---|---|---|---|",
+    ]
+    for o in orders:
+        for name, (v, modes) in rows[o].items():
+            mark = " (diagram's order)" if o == chosen and name.startswith("jaxvib") else ""
+            lines.append(f"| {o} | {name}{mark} | {_fit_cell(v)} | {modes} |")
+    lines.append(
+        f"| - | static (deck = G x supports, least squares) | "
+        f"{_fit_cell(static_fit(first, rest))} | - |"
+    )
     lines += [""] + [f"- {n}" for n in notes]
     return "\n".join(lines)
 
@@ -413,8 +494,7 @@ def main(quick: bool = False) -> str:
     table, summary = comparison(seeds, py, venv_note)
     load1 = os.getloadavg()
     out = [
-        "## Subspace identification (issue 13): jaxvib Subspace vs mdof, nfoursid, SIPPY, "
-        "pyOMA2",
+        "## Subspace identification (issue 13): jaxvib Subspace vs mdof, nfoursid, SIPPY, pyOMA2",
         "",
         f"8-DOF chain (non-proportional damping), 1 white ZOH force at the tip, accelerations "
         f"at all 8 DOFs, {M_SAMPLES} samples, a new force record per seed, {seeds} seeds per "
