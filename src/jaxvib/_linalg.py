@@ -117,6 +117,15 @@ eig_distinct = _one_at_a_time(
     )
 )
 solve_lower = _one_at_a_time(lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True))
+
+
+def _expm(a, max_squarings=16):
+    return jax.scipy.linalg.expm(a, max_squarings=max_squarings)
+
+
+# The Pade step of `expm` is an LU solve (getrf); `max_squarings` is static.
+expm = _one_at_a_time(_expm)
+expm_wide = _one_at_a_time(lambda a: _expm(a, max_squarings=64))
 solve_upper_t = _one_at_a_time(
     lambda L, b: jax.scipy.linalg.solve_triangular(L, b, lower=True, trans="T")
 )

@@ -216,9 +216,9 @@ class ZeroOrderHold(AbstractSimulator):
         return gs[:, :n], gs[:, n:], u
 
 
-# Scaling and squaring in float64 up to |A dt| of about 5.4 * 2**64 (JAX's default of 16
-# squarings returns NaN beyond about 3.5e5, e.g. a stiff or tiny-mass model).
-_MAX_SQUARINGS = 64
+# `_linalg.expm_wide` scales and squares up to 64 times in float64, for |A dt| up to about
+# 5.4 * 2**64 (JAX's default of 16 squarings returns NaN beyond about 3.5e5, e.g. a stiff or
+# tiny-mass model).
 _EXTREME = 1e3
 
 
@@ -247,7 +247,7 @@ def _discretise(A, Bss, dt):
     s = jnp.where(extreme & (nb > 0) & (na > 0), na / jnp.where(nb > 0, nb, 1.0), 1.0)
     aug = jnp.zeros((n2 + r, n2 + r)).at[:n2, :n2].set(Ab)
     aug = aug.at[:n2, n2:].set(Bb * s)
-    E = jsl.expm(aug * dt, max_squarings=_MAX_SQUARINGS)
+    E = _linalg.expm_wide(aug * dt)
     Phi = E[:n2, :n2] * d[:, None] / d[None, :]
     Gam = E[:n2, n2:] * (d[:, None] / s)
     return Phi, Gam

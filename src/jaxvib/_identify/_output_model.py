@@ -16,7 +16,6 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 
 from .. import _linalg
@@ -236,7 +235,7 @@ def discretise(MinvK, MinvC, D1, dt):
     A = _state_matrix(MinvK, MinvC)
     aug = jnp.zeros((2 * n + r, 2 * n + r), A.dtype)
     aug = aug.at[: 2 * n, : 2 * n].set(A).at[n : 2 * n, 2 * n :].set(D1)
-    E = jsl.expm(aug * dt)
+    E = _linalg.expm(aug * dt)
     return E[: 2 * n, : 2 * n], E[: 2 * n, 2 * n :]
 
 

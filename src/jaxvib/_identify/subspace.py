@@ -15,7 +15,6 @@ from typing import ClassVar
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Complex, Float
 
@@ -133,7 +132,7 @@ def _realise_ac(U, s, order: int, p: int):
     column rank) from the extended observability matrix of the given order."""
     Gamma = U[:, :order] * jnp.sqrt(s[:order])[None, :]
     R = _linalg.qr_r(jnp.concatenate([Gamma[:-p], Gamma[p:]], axis=1))
-    A = jsl.solve_triangular(R[:order, :order], R[:order, order:], lower=False)
+    A = _linalg.solve_upper(R[:order, :order], R[:order, order:])
     return A, Gamma[:p]
 
 
