@@ -122,6 +122,17 @@ def errors(lam, w0, z0):
 
 
 # --- peers in their venv -----------------------------------------------------------------
+def _bench_extra() -> list[str]:
+    """The `bench` optional dependencies of pyproject.toml (the peers among them)."""
+    import tomllib
+
+    try:
+        meta = tomllib.loads((HERE.parent / "pyproject.toml").read_text())
+        return list(meta["project"]["optional-dependencies"]["bench"])
+    except (OSError, KeyError):
+        return list(PEER_PACKAGES)
+
+
 def peer_python() -> tuple[str | None, str]:
     """The peer venv's python (created when absent) or None and the reason."""
     venv = Path(
@@ -133,7 +144,7 @@ def peer_python() -> tuple[str | None, str]:
     try:
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, capture_output=True)
         log = []
-        for pkg in ("numpy", "scipy", "pandas", *PEER_PACKAGES):
+        for pkg in ("numpy", "pandas", *_bench_extra()):
             out = subprocess.run(
                 [str(py), "-m", "pip", "install", pkg], capture_output=True, text=True
             )
