@@ -59,7 +59,7 @@ DT = 0.5
 M_SAMPLES = 4800
 ORDER = 16
 LEVELS = (0.0, 0.01, 0.05)
-TUNE = 3
+TUNE = 2
 PEER_SCRIPT = HERE / "_subspace_peers.py"
 PEER_PACKAGES = ("mdof>=0.0.23", "nfoursid>=1.0", "sippy_unipi>=1.0", "pyOMA_2>=1.4")
 
@@ -67,7 +67,7 @@ PEER_PACKAGES = ("mdof>=0.0.23", "nfoursid>=1.0", "sippy_unipi>=1.0", "pyOMA_2>=
 GRIDS = {
     "jaxvib Subspace": [{"horizon": h} for h in (6, 10, 15, 20, 30, 40)],
     "mdof SRIM": [{"horizon": h} for h in (10, 20, 40)],
-    "mdof OKID-ERA": [{"markov": m, "horizon": m // 2} for m in (60, 120, 200)],
+    "mdof OKID-ERA": [{"markov": m, "horizon": m // 2} for m in (60, 120)],
     "nfoursid": [{"block_rows": h} for h in (5, 10, 20)],
     "SIPPY N4SID": [{"f": h} for h in (17, 20, 30)],
     "SIPPY MOESP": [{"f": h} for h in (17, 20, 30)],
@@ -193,12 +193,12 @@ def _fmt(x):
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
 
 
-def comparison(seeds: int, py, venv_note: str) -> tuple[str, dict]:
+def comparison(seeds: int, py, venv_note: str, levels=LEVELS) -> tuple[str, dict]:
     model = chain8()
     w0, z0 = _truth(model)
     clean = records(model, seeds)
     rows, summary = [], {}
-    for level in LEVELS:
+    for level in levels:
         if level:
             noise = jv.GaussianNoise(relative=level, on=("a",))
             recs = [noise(r, key=jax.random.key(1000 + s)) for s, r in enumerate(clean)]
