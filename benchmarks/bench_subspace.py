@@ -21,6 +21,10 @@ separately), peers inside one subprocess in the peer venv (numpy BLAS on one thr
 Both run in this one benchmark run, one after the other, on a shared machine: the load
 average is printed, and the CPU seconds are the figure to compare.
 
+**Run time.** The peers dominate (nfoursid about 5 s and OKID-ERA about 2 s of CPU per
+record at their tuned settings); one noise level took 27 min on the shared 2-core machine
+at a load of 15, so the full run takes over an hour there (`--quick`: 4 seeds).
+
 **Peer venv.** Peers never enter the project env. `JAXVIB_PEER_VENV` names the venv
 (default: `<tempdir>/jaxvib-peer-venv`); if it has no python, it is created with
 `python -m venv` and the peers of the `bench` extra (mdof, nfoursid, sippy_unipi, pyOMA_2)
