@@ -5,6 +5,7 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from .. import _linalg
 
@@ -114,6 +115,41 @@ class SubspaceModes(eqx.Module):
         return _subspace_modes(K, M, k, self)
 
 
+def _cho_plain(L, Y):
+    return _linalg.solve_upper_t(L, _linalg.solve_lower(L, Y))
+
+
+@custom_vmap
+def _cho_cols(L, Y):
+    return _cho_plain(L, Y)
+
+
+@_cho_cols.def_vmap
+def _cho_cols_rule(axis_size, in_batched, L, Y):
+    # The derivative series and jacfwd batch the right-hand sides only (one factor L, many
+    # tangents): one LAPACK call with the batch folded into the columns instead of
+    # `axis_size` narrow ones. A batched L (vmap over models) goes one matrix at a time.
+    l_batched, y_batched = in_batched
+    if l_batched:
+        out = jax.vmap(_cho_plain, in_axes=(0, 0 if y_batched else None))(L, Y)
+    else:
+        n = Y.shape[1]
+        cols = jnp.moveaxis(Y, 0, -1).reshape(n, -1)
+        out = jnp.moveaxis(_cho_cols(L, cols).reshape(Y.shape[1:] + (axis_size,)), -1, 0)
+    return out, True
+
+
+@jax.custom_jvp
+def _cho_solve(L, Y):
+    r"""$(LL^T)^{-1}Y$ for a lower Cholesky factor L and Y of shape (n,) or (n, c)."""
+    return _cho_cols(L, Y)
+
+
+@_cho_solve.defjvp
+def _cho_solve_jvp(primals, tangents):
+    return jax.jvp(_cho_plain, primals, tangents)
+
+
 def _subspace_primal(K, M, k, opts):
     n = K.shape[0]
     s_count, b = opts.sizes(n, k)
@@ -122,14 +158,19 @@ def _subspace_primal(K, M, k, opts):
     L = _linalg.cholesky((Ks + Ks.T) / 2)
 
     def inv(y):
-        return _linalg.solve_upper_t(L, _linalg.solve_lower(L, y))
+        return _cho_solve(L, y)
 
     X0 = jax.random.normal(jax.random.key(0), (n, b))
 
     def ritz(X):
-        Y = inv(M @ X)
-        Y = Y / jnp.linalg.norm(Y, axis=0, keepdims=True)
-        mu, Q = _all_modes(Y.T @ Ks @ Y, Y.T @ M @ Y)
+        MX = M @ X
+        Y = inv(MX)
+        c = jnp.linalg.norm(Y, axis=0, keepdims=True)
+        Y = Y / c
+        # Projected stiffness Y^T Ks Y = Y^T M X / c (Bathe): Ks Y is known, so no product
+        # with Ks, whose large entries cancel in the low modes (a 1000-DOF beam: Y^T Ks Y
+        # leaves ~1e-7 relative error in omega_1; this form is at rounding).
+        mu, Q = _all_modes(Y.T @ (MX / c), Y.T @ M @ Y)
         return mu, Y @ Q
 
     def change(X, X_old):

@@ -52,13 +52,27 @@ class ModelUpdate(eqx.Module):
     stats: dict[str, Any]
 
 
+# optimistix stops when both the step and the change of every residual are below
+# atol + rtol |.|. At the rounding floor of a large FE model the whitened residuals still
+# jitter: a 1000-DOF beam's omega_1 moves by ~4e-7 relative (4e-5 standard errors at 1 %)
+# under a 1e-13 change of theta, because its assembled K (condition ~4e11) carries entry
+# rounding that shifts the low eigenvalues by that much; the Gauss-Newton steps there are
+# ~1e-7 in log theta. So the solver sees the residual in units of _F_SCALE standard errors
+# (a Gauss-Newton step does not depend on that scale): the residual test means "changed by
+# less than 1e-3 standard errors", and the step test is |dz| < 1e-6 (1 + |z|) in log theta.
+# Gauss-Newton converges quadratically on exact data, so the last iterate is then ~1e-12
+# from the solution on small models (or at the floor, ~1e-7, on the 1000-DOF beam).
+_F_SCALE = 1e3
+
+
 def _default_solver():
-    # Steps in log theta below 1e-8 stop it. Gauss-Newton converges quadratically on exact
-    # data, so the last iterate is then at the rounding floor (about 1e-9 for a 100-DOF FE
-    # beam, whose K has condition ~1e9); tighter tolerances are never met there. SVD
-    # (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test at
-    # the solution can name the undetermined parameters.
-    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=lx.SVD())
+    # SVD (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test
+    # at the solution can name the undetermined parameters.
+    return optx.GaussNewton(rtol=1e-6, atol=1e-6, linear_solver=lx.SVD())
+
+
+def _solver_residual(z, args):
+    return _residual(z, args) / _F_SCALE
 
 
 def _model_modes(pm, theta, n_candidates, eigensolver):
@@ -141,8 +155,11 @@ def update_model(
     - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
       [`jaxvib.l_curve`][] (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
-    - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
-      = 1e-8 on log theta).
+    - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps,
+      rtol = atol = 1e-6). It sees the whitened residual divided by 1000, so its residual
+      test (`atol`) is in thousands of standard errors: the default stops when no residual
+      changes by more than 1e-3 standard errors and the step in log theta is below
+      1e-6 (1 + |log theta / theta_0|), robust to the rounding floor of large FE models.
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
     - `eigensolver`: `DenseModes()` (all modes; default up to 50 DOFs) or
@@ -213,7 +230,7 @@ def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
     args = (pm, modes, pairs, nc, weight, eigensolver)
     f = pm.free_index.size
     z0 = jnp.zeros(f)
-    res = optx.least_squares(_residual, solver, z0, args, max_steps=max_steps, throw=False)
+    res = optx.least_squares(_solver_residual, solver, z0, args, max_steps=max_steps, throw=False)
     finite = jnp.all(jnp.isfinite(res.value))
     # A failed solve (non-finite) is analysed at the prior instead.
     z = jnp.where(finite, res.value, z0)
