@@ -10,7 +10,8 @@ MAC pairing at the nominal model are identical.
 - jaxvib: Gauss-Newton on optimistix with exact JAX sensitivities (shift-invert subspace
   iteration for the lowest modes, `SubspaceModes`, the default above 50 DOFs), one jit.
 - scipy: `least_squares(method="trf", jac="2-point")`, each residual through
-  `scipy.linalg.eigh(K, M, subset_by_index=...)` (LAPACK, the lowest modes only).
+  `scipy.sparse.linalg.eigsh(K, k, M, sigma=0)` on sparse matrices (shift-invert ARPACK,
+  the lowest modes only; the best scipy tool for large FE models).
 
 Each runs in its own subprocess (so its peak resident memory, `ru_maxrss`, is its own),
 BLAS on one thread for scipy; jaxvib times are the first call (with compilation) and a
@@ -72,10 +73,10 @@ def _child_jax(n_el, zones, n_modes, stride, path):
     sol = jv.update_model(b, data, n_candidates=nc)
     sol.theta.block_until_ready()
     first = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sol = jv.update_model(b, data, n_candidates=nc)
     sol.theta.block_until_ready()
-    second = time.perf_counter() - t0
+    second, cpu = time.perf_counter() - t0, time.process_time() - c0
     truth = np.load(path)["truth"]
     err = float(np.max(np.abs(np.asarray(sol.theta[:zones]) / truth - 1)))
     print(
@@ -83,6 +84,7 @@ def _child_jax(n_el, zones, n_modes, stride, path):
             {
                 "first": first,
                 "time": second,
+                "cpu": cpu,
                 "iterations": int(sol.stats["iterations"]),
                 "error": err,
                 "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -92,8 +94,9 @@ def _child_jax(n_el, zones, n_modes, stride, path):
 
 
 def _child_scipy(path):
-    import scipy.linalg as sl
+    import scipy.sparse as sp
     from scipy.optimize import least_squares
+    from scipy.sparse.linalg import eigsh
 
     d = np.load(path)
     n, zones = int(d["n"]), int(d["zones"])
@@ -103,19 +106,25 @@ def _child_scipy(path):
     nc = k + 5
 
     def mats(theta):
-        out = []
-        for w in "MK":
-            A = np.zeros((n, n))
-            np.add.at(A, (d[f"row_{w}"], d[f"col_{w}"]), theta[d[f"param_{w}"]] * d[f"value_{w}"])
-            out.append(A)
-        return out
+        # Sparse assembly (duplicates summed), as an FE code would hand them to ARPACK.
+        return [
+            sp.csc_matrix(
+                (theta[d[f"param_{w}"]] * d[f"value_{w}"], (d[f"row_{w}"], d[f"col_{w}"])),
+                shape=(n, n),
+            )
+            for w in "MK"
+        ]
 
     def modes(z):
         theta = theta0.copy()
         theta[:zones] = theta0[:zones] * np.exp(z)
         M, K = mats(theta)
-        lam, Phi = sl.eigh(K, M, subset_by_index=[0, nc - 1])
-        return lam, Phi
+        # Shift-invert Lanczos about 0 (sparse LU of K): the lowest nc modes only, resolved
+        # to rounding. (Dense eigh(K, M) goes through M^-1/2 K M^-1/2 and misses omega_1 of
+        # the 1000-DOF beam by ~1e-3 relative, more than the damage is resolved to.)
+        lam, Phi = eigsh(K, nc, M, sigma=0.0, which="LM", v0=np.ones(n))
+        order = np.argsort(lam)
+        return lam[order], Phi[:, order]
 
     lam0, Phi0 = modes(np.zeros(zones))
     e = d["shapes"]
@@ -131,14 +140,15 @@ def _child_scipy(path):
         return np.concatenate([r_w, ((e - alpha * P) / d["shape_std"]).ravel()])
 
     # One BLAS thread: OPENBLAS/OMP/MKL_NUM_THREADS=1 in this process's environment.
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = least_squares(resid, np.zeros(zones), jac="2-point", xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     err = float(np.max(np.abs(theta0[:zones] * np.exp(res.x) / d["truth"] - 1)))
     print(
         json.dumps(
             {
                 "time": dt,
+                "cpu": cpu,
                 "iterations": int(res.njev),
                 "nfev": int(res.nfev),
                 "error": err,
@@ -166,7 +176,7 @@ def main(quick: bool = False) -> str:
     with tempfile.TemporaryDirectory() as tmp:
         for case in CASES_QUICK if quick else CASES_FULL:
             path = os.path.join(tmp, f"beam{case[0]}.npz")
-            jx = _run([os.path.abspath(__file__), "--child-jax", *map(str, case), path], {})
+            jx = _run([os.path.abspath(__file__), "--child-jax", *map(str, case), path], ONE_THREAD)
             sp = _run([os.path.abspath(__file__), "--child-scipy", path], ONE_THREAD)
             rows.append((case, jx, sp))
     out = [

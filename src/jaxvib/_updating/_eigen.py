@@ -6,13 +6,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jax.custom_batching import custom_vmap
+from jax.custom_derivatives import SymbolicZero
 
 from .. import _linalg
 
 # Eigenvalue pairs closer than this (relative to the largest) are treated as repeated:
 # the eigenvector derivative within their subspace is not defined and is set to zero.
 _REPEATED = 1e-10
-_SERIES_TOL = 1e-12
+_SERIES_TOL = 1e-10
 
 
 def _all_modes(K, M):
@@ -89,7 +90,7 @@ class SubspaceModes(eqx.Module):
     k + `guard` converged modes come from the modal formula, the rest from the series
     $-(K_s - \mu_j M)^{-1} = -\sum_p \mu_j^p (K_s^{-1}M)^p K_s^{-1}$ on the complement of
     those modes ($\mu_j = \lambda_j + s$), which converges with ratio
-    $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-12 of the sum.
+    $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-10 of the sum.
 
     **Arguments:** `guard` (extra converged modes, default max(8, k/2)), `block` (block
     size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a 1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in
@@ -201,15 +202,20 @@ def _subspace_modes(K, M, k, opts):
     return lam[:k], Phi[:, :k]
 
 
-@_subspace_modes.defjvp
 def _subspace_modes_jvp(k, opts, primals, tangents):
     K, M = primals
-    dK, dM = tangents
+    # Symbolic zeros: a fixed mass (stiffness-only updating) or stiffness costs nothing.
+    dK, dM = (None if isinstance(t, SymbolicZero) else t for t in tangents)
     lam, Phi, s, inv, _ = _subspace_primal(K, M, k, opts)
     lk, Pk = lam[:k], Phi[:, :k]
-    r = dK @ Pk - (dM @ Pk) * lk[None, :]  # (dK - lambda_j dM) phi_j
+    if dK is None and dM is None:
+        return (lk, Pk), (jnp.zeros_like(lk), jnp.zeros_like(Pk))
+    dMP = None if dM is None else dM @ Pk
+    r = 0.0 if dK is None else dK @ Pk
+    r = r if dMP is None else r - dMP * lk[None, :]  # (dK - lambda_j dM) phi_j
+    r = jnp.broadcast_to(r, Pk.shape)
     G = Phi.T @ r  # on the converged modes
-    B = Phi.T @ (dM @ Pk)
+    B = jnp.zeros_like(G) if dMP is None else Phi.T @ dMP
     dlam = jnp.diagonal(G[:k, :k])
     diff = lk[None, :] - lam[:, None]
     sep = jnp.abs(diff) > _REPEATED * jnp.max(jnp.abs(lam))
@@ -235,3 +241,6 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
 
     _, _, y = jax.lax.while_loop(cond, body, (jnp.asarray(0), t0, t0))
     return (lk, Pk), (dlam, Phi @ coef - y)
+
+
+_subspace_modes.defjvp(_subspace_modes_jvp, symbolic_zeros=True)

@@ -90,8 +90,8 @@ def default_eigensolver(n: int):
     return DenseModes() if n <= 50 else SubspaceModes()
 
 
-def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver):
-    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
+def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver, lam_phi=None):
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver) if lam_phi is None else lam_phi
     sens = np.asarray(modes.sensors)
     macs = mac(modes.shapes, Phi[sens])
     # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
@@ -262,7 +262,7 @@ def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
         "residual_norm": jnp.linalg.norm(r),
         "chi2_per_dof": jnp.sum(r**2) / jnp.maximum(nd - modes.k - f, 1),
         "pairs": pairs,
-        "pairs_final": _pair(pm, theta, modes, nc, eigensolver),
+        "pairs_final": _pair(pm, theta, modes, nc, eigensolver, (lam, Phi)),
         "mac": jnp.diagonal(final_mac),
         "frequency_errors": jnp.sqrt(jnp.clip(lam[pairs], 0.0)) - modes.omega,
         "singular_values": s,
