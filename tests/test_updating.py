@@ -194,3 +194,63 @@ def test_l_curve_trades_residual_for_solution_norm():
     assert 0 < lc.corner < 6 and lc.weight_at_corner == float(lc.weights[lc.corner])
     with pytest.raises(ValueError, match="`weights` must be at least 3 positive"):
         jv.l_curve(pm, noisy, [1.0, 0.1, 0.01])
+
+
+def test_free_free_beam_updates_with_the_default_eigensolver():
+    # A free-free FE beam above the dense limit (82 DOFs): K is singular (two rigid-body
+    # modes), and the default SubspaceModes needs no shift argument.
+    pm = jv.fe_beam(40, zones=4, support="free").with_free(["EI1", "EI2", "EI3", "EI4"])
+    assert pm.n == 82
+    M, _, K = pm.matrices(pm.theta)
+    lam, Phi = jv.SubspaceModes()(K, M, 6)
+    assert np.all(np.isfinite(lam)) and np.all(np.abs(lam[:2]) <= 1e-8 * lam[2])
+    # Elastic modes against the continuous free-free beam, (beta L)^2 sqrt(EI / (m L^4)).
+    beta = np.array([4.730040744862704, 7.853204624095838, 10.995607838001671])
+    exact = beta**2 * np.sqrt(495.0 / (2.4 * 3.0**4))
+    np.testing.assert_allclose(np.sqrt(lam[2:5]), exact, rtol=1e-5)
+    # ... and against scipy's dense generalized eigensolver (small enough to be accurate).
+    ref = sl.eigh(np.asarray(K), np.asarray(M), eigvals_only=True)[2:6]
+    np.testing.assert_allclose(lam[2:], ref, rtol=1e-8)
+    truth = pm.scaled({"EI2": 0.8, "EI4": 1.1})
+    data = jv.MeasuredModes.from_model(truth.model(), list(range(0, 82, 4)), range(2, 8))
+    sol = jv.update_model(pm, data)
+    err = np.max(np.abs(np.asarray(sol.theta) / np.asarray(truth.theta) - 1))
+    assert err <= EIGHT_DIGITS
+    # The rigid-body modes (0 and 1) are never paired.
+    assert np.all(np.asarray(sol.stats["pairs"]) >= 2)
+    np.testing.assert_allclose(sol.stats["mac"], 1.0, atol=1e-10)
+
+
+def test_subspace_block_close_to_n_recovers_theta():
+    # 60 DOFs, 24 candidate modes: block 46 of 60, whose first inverse iterate from a random
+    # start has numerically dependent columns (Y^T M Y singular; the Ritz step gave NaN
+    # and update_model fit_not_converged at the prior before the QR basis).
+    pm = jv.fe_beam(30, zones=5).with_free([f"EI{i}" for i in range(1, 6)])
+    truth = pm.scaled({"EI2": 0.8, "EI5": 1.05})
+    data = jv.MeasuredModes.from_model(truth.model(), list(range(0, 60, 6)), range(6))
+    sol = jv.update_model(pm, data)
+    err = np.max(np.abs(np.asarray(sol.theta) / np.asarray(truth.theta) - 1))
+    assert err <= EIGHT_DIGITS
+
+
+def test_fe_beam_confidence_intervals_cover():
+    # Bounded Monte Carlo: 100 campaigns at 1 % noise on the modal data (4 modes at 5
+    # sensors, 5 stiffness zones). The reported 95 % intervals theta +- 1.96 theta_std
+    # (linearised, from the modal data's standard errors) must cover the truth at the
+    # nominal rate: pooled over the 500 intervals within [0.90, 0.985] (binomial std of a
+    # 500-interval rate ~1 %), and no zone below 0.85. Measured at 200 campaigns: 0.945-0.98
+    # per zone (and 0.93-0.97 for a 60-DOF beam on the subspace path, 200 campaigns).
+    pm, truth, _, _ = _case("fe_beam")
+    data = jv.MeasuredModes.from_model(truth.model(), [2, 6, 10, 14, 18], range(4))
+
+    @jax.jit
+    @jax.vmap
+    def trial(key):
+        sol = jv.update_model(pm, data.noisy(key, 0.01, 0.01), throw=False)
+        return sol.theta[:5], sol.theta_std[:5], sol.result._value
+
+    theta, std, res = trial(jax.random.split(jax.random.key(7), 100))
+    assert np.all(np.asarray(res) == 0)
+    inside = np.abs(np.asarray(theta) - np.asarray(truth.theta[:5])) <= 1.959964 * np.asarray(std)
+    assert 0.90 <= inside.mean() <= 0.985, inside.mean(axis=0)
+    assert np.all(inside.mean(axis=0) >= 0.85), inside.mean(axis=0)

@@ -136,6 +136,7 @@ def fe_beam(
     L: float = 3.0,
     zones: int | None = None,
     zeta1: float = 0.01,
+    support: str = "clamped",
     B=None,
 ) -> ParametrisedModel:
     r"""A finite-element Euler-Bernoulli cantilever: the FE counterpart of
@@ -153,6 +154,12 @@ def fe_beam(
     nominal c gives stiffness-proportional damping with ratio `zeta1` in the first mode
     (c = 2 zeta1 EI / omega_1, omega_1 from the continuous beam).
 
+    `support="free"` gives the free-free beam instead (no support, as hung on soft
+    cords in a modal test): nodes 0..N, DOFs $(w_0, \vartheta_0, \dots, w_N, \vartheta_N)$,
+    n = 2(N + 1), two rigid-body modes (translation, rotation) with zero frequency, then
+    the elastic ones converging to $(\beta L)^2 = 4.7300^2, 7.8532^2, \dots$ times
+    $\sqrt{EI/(mL^4)}$; the nominal c then uses the first elastic frequency.
+
     `B` defaults to the identity (a force or moment on every DOF); rows are DOFs.
     """
     if not isinstance(n_elements, int | np.integer) or n_elements < 1:
@@ -164,6 +171,9 @@ def fe_beam(
         )
     m, EI, L = (float(positive(v, nm)) for v, nm in ((m, "m"), (EI, "EI"), (L, "L")))
     zeta1 = float(nonnegative(zeta1, "zeta1"))
+    if support not in ("clamped", "free"):
+        raise ValueError(f"`support` must be 'clamped' or 'free', got {support!r}.")
+    free = support == "free"
     h = L / n_elements
     Ke, Me = _beam_element(h)
     per = n_elements // zones
@@ -173,12 +183,15 @@ def fe_beam(
         # Element el joins node el (clamped when el = 0) and node el + 1; node j >= 1 has
         # DOFs 2(j-1), 2(j-1)+1.
         dofs = [2 * el - 2, 2 * el - 1, 2 * el, 2 * el + 1]
+        if free:  # node j has DOFs 2j, 2j + 1; nothing clamped
+            dofs = [d + 2 for d in dofs]
         e.add("K", z, dofs, Ke)
         e.add("M", zones + z, dofs, Me)
         e.add("C", 2 * zones + z, dofs, Ke)
-    omega1 = 1.8751040687119611**2 * np.sqrt(EI / (m * L**4))
+    beta1 = 4.730040744862704 if free else 1.8751040687119611
+    omega1 = beta1**2 * np.sqrt(EI / (m * L**4))
     c = 2 * zeta1 * EI / omega1
     names = [f"EI{z + 1}" for z in range(zones)] + [f"m{z + 1}" for z in range(zones)]
     names += [f"c{z + 1}" for z in range(zones)]
     theta = np.r_[np.full(zones, EI), np.full(zones, m), np.full(zones, c)]
-    return ParametrisedModel(names, theta, e.arrays(), 2 * n_elements, B=B)
+    return ParametrisedModel(names, theta, e.arrays(), 2 * (n_elements + free), B=B)

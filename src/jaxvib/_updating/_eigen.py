@@ -14,6 +14,7 @@ from .. import _linalg
 # the eigenvector derivative within their subspace is not defined and is set to zero.
 _REPEATED = 1e-10
 _SERIES_TOL = 1e-10
+_SQRT_EPS = 2.0**-26
 
 
 def _all_modes(K, M):
@@ -93,16 +94,19 @@ class SubspaceModes(eqx.Module):
     $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-10 of the sum.
 
     **Arguments:** `guard` (extra converged modes, default max(8, k/2)), `block` (block
-    size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a 1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in
-    rad^2/s^2, default 0: K must be positive definite; for free-free models with
-    rigid-body modes pass a shift of the order of the lowest elastic eigenvalue).
+    size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a
+    1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in rad^2/s^2; default
+    None: $s = \sqrt{\epsilon}\,\mathrm{tr}K/\mathrm{tr}M$, a few millionths of the mean
+    eigenvalue, so $K + sM$ is positive definite also for free-free models with
+    rigid-body modes, which then come first with eigenvalues ~0; small against the
+    eigenvalues that set the convergence, so fixed models converge as with s = 0).
     """
 
     guard: int | None = eqx.field(static=True, default=None)
     block: int | None = eqx.field(static=True, default=None)
     tol: float = eqx.field(static=True, default=1e-8)
     max_iter: int = eqx.field(static=True, default=500)
-    shift: float = eqx.field(static=True, default=0.0)
+    shift: float | None = eqx.field(static=True, default=None)
 
     def sizes(self, n: int, k: int) -> tuple[int, int]:
         g = max(8, k // 2) if self.guard is None else self.guard
@@ -154,7 +158,10 @@ def _cho_solve_jvp(primals, tangents):
 def _subspace_primal(K, M, k, opts):
     n = K.shape[0]
     s_count, b = opts.sizes(n, k)
-    s = jnp.asarray(opts.shift, dtype=K.dtype)
+    if opts.shift is None:
+        s = _SQRT_EPS * jnp.trace(K) / jnp.trace(M)
+    else:
+        s = jnp.asarray(opts.shift, dtype=K.dtype)
     Ks = K + s * M
     L = _linalg.cholesky((Ks + Ks.T) / 2)
 
@@ -166,13 +173,15 @@ def _subspace_primal(K, M, k, opts):
     def ritz(X):
         MX = M @ X
         Y = inv(MX)
-        c = jnp.linalg.norm(Y, axis=0, keepdims=True)
-        Y = Y / c
-        # Projected stiffness Y^T Ks Y = Y^T M X / c (Bathe): Ks Y is known, so no product
-        # with Ks, whose large entries cancel in the low modes (a 1000-DOF beam: Y^T Ks Y
-        # leaves ~1e-7 relative error in omega_1; this form is at rounding).
-        mu, Q = _all_modes(Y.T @ (MX / c), Y.T @ M @ Y)
-        return mu, Y @ Q
+        # Orthonormal basis Q = Y R^-1 of the block (from a random start, or a block close
+        # to n, the columns of Y are numerically dependent and Y^T M Y is singular), and
+        # the projected stiffness from Ks Q = M X R^-1 (Bathe's form: no product with Ks,
+        # whose large entries cancel in the low modes; a 1000-DOF beam keeps ~1e-7 relative
+        # error in omega_1 from Q^T Ks Q, this form is at rounding once R is well conditioned).
+        Q, R = _linalg.qr(Y)
+        KsQ = _linalg.solve_lower(R.T, MX.T).T
+        mu, V = _all_modes(Q.T @ KsQ, Q.T @ M @ Q)
+        return mu, Q @ V
 
     def change(X, X_old):
         # M-norm of the change of each of the k + guard lowest Ritz vectors (signs aligned).

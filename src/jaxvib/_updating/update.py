@@ -85,8 +85,8 @@ def default_eigensolver(n: int):
 
     The dense path reduces to M^-1/2 K M^-1/2, whose low modes carry rounding of about
     eps lambda_max / lambda_j (1e-7 for a 100-DOF FE beam); shift-invert iteration resolves
-    them to rounding (1e-12 measured on the same beam). Above 50 DOFs K must therefore be
-    positive definite unless `SubspaceModes(shift=...)` is passed."""
+    them to rounding (1e-12 measured on the same beam). Its default shift makes K + sM
+    positive definite, so free-free models (rigid-body modes) need no argument."""
     return DenseModes() if n <= 50 else SubspaceModes()
 
 
@@ -94,8 +94,10 @@ def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver, lam_phi=No
     lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver) if lam_phi is None else lam_phi
     sens = np.asarray(modes.sensors)
     macs = mac(modes.shapes, Phi[sens])
-    # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
-    rigid = lam <= 1e-10 * jnp.max(jnp.abs(lam))
+    # Rigid-body modes (zero frequency, up to the rounding of a large free-free model) are
+    # never paired with a measured vibration mode.
+    floor = jnp.maximum(1e-10 * jnp.max(jnp.abs(lam)), 1e-6 * jnp.min(modes.omega) ** 2)
+    rigid = lam <= floor
     macs = jnp.where(rigid[None, :], -1.0, macs)
     return jnp.argmax(macs, axis=1)
 
@@ -164,7 +166,9 @@ def update_model(
       all n up to 3 k + 6).
     - `eigensolver`: `DenseModes()` (all modes; default up to 50 DOFs) or
       `SubspaceModes(...)` (only the lowest, shift-invert subspace iteration; default
-      above 50 DOFs: K must be positive definite, or pass `SubspaceModes(shift=...)`), both with exact eigenvalue and eigenvector derivatives.
+      above 50 DOFs; free-free models work with its default shift), both with exact
+      eigenvalue and eigenvector derivatives. Rigid-body modes (eigenvalue ~0, or below
+      1e-6 of the lowest measured omega^2) are never paired with a measured mode.
     - `throw`: raise (with an explanation naming the undetermined parameters) when the
       result is not successful; with `throw=False` the code is in `result`.
 
