@@ -184,22 +184,27 @@ def main(quick: bool = False) -> str:
         "",
         "EI per zone updated from the lowest modes at a sensor subset (exact data of a beam "
         "with two damaged zones). jaxvib `update_model` (Gauss-Newton, exact JAX "
-        "sensitivities; shift-invert subspace iteration for the lowest modes) vs scipy `least_squares` (TRF, "
-        "2-point finite differences, `eigh(subset_by_index)` per residual, one BLAS thread). "
-        "Each in its own process; peak = max resident set size of that process. jaxvib "
-        "'first' includes compilation. Shared 2-core machine: times carry its load.",
+        "sensitivities; shift-invert subspace iteration for the lowest modes, dense matrices) "
+        "vs scipy `least_squares` (TRF, 2-point finite differences, sparse shift-invert "
+        "`eigsh(K, k, M, sigma=0)` per residual). One BLAS thread in both processes (XLA's own "
+        "matmuls use its 2-thread pool). Each in its own process; peak = max resident set "
+        "size of that process. jaxvib 'first' includes compilation; 'CPU s' = process CPU "
+        "time of the timed (compiled) call, all threads. Shared 2-core machine: wall times "
+        "carry its load (several engineers running tests at once); CPU time less so.",
         "",
         "| DOFs | zones | modes | sensors | jaxvib iters | jaxvib s (first) | jaxvib s | "
-        "jaxvib max rel err | jaxvib peak MB | scipy Jacobians (fev) | scipy s | "
-        "scipy max rel err | scipy peak MB |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "jaxvib CPU s | jaxvib max rel err | jaxvib peak MB | scipy Jacobians (fev) | scipy s | "
+        "scipy CPU s | scipy max rel err | scipy peak MB |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+        "---: | ---: | ---: |",
     ]
     for (n_el, zones, k, stride), jx, sp in rows:
         n = 2 * n_el
         out.append(
             f"| {n} | {zones} | {k} | {len(range(0, n, stride))} | {jx['iterations']} | "
-            f"{jx['first']:.2f} | {jx['time']:.2f} | {jx['error']:.1e} | {jx['peak_mb']:.0f} | "
-            f"{sp['iterations']} ({sp['nfev']}) | {sp['time']:.2f} | {sp['error']:.1e} | "
+            f"{jx['first']:.2f} | {jx['time']:.2f} | {jx['cpu']:.2f} | {jx['error']:.1e} | "
+            f"{jx['peak_mb']:.0f} | {sp['iterations']} ({sp['nfev']}) | {sp['time']:.2f} | "
+            f"{sp['cpu']:.2f} | {sp['error']:.1e} | "
             f"{sp['peak_mb']:.0f} |"
         )
     return "\n".join(out)
