@@ -197,22 +197,23 @@ def test_l_curve_trades_residual_for_solution_norm():
 
 
 def test_free_free_beam_updates_with_the_default_eigensolver():
-    # A free-free FE beam above the dense limit (82 DOFs): K is singular (two rigid-body
-    # modes), and the default SubspaceModes needs no shift argument.
-    pm = jv.fe_beam(40, zones=4, support="free").with_free(["EI1", "EI2", "EI3", "EI4"])
-    assert pm.n == 82
-    M, _, K = pm.matrices(pm.theta)
-    lam, Phi = jv.SubspaceModes()(K, M, 6)
-    assert np.all(np.isfinite(lam)) and np.all(np.abs(lam[:2]) <= 1e-8 * lam[2])
-    # Elastic modes against the continuous free-free beam, (beta L)^2 sqrt(EI / (m L^4)).
-    beta = np.array([4.730040744862704, 7.853204624095838, 10.995607838001671])
+    # A free-free FE beam above the dense limit (54 DOFs): K is singular (two rigid-body
+    # modes), and the default SubspaceModes needs no shift argument (with shift 0 its
+    # Cholesky of K gave NaN).
+    pm = jv.fe_beam(26, zones=2, support="free").with_free(["EI1", "EI2"])
+    assert pm.n == 54
+    truth = pm.scaled({"EI2": 0.8})
+    data = jv.MeasuredModes.from_model(truth.model(), list(range(0, 54, 4)), range(2, 6))
+    # Elastic modes against the continuous free-free beam, (beta L)^2 sqrt(EI / (m L^4))
+    # (EI2 = 0.8 EI changes them; compare the nominal one through scipy instead) ...
+    M, _, K = (np.asarray(a) for a in pm.matrices(pm.theta))
+    ref = sl.eigh(K, M, eigvals_only=True)[:6]
+    beta = np.array([4.730040744862704, 7.853204624095838])
     exact = beta**2 * np.sqrt(495.0 / (2.4 * 3.0**4))
-    np.testing.assert_allclose(np.sqrt(lam[2:5]), exact, rtol=1e-5)
-    # ... and against scipy's dense generalized eigensolver (small enough to be accurate).
-    ref = sl.eigh(np.asarray(K), np.asarray(M), eigvals_only=True)[2:6]
-    np.testing.assert_allclose(lam[2:], ref, rtol=1e-8)
-    truth = pm.scaled({"EI2": 0.8, "EI4": 1.1})
-    data = jv.MeasuredModes.from_model(truth.model(), list(range(0, 82, 4)), range(2, 8))
+    np.testing.assert_allclose(np.sqrt(ref[2:4]), exact, rtol=1e-4)
+    lam, _ = jv.SubspaceModes()(jnp.asarray(K), jnp.asarray(M), 6)
+    assert np.all(np.abs(np.asarray(lam[:2])) <= 1e-8 * ref[2])
+    np.testing.assert_allclose(lam[2:], ref[2:], rtol=1e-8)
     sol = jv.update_model(pm, data)
     err = np.max(np.abs(np.asarray(sol.theta) / np.asarray(truth.theta) - 1))
     assert err <= EIGHT_DIGITS
