@@ -266,3 +266,62 @@ def test_swept_sine_family_gradient_matches_finite_differences():
             2 * h
         )
         assert float(g[leaf][idx]) == pytest.approx(float(fd), rel=1e-5), (leaf, idx)
+
+
+# ------------------------------------------------------------------ bang-bang family
+
+
+def test_bang_bang_family_gradient_matches_finite_differences():
+    """The gradient flows through the tanh relaxation (beta = 10) of the switching force."""
+    fam = jv.BangBangFamily((0.5, 12.6))
+    params = fam.params_of(3.1, 0.4)
+    relaxed = fam.excitation(params)
+    hard = fam.applied(params)
+    assert isinstance(hard, jv.BangBang)
+    assert float(hard.omega[0]) == pytest.approx(3.1, rel=1e-12)
+    # Away from the switches the relaxation is the hard force to 1e-4.
+    t = TS + DT / 2
+    s = np.abs(np.sin(3.1 * np.asarray(t) + 0.4))
+    diff = np.abs(np.asarray(relaxed.sample(t) - hard.sample(t)))[:, 0]
+    assert np.all(diff[s >= 0.5] < 1e-4)
+    g = jax.grad(_criterion)(params, fam, jv.AOptimal())
+    h = 1e-6
+    for leaf in ("omegas", "phases"):
+        plus = {**params, leaf: params[leaf] + h}
+        minus = {**params, leaf: params[leaf] - h}
+        fd = (_criterion(plus, fam, jv.AOptimal()) - _criterion(minus, fam, jv.AOptimal())) / (
+            2 * h
+        )
+        assert float(g[leaf][0]) == pytest.approx(float(fd), rel=1e-5), leaf
+        assert abs(float(fd)) > 0
+
+
+def test_designed_bang_bang_beats_the_plain_bang_bang():
+    """Switching frequency and phase designed (starts vmapped, one start at the plain
+    1 rad/s square wave): the hard bang-bang it returns has 1 N RMS (= its peak) and a lower
+    bound than the plain bang-bang at 1 and at 2.5 rad/s at the same RMS."""
+    model = _chain()
+    fam = jv.BangBangFamily((0.5, 12.6))
+    design = jv.design_excitation(
+        model,
+        TS,
+        fam,
+        noise=SIGMA,
+        constraint=jv.ForceRMS(1.0),
+        starts=3,
+        key=jax.random.key(5),
+        init=fam.params_of(1.0),
+        max_steps=40,
+    )
+    exc = design.excitation
+    assert isinstance(exc, jv.BangBang)
+    u = np.asarray(exc.sample(TS + DT / 2))
+    np.testing.assert_allclose(np.abs(u), 1.0, rtol=1e-12)  # hard: every sample is +-1 N
+    value = jv.excitation_criterion(model, exc, TS, noise=SIGMA)
+    assert float(value) == pytest.approx(float(design.value), rel=1e-9)
+    assert np.all(np.asarray(design.start_values) <= np.asarray(design.stats["initial_values"]))
+    for w in (1.0, 2.5):
+        plain = jv.excitation_criterion(
+            model, jv.BangBang([1.0], w), TS, noise=SIGMA, constraint=jv.ForceRMS(1.0)
+        )
+        assert float(design.value) < 0.5 * float(plain), w

@@ -16,6 +16,7 @@ _runtime.setup()
 from . import systems as systems  # noqa: E402
 from ._design import (  # noqa: E402
     AOptimal as AOptimal,
+    BangBangFamily as BangBangFamily,
     DOptimal as DOptimal,
     EOptimal as EOptimal,
     ExcitationDesign as ExcitationDesign,

@@ -30,7 +30,7 @@ from jaxtyping import Array, Float, PRNGKeyArray
 
 from . import _linalg
 from ._checks import as_float
-from ._excitation import Multisine, SweptSine
+from ._excitation import AbstractExcitation, BangBang, Multisine, SweptSine
 from ._identify._output_model import is_parametrised, make_structure, modal_quantities
 from ._model import StructuralModel
 from ._solution import RESULTS
@@ -43,7 +43,10 @@ class AbstractExcitationFamily(eqx.Module):
     """A family of excitations with free real parameters (a pytree of arrays).
 
     `init(key)` draws a random starting point, `excitation(params)` builds the jaxvib
-    excitation (before scaling onto the constraint).
+    excitation whose criterion is differentiated (before scaling onto the constraint), and
+    `applied(params)` the excitation applied in the test and evaluated for the result: the
+    same one for smooth families, the hard force where `excitation` is a relaxation of it
+    (bang-bang).
     """
 
     @abc.abstractmethod
@@ -51,6 +54,9 @@ class AbstractExcitationFamily(eqx.Module):
 
     @abc.abstractmethod
     def excitation(self, params) -> Any: ...
+
+    @abc.abstractmethod
+    def applied(self, params) -> Any: ...
 
 
 class MultisineFamily(AbstractExcitationFamily):
@@ -99,6 +105,9 @@ class MultisineFamily(AbstractExcitationFamily):
     def excitation(self, params):
         return Multisine(params["amplitudes"], self.omegas, params["phases"])
 
+    def applied(self, params):
+        return self.excitation(params)
+
 
 class SweptSineFamily(AbstractExcitationFamily):
     r"""Linear chirps from $\omega_0$ to $\omega_1$ over the record, both kept inside
@@ -115,9 +124,7 @@ class SweptSineFamily(AbstractExcitationFamily):
     channels: int = eqx.field(static=True)
 
     def __init__(self, band, duration, channels: int = 1):
-        lo, hi = (float(b) for b in band)
-        if not 0 <= lo < hi:
-            raise ValueError(f"`band` must be (low, high) with 0 <= low < high, got {band!r}.")
+        lo, hi = _band(band)
         if not float(duration) > 0:
             raise ValueError(f"`duration` must be positive, got {duration!r}.")
         self.low, self.high, self.duration = lo, hi, float(duration)
@@ -132,6 +139,96 @@ class SweptSineFamily(AbstractExcitationFamily):
     def excitation(self, params):
         w = self.low + (self.high - self.low) * jax.nn.sigmoid(params["ends"])
         return SweptSine(jnp.ones(self.channels), w[0], w[1], self.duration, params["phases"])
+
+    def applied(self, params):
+        return self.excitation(params)
+
+
+def _band(band):
+    lo, hi = (float(b) for b in band)
+    if not 0 <= lo < hi:
+        raise ValueError(f"`band` must be (low, high) with 0 <= low < high, got {band!r}.")
+    return lo, hi
+
+
+class _RelaxedBangBang(AbstractExcitation):
+    """a tanh(beta sin(omega t + phi)) per channel: the smooth stand-in of a bang-bang."""
+
+    amplitudes: Array
+    omega: Array
+    phases: Array
+    beta: float = eqx.field(static=True)
+
+    @property
+    def r(self) -> int:
+        return self.amplitudes.shape[0]
+
+    def __call__(self, t):
+        return self.amplitudes * jnp.tanh(self.beta * jnp.sin(self.omega * t + self.phases))
+
+
+class BangBangFamily(AbstractExcitationFamily):
+    r"""Bang-bang (rectangular wave) forces $f_c(t) = a_c\,\mathrm{sign}(\sin(\omega_c t +
+    \phi_c))$, the paper's second excitation type: the free parameters are each channel's
+    switching frequency $\omega_c$ (kept inside `band` by a logistic map; the force switches
+    every $\pi/\omega_c$ seconds) and phase $\phi_c$ (where the switches fall).
+
+    The sign is not differentiable, and the held samples of a hard bang-bang are piecewise
+    constant in $\omega_c, \phi_c$ (zero gradient almost everywhere). The gradient is taken
+    through the smooth relaxation $a_c \tanh(\beta \sin(\omega_c t + \phi_c))$ (`excitation`),
+    which is within $1-\tanh(\beta s)$ of the hard force where $|\sin| \ge s$ (with the default
+    $\beta = 10$: to 1e-4 wherever $|\sin| \ge 0.5$, the force deviating only in the ~10% of
+    the time around each switch); the hard [`jaxvib.BangBang`][] (`applied`) is what the
+    design returns, scores and Monte Carlo studies simulate. Every held sample of a
+    bang-bang is $\pm a_c$, so its RMS equals its peak: the crest factor is 1, the lowest of
+    any excitation.
+
+    **Arguments:** `band` = (low, high) switching frequencies in rad/s, `channels`, `beta`
+    (the relaxation's sharpness, default 10).
+    """
+
+    low: float = eqx.field(static=True)
+    high: float = eqx.field(static=True)
+    channels: int = eqx.field(static=True)
+    beta: float = eqx.field(static=True)
+
+    def __init__(self, band, channels: int = 1, beta: float = 10.0):
+        lo, hi = _band(band)
+        if lo <= 0:
+            raise ValueError(f"`band` must have a positive low end (rad/s), got {band!r}.")
+        if not isinstance(channels, int | np.integer) or channels < 1:
+            raise ValueError(f"`channels` must be a positive int, got {channels!r}.")
+        if not float(beta) > 0:
+            raise ValueError(f"`beta` must be positive, got {beta!r}.")
+        self.low, self.high = lo, hi
+        self.channels, self.beta = int(channels), float(beta)
+
+    def init(self, key):
+        kw, kp = jax.random.split(key)
+        return {
+            "omegas": jax.random.normal(kw, (self.channels,)),
+            "phases": jax.random.uniform(kp, (self.channels,), minval=-jnp.pi, maxval=jnp.pi),
+        }
+
+    def params_of(self, omega, phases=None):
+        """The parameters of the bang-bang with switching frequencies `omega` (rad/s,
+        strictly inside `band`) and `phases` (default zeros): e.g. a paper-style start."""
+        w = jnp.broadcast_to(jnp.asarray(omega, dtype=jnp.float64), (self.channels,))
+        if not np.all((np.asarray(w) > self.low) & (np.asarray(w) < self.high)):
+            raise ValueError(f"`omega` must lie strictly inside the band ({self.low}, {self.high}).")
+        x = (w - self.low) / (self.high - self.low)
+        ph = jnp.zeros(self.channels) if phases is None else jnp.asarray(phases, jnp.float64)
+        return {"omegas": jnp.log(x / (1 - x)), "phases": jnp.broadcast_to(ph, (self.channels,))}
+
+    def _omega(self, params):
+        return self.low + (self.high - self.low) * jax.nn.sigmoid(params["omegas"])
+
+    def excitation(self, params):
+        ones = jnp.ones(self.channels)
+        return _RelaxedBangBang(ones, self._omega(params), params["phases"], self.beta)
+
+    def applied(self, params):
+        return BangBang(jnp.ones(self.channels), self._omega(params), params["phases"])
 
 
 # ------------------------------------------------------------------------- constraints
@@ -286,21 +383,28 @@ def _relative_quantities(model, structure, theta, quantities):
         S = make_structure(model, n=true.n, r=true.r)
     else:
         S = make_structure(structure, n=model.n, r=model.r, known_mass=model.M, B=model.B)
-    _, w0, z0 = modal_quantities(S, theta)
     mats0 = S.estimates(theta)
+    names = QUANTITY_NAMES + (("parameters",) if S.kind == "parametrised" else ())
     for q in quantities:
-        if q not in QUANTITY_NAMES and q not in mats0:
+        if q not in names and q not in mats0:
             raise ValueError(
-                f"Unknown quantity {q!r}: choose from {QUANTITY_NAMES + tuple(mats0)} "
-                f"(the matrices this structure estimates)."
+                f"Unknown quantity {q!r}: choose from {names + tuple(mats0)} "
+                f"(the matrices this structure estimates; 'parameters' for a parametrised "
+                f"model)."
             )
+    modal = any(q in QUANTITY_NAMES for q in quantities)
+    if modal:
+        _, w0, z0 = modal_quantities(S, theta)
 
     def values(th):
-        _, w, z = modal_quantities(S, th)
+        if modal:
+            _, w, z = modal_quantities(S, th)
         mats = S.estimates(th)
         out = []
         for q in quantities:
-            if q == "frequencies":
+            if q == "parameters":
+                out.append(th / theta)
+            elif q == "frequencies":
                 out.append(w / w0)
             elif q == "damping_ratios":
                 out.append(z / z0)
@@ -335,6 +439,26 @@ def _evaluate(model, u, problem: _Problem, criterion: AbstractCriterion):
 def _held(excitation, ts):
     dt = ts[1] - ts[0]
     return excitation.sample(ts + dt / 2)
+
+
+def _check_parameters(models, criterion):
+    """'parameters' are relative to the nominal values: those must be nonzero."""
+    if "parameters" not in criterion.quantities:
+        return
+    for mdl in models if isinstance(models, list | tuple) else [models]:
+        if not is_parametrised(mdl):
+            raise ValueError(
+                "The quantity 'parameters' needs a parametrised model (e.g. "
+                "jaxvib.parametrised_truss()), whose physical parameters are bounded."
+            )
+        t0 = np.asarray(mdl.theta, dtype=float)
+        if np.any(t0 == 0):
+            names = getattr(mdl, "names", None) or [f"theta[{i + 1}]" for i in range(t0.size)]
+            zero = [names[i] for i in np.flatnonzero(t0 == 0)]
+            raise ValueError(
+                f"'parameters' are bounded relative to their nominal values, but {zero} are "
+                "zero; leave them out of the parametrisation or bound 'M', 'C', 'K' instead."
+            )
 
 
 def _stack_models(model):
@@ -387,6 +511,7 @@ def excitation_criterion(
     if constraint is not None:
         u = u * constraint.scale(u)[None, :]
     problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure, initial_state)
+    _check_parameters(model, criterion)
     models, robust = _stack_models(model)
     return _criterion_jit(models, u, problem, criterion, robust)
 
@@ -414,14 +539,17 @@ class ExcitationDesign(eqx.Module):
 
     **Fields:**
 
-    - `excitation`: the designed excitation (a jaxvib excitation already scaled onto the
+    - `excitation`: the designed excitation (the family's `applied` excitation, e.g. the
+      hard [`jaxvib.BangBang`][] of a [`jaxvib.BangBangFamily`][], already scaled onto the
       constraint: its held samples satisfy it exactly).
     - `params`: the family's parameters of the best start (before the constraint scaling).
-    - `value`: the criterion of the design (lower is better).
+    - `value`: the criterion of the design (of the applied excitation; lower is better).
     - `start_values`: (starts,) the final criterion of every start.
     - `result`: a [`jaxvib.RESULTS`][] code: `successful` when the best start's optimiser
       converged, else the optimiser's code (the design is still the best found).
-    - `stats`: `initial_values` (starts,), `steps` (starts,) BFGS iterations,
+    - `stats`: `initial_values` (starts,) the criterion of each start (a start whose
+      optimum scores worse on the applied excitation is kept as it was, so
+      `start_values <= initial_values`), `steps` (starts,) BFGS iterations,
       `best_start`, `starts`.
     """
 
@@ -469,7 +597,9 @@ def design_excitation(
     - `ts`: (m,) uniformly spaced sample times (record length and sampling).
     - `family`: the excitation family and its free parameters, e.g.
       [`jaxvib.MultisineFamily`][] (amplitudes and phases per channel on a frequency grid:
-      the band limits), [`jaxvib.SweptSineFamily`][].
+      the band limits), [`jaxvib.SweptSineFamily`][], [`jaxvib.BangBangFamily`][]
+      (switching frequencies and phases; optimised through a smooth relaxation, scored
+      and returned as the hard bang-bang).
     - `noise`: per-channel noise standard deviations (p,) or a
       [`jaxvib.GaussianNoise`][]. Use absolute sensor noise: with relative noise the
       bound ignores the force level, and the design only shapes the spectrum.
@@ -517,6 +647,7 @@ def design_excitation(
     if not isinstance(starts, int | np.integer) or starts < 1:
         raise ValueError(f"`starts` must be a positive int, got {starts!r}.")
     ts = as_float(ts, "ts", ndim=1)
+    _check_parameters(model, criterion)
     models, robust = _stack_models(model)
     problem = _Problem(ts, noise, _sensor_tuple(quantities), _dofs(dofs), structure, initial_state)
     params0 = jax.vmap(family.init)(jax.random.split(key, starts))
@@ -531,8 +662,8 @@ def design_excitation(
     p_best, finals, results, steps, initial, best = _optimise(
         models, params0, problem, family, criterion, constraint, solver, max_steps, robust
     )
-    u = _held(family.excitation(p_best), ts)
-    exc = _scale_excitation(family.excitation(p_best), constraint.scale(u))
+    applied = family.applied(p_best)
+    exc = _scale_excitation(applied, constraint.scale(_held(applied, ts)))
     result = RESULTS.where(
         jnp.isfinite(finals[best]),
         jax.tree.map(lambda a: a[best], results),
@@ -552,8 +683,8 @@ def design_excitation(
 def _optimise(models, params0, problem, family, criterion, constraint, solver, max_steps, robust):
     ts = problem.ts
 
-    def objective(params, _):
-        u = _held(family.excitation(params), ts)
+    def criterion_of(exc):
+        u = _held(exc, ts)
         u = u * constraint.scale(u)[None, :]
         if robust:
             vals = jax.vmap(lambda mdl: _evaluate(mdl, u, problem, criterion))(models)
@@ -561,21 +692,23 @@ def _optimise(models, params0, problem, family, criterion, constraint, solver, m
         return _evaluate(models, u, problem, criterion)
 
     def scaled(params, args):
-        v = objective(params, args)
+        v = criterion_of(family.excitation(params))
         return jnp.log(v) if criterion.positive else v
+
+    def applied(params):
+        v = criterion_of(family.applied(params))
+        return jnp.where(jnp.isfinite(v), v, jnp.inf)
 
     def run(p0):
         sol = optx.minimise(scaled, solver, p0, max_steps=max_steps, throw=False)
-        return (
-            sol.value,
-            objective(sol.value, None),
-            RESULTS.promote(sol.result),
-            sol.stats["num_steps"],
-        )
+        # Scored on the applied excitation (the hard bang-bang where the family relaxes
+        # it): a start whose optimum scores worse than the start itself keeps the start.
+        v0, v1 = applied(p0), applied(sol.value)
+        keep = v1 <= v0
+        value = jax.tree.map(lambda a, b: jnp.where(keep, a, b), sol.value, p0)
+        return value, jnp.minimum(v0, v1), v0, RESULTS.promote(sol.result), sol.stats["num_steps"]
 
-    initial = jax.vmap(lambda p: objective(p, None))(params0)
-    values, finals, results, steps = jax.vmap(run)(params0)
-    finals = jnp.where(jnp.isfinite(finals), finals, jnp.inf)
+    values, finals, initial, results, steps = jax.vmap(run)(params0)
     best = jnp.argmin(finals)
     p_best = jax.tree.map(lambda a: a[best], values)
     return p_best, finals, results, steps, initial, best
@@ -587,11 +720,14 @@ def _scale_excitation(exc, s):
         return Multisine(exc.amplitudes * s[:, None], exc.omegas, exc.phases)
     if isinstance(exc, SweptSine):
         return SweptSine(exc.amplitudes * s, exc.omega0, exc.omega1, exc.duration, exc.phases)
+    if isinstance(exc, BangBang):
+        return BangBang(exc.amplitudes * s, exc.omega, exc.phases)
     raise TypeError(f"Cannot scale an excitation of type {type(exc).__name__}.")
 
 
 __all__ = [
     "AOptimal",
+    "BangBangFamily",
     "DOptimal",
     "EOptimal",
     "ExcitationDesign",
