@@ -325,3 +325,141 @@ def test_designed_bang_bang_beats_the_plain_bang_bang():
             model, jv.BangBang([1.0], w), TS, noise=SIGMA, constraint=jv.ForceRMS(1.0)
         )
         assert float(design.value) < 0.5 * float(plain), w
+
+
+# --------------------------------------------------------------------------- truss
+# The paper's free-free truss (three rigid-body modes, the triple 0.8485 rad/s mode) as a
+# parametrised model: 5 bar stiffnesses, 8 lumped masses, 5 bar dashpots. Forces at u3
+# (x of node 3) and v2 (y of node 2), accelerations at all 8 DOFs; the test starts at rest.
+TRUSS_B = np.eye(8)[:, [4, 3]]
+TRUSS_M, TRUSS_DT = 64, 1.0
+TRUSS_TS = jnp.arange(TRUSS_M) * TRUSS_DT
+TRUSS_T = TRUSS_M * TRUSS_DT
+TRUSS_SIGMA = 1e-3 * np.ones(8)
+TRUSS_CRITERION = jv.AOptimal("parameters")
+
+
+def _truss_criterion(model, exc):
+    return float(
+        jv.excitation_criterion(
+            model,
+            exc,
+            TRUSS_TS,
+            noise=TRUSS_SIGMA,
+            criterion=TRUSS_CRITERION,
+            constraint=jv.ForceRMS(1.0),
+            initial_state="known",
+        )
+    )
+
+
+def _truss_standard():
+    fam = jv.MultisineFamily(2 * jnp.pi * jnp.arange(1, 13) / TRUSS_T, channels=2)
+    return {
+        "bang-bang 0.2 rad/s": jv.BangBang([1.0, 1.0], 0.2, [0.0, 1.0]),
+        "bang-bang 0.6, 0.7 rad/s": jv.BangBang([1.0, 1.0], [0.6, 0.7]),
+        "swept sine 0.05-1.2 rad/s": jv.SweptSine([1.0, 1.0], 0.05, 1.2, TRUSS_T, [0.0, 1.0]),
+        "random": np.asarray(jax.random.normal(jax.random.key(7), (TRUSS_M, 2))),
+        "Schroeder multisine": fam.excitation(fam.schroeder()),
+    }
+
+
+@pytest.fixture(scope="module")
+def truss_design():
+    truss = jv.parametrised_truss(B=TRUSS_B)
+    fam = jv.MultisineFamily(2 * jnp.pi * jnp.arange(1, 13) / TRUSS_T, channels=2)
+    design = jv.design_excitation(
+        truss,
+        TRUSS_TS,
+        fam,
+        noise=TRUSS_SIGMA,
+        criterion=TRUSS_CRITERION,
+        constraint=jv.ForceRMS(1.0),
+        initial_state="known",
+        starts=1,
+        key=jax.random.key(0),
+        init=fam.schroeder(),
+        max_steps=30,
+    )
+    return truss, design
+
+
+def test_truss_parameter_criterion_is_the_summed_relative_bound(truss_design):
+    """A-optimal on the physical parameters = sum of (std / nominal)^2 of cramer_rao, and
+    finite although three eigenvalues are zero and three coincide (no eigen-derivatives)."""
+    truss, _ = truss_design
+    exc = _truss_standard()["Schroeder multisine"]
+    u = exc.sample(TRUSS_TS + TRUSS_DT / 2)
+    u = u * jv.ForceRMS(1.0).scale(u)[None, :]
+    std = jax.jit(
+        lambda u: jv.cramer_rao(truss, u, TRUSS_TS, noise=TRUSS_SIGMA, initial_state="known").std
+    )(u)
+    expect = np.sum((np.asarray(std[:18]) / np.asarray(truss.theta)) ** 2)
+    assert np.isfinite(expect) and expect > 0
+    assert _truss_criterion(truss, exc) == pytest.approx(float(expect), rel=1e-9)
+    with pytest.raises(ValueError, match="'parameters' needs a parametrised model"):
+        jv.excitation_criterion(_chain(), exc, TS, noise=SIGMA, criterion=jv.AOptimal("parameters"))
+
+
+def test_truss_design_beats_the_standard_excitations(truss_design):
+    truss, design = truss_design
+    u = design.excitation.sample(TRUSS_TS + TRUSS_DT / 2)
+    np.testing.assert_allclose(np.sqrt(np.mean(np.asarray(u) ** 2, axis=0)), 1.0, rtol=1e-12)
+    assert _truss_criterion(truss, design.excitation) == pytest.approx(
+        float(design.value), rel=1e-9
+    )
+    for name, exc in _truss_standard().items():
+        assert float(design.value) < 0.5 * _truss_criterion(truss, exc), name
+
+
+@pytest.mark.slow  # 3 x 16 OutputError fits in one compiled vmap: ~60 s on the loaded machine
+def test_truss_monte_carlo_confirms_the_bound_ordering(truss_design):
+    """OutputError on the parametrised truss from noisy accelerations: the summed squared
+    relative parameter errors follow the bound's ordering (designed < Schroeder, random)
+    beyond the Monte Carlo standard errors, each near its bound."""
+    truss, design = truss_design
+    model = truss.model(jnp.asarray(truss.theta))
+    theta0 = jnp.asarray(truss.theta)
+    std = _truss_standard()
+    rms = jv.ForceRMS(1.0)
+    names = ("designed", "Schroeder multisine", "random")
+    us = []
+    for name in names:
+        exc = design.excitation if name == "designed" else std[name]
+        u = jnp.asarray(exc.sample(TRUSS_TS + TRUSS_DT / 2) if hasattr(exc, "sample") else exc)
+        us.append(u * rms.scale(u)[None, :])
+    us = jnp.stack(us)
+    bound = [_truss_criterion(truss, u) for u in us]
+    trials = 16
+    keys = jax.random.split(jax.random.key(11), trials)
+    sigma = jnp.asarray(TRUSS_SIGMA)
+
+    @jax.jit
+    @jax.vmap
+    def per_excitation(u):
+        clean = jv.simulate(
+            model,
+            jv.Sampled(TRUSS_TS, u, interpolation="zoh"),
+            TRUSS_TS,
+            simulator=jv.ZeroOrderHold(),
+        )
+
+        @jax.vmap
+        def trial(key):
+            a = clean.a + sigma[None, :] * jax.random.normal(key, clean.a.shape)
+            rec = jv.TimeRecord(TRUSS_TS, a=a, f=u, B=TRUSS_B)
+            ident = jv.OutputError(structure=truss, noise=TRUSS_SIGMA, initial_state="zero")
+            sol = jv.identify(rec, ident, throw=False)
+            err = jnp.sum((sol.uncertainty.theta / theta0 - 1) ** 2)
+            return sol.result._value, err
+
+        return trial(keys)
+
+    codes, sq = per_excitation(us)
+    assert np.all(np.asarray(codes) == 0)
+    sq = np.asarray(sq)
+    mc, se = sq.mean(axis=1), sq.std(axis=1, ddof=1) / np.sqrt(trials)
+    for i, name in enumerate(names):
+        assert abs(mc[i] - bound[i]) < 3 * se[i] + 0.3 * bound[i], (name, mc, se, bound)
+    for i in (1, 2):
+        assert mc[i] - mc[0] > 2 * np.hypot(se[i], se[0]), (names[i], mc, se)

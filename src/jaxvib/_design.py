@@ -215,7 +215,9 @@ class BangBangFamily(AbstractExcitationFamily):
         strictly inside `band`) and `phases` (default zeros): e.g. a paper-style start."""
         w = jnp.broadcast_to(jnp.asarray(omega, dtype=jnp.float64), (self.channels,))
         if not np.all((np.asarray(w) > self.low) & (np.asarray(w) < self.high)):
-            raise ValueError(f"`omega` must lie strictly inside the band ({self.low}, {self.high}).")
+            raise ValueError(
+                f"`omega` must lie strictly inside the band ({self.low}, {self.high})."
+            )
         x = (w - self.low) / (self.high - self.low)
         ph = jnp.zeros(self.channels) if phases is None else jnp.asarray(phases, jnp.float64)
         return {"omegas": jnp.log(x / (1 - x)), "phases": jnp.broadcast_to(ph, (self.channels,))}
