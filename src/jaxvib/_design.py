@@ -333,8 +333,35 @@ class DOptimal(AbstractCriterion):
 class AOptimal(AbstractCriterion):
     r"""$\mathrm{tr}\,\Sigma_q$: the sum of the squared relative bound standard errors of
     `quantities` (any of `"frequencies"`, `"damping_ratios"` (per mode, relative to the
-    prior value) and the estimated matrices, e.g. `"MinvK"` or `"K"` (each entry's standard
-    error relative to the matrix's Frobenius norm))."""
+    prior value), the estimated matrices, e.g. `"MinvK"` or `"K"` (each entry's standard
+    error relative to the matrix's Frobenius norm), and for a parametrised model
+    `"parameters"` (each physical parameter's standard error relative to its nominal
+    value)).
+
+    **Structures with rigid-body modes or repeated frequencies** (the paper's free-free
+    truss: three zero eigenvalues and the triple mode at 0.8485 rad/s). The modal
+    quantities are ill-posed there: a rigid-body mode has no damping ratio and a zero
+    frequency to be relative to, and inside a repeated eigenvalue the individual
+    eigenvalues are not differentiable functions of the parameters (only their mean is),
+    so the A- and E-criteria on `"frequencies"`/`"damping_ratios"` are undefined, and a
+    D-criterion over a state-space structure with estimated initial states meets the
+    directions that accelerations cannot see (a rigid-body displacement or velocity at
+    t = 0 produces no acceleration). Use `AOptimal("parameters")` on a parametrised model instead (e.g.
+    [`jaxvib.parametrised_truss`][]: bar stiffnesses, lumped masses, bar dashpots): it
+    bounds the physical parameters, depends on no eigen-derivative, and stays finite
+    through the rigid-body zeros and the repeated mode. The rigid-body motion must be
+    excited for the masses to be identified: each rigid-body mode $\phi$ (with
+    $K\phi = C\phi = 0$) responds to the force at every frequency with the modal
+    acceleration $\phi^T B f / \phi^T M \phi$, so with accelerometers it needs a net force
+    and moment from the force locations, not a low-frequency band; the stiffnesses and
+    dashpots need the elastic response. Which frequencies and channels carry the force is
+    the design's answer (notebook `10_excitation_design`): for the truss it puts the force
+    around and between the elastic modes (nonresonant frequencies identify as well, as the
+    paper found) and almost none below the first elastic mode. Use
+    `initial_state="known"` (a test from rest, as `OutputError(initial_state="zero")`
+    estimates), so that the unobservable rigid-body initial state is not a nuisance
+    parameter of a singular Fisher information.
+    """
 
     quantities: tuple[str, ...] = eqx.field(static=True)
     positive: ClassVar[bool] = True
