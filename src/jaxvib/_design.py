@@ -177,8 +177,9 @@ class BangBangFamily(AbstractExcitationFamily):
     constant in $\omega_c, \phi_c$ (zero gradient almost everywhere). The gradient is taken
     through the smooth relaxation $a_c \tanh(\beta \sin(\omega_c t + \phi_c))$ (`excitation`),
     which is within $1-\tanh(\beta s)$ of the hard force where $|\sin| \ge s$ (with the default
-    $\beta = 10$: to 1e-4 wherever $|\sin| \ge 0.5$, the force deviating only in the ~10% of
-    the time around each switch); the hard [`jaxvib.BangBang`][] (`applied`) is what the
+    $\beta = 10$: to 1e-4 wherever $|\sin| \ge 0.5$, two thirds of the time, and to 1% wherever
+    $|\sin| \ge 0.27$, 83% of the time; the rest is the smooth ramp through each switch,
+    where the gradient comes from); the hard [`jaxvib.BangBang`][] (`applied`) is what the
     design returns, scores and Monte Carlo studies simulate. Every held sample of a
     bang-bang is $\pm a_c$, so its RMS equals its peak: the crest factor is 1, the lowest of
     any excitation.
