@@ -296,6 +296,7 @@ def test_bang_bang_family_gradient_matches_finite_differences():
         assert abs(float(fd)) > 0
 
 
+@pytest.mark.slow  # one design compiled: 53 s on the loaded 2-core machine
 def test_designed_bang_bang_beats_the_plain_bang_bang():
     """Switching frequency and phase designed (starts vmapped, one start at the plain
     1 rad/s square wave): the hard bang-bang it returns has 1 N RMS (= its peak) and a lower
