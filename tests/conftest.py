@@ -17,9 +17,6 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # each a real defect or a test that the merged behaviour outgrew, listed here so that they
 # stay visible (non-strict xfail: a fix shows up as XPASS). See the closing note.
 KNOWN_GAPS = {
-    "tests/test_reproducers.py::test_invalid_meta_json_is_rewritten_and_chunks_reused": (
-        "monkeypatches _monte_carlo.run_chunk, which the block engine of issue 15 replaced"
-    ),
     "tests/test_reproducers.py::test_too_many_modes_are_flagged_spurious": (
         "issue 13's fit_damped_modes drops unresolved modes and refits, so asking for too "
         "many modes now returns the resolved ones instead of RESULTS.spurious_modes"

@@ -214,14 +214,26 @@ def test_missing_meta_does_not_resume_another_studys_chunks(tmp_path):
 def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monkeypatch):
     _mc(tmp_path)
     (tmp_path / "meta.json").write_text("{not json")
-    calls = []
-    from jaxvib._study import _monte_carlo
+    # Count the trials the block engine (issue 15) computes and the chunks the store writes.
+    from jaxvib._study import _store, _trials
 
-    real = _monte_carlo.run_chunk
-    monkeypatch.setattr(_monte_carlo, "run_chunk", lambda *a: calls.append(1) or real(*a))
+    runs, saves = [], []
+    real_run, real_save = _trials.Runner.run, _store.ChunkStore.save
+    monkeypatch.setattr(
+        _trials.Runner, "run", lambda self, start, n: runs.append((start, n)) or real_run(self, start, n)
+    )
+    monkeypatch.setattr(
+        _store.ChunkStore, "save", lambda self, i, *a: saves.append(i) or real_save(self, i, *a)
+    )
     with pytest.warns(jv.StoreWarning, match="meta.json"):
         res = _mc(tmp_path)
-    assert calls == []  # every chunk carries its own hash: all reused
+    assert runs == [] and saves == []  # every chunk carries its own hash: all reused
+    assert res.stats["chunks_loaded"] == 3 and res.complete
+    _assert_same(res, fresh)
+    # The counters do see a recomputation: a chunk removed is run and written again.
+    (tmp_path / "chunk_000002.npz").unlink()
+    res = _mc(tmp_path)
+    assert runs == [(8, 4)] and saves == [2] and res.stats["chunks_loaded"] == 2
     _assert_same(res, fresh)
 
 
