@@ -17,17 +17,6 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 # each a real defect or a test that the merged behaviour outgrew, listed here so that they
 # stay visible (non-strict xfail: a fix shows up as XPASS). See the closing note.
 KNOWN_GAPS = {
-    "tests/test_reproducers.py::test_too_many_modes_are_flagged_spurious": (
-        "issue 13's fit_damped_modes drops unresolved modes and refits, so asking for too "
-        "many modes now returns the resolved ones instead of RESULTS.spurious_modes"
-    ),
-    "tests/test_reproducers.py::test_data_at_extreme_scales_identify_not_unexcited": (
-        "the noise-floor diagnosis of issue 12 forms Gram matrices, which overflow for data "
-        "scaled by 1e155 (the least-squares core itself is overflow-safe)"
-    ),
-    "tests/test_vocabulary.py::test_modal_results_have_result_stats_and_throw": (
-        "era on this test's record now reports RESULTS.no_modes (issue 18's check)"
-    ),
 }
 
 
@@ -37,6 +26,4 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         for prefix, reason in KNOWN_GAPS.items():
             if item.nodeid == prefix or item.nodeid.startswith(prefix + "["):
-                if prefix.endswith("unexcited") and "1e+155" not in item.nodeid:
-                    continue
                 item.add_marker(pytest.mark.xfail(reason=reason, strict=False))

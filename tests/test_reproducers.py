@@ -537,13 +537,40 @@ def test_era_and_fit_still_find_real_modes(noise):
 
 @pytest.mark.parametrize("n_modes", [3, 6])
 def test_too_many_modes_are_flagged_spurious(n_modes):
-    _, rec = _free_2dof()
-    sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=False)
+    # Contract (issue 13 item 5, issue 18 reproducer 9): with the automatic start, asking
+    # for more modes than the data hold returns only the modes the data resolve, the true
+    # ones, with `stats["dropped"]` counting the others; where no refit can run (a given
+    # start, or under jit) the extra modes give RESULTS.spurious_modes. Never is a mode
+    # that carries no signal part of a successful result.
+    import jax
+    import jax.numpy as jnp
+
+    m, rec = _free_2dof()
+    lam = np.asarray(m.eigenvalues())
+    true_w = np.sort(np.abs(lam.imag))[::2]
+    for throw in (False, True):
+        sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=throw)
+        assert sol.result == jv.RESULTS.successful
+        np.testing.assert_allclose(sol.value.omega, true_w, rtol=1e-8)
+        np.testing.assert_allclose(sol.value.alpha, np.sort(-lam.real)[::2], rtol=1e-8)
+        assert int(sol.stats["dropped"]) == n_modes - 2
+        assert np.all(np.asarray(sol.stats["resolved"]))
+        assert np.all(np.asarray(sol.stats["mode_contributions"]) > 1e-3)
+    # Under jit the automatic start cannot refit: the extra modes are flagged.
+    sol = jax.jit(lambda r: jv.fit_damped_modes(r, n_modes=n_modes, throw=False))(rec)
     assert sol.result == jv.RESULTS.spurious_modes
     c = np.asarray(sol.stats["mode_contributions"])
     assert np.sum(c > 1e-6) == 2  # the two real modes carry the signal
+    np.testing.assert_allclose(np.asarray(sol.value.omega)[c > 1e-6], true_w, rtol=1e-8)
+    assert not np.any(np.asarray(sol.stats["resolved"])[c <= 1e-6])
+    # A given start with a mode the data do not hold.
+    a0 = jnp.asarray(np.r_[np.sort(-lam.real)[::2], 0.1])
+    w0 = jnp.asarray(np.r_[true_w, 1.5 * n_modes])
+    sol = jv.fit_damped_modes(rec, initial=(a0, w0), throw=False)
+    assert sol.result == jv.RESULTS.spurious_modes
+    assert np.asarray(sol.stats["resolved"]).tolist() == [True, True, False]
     with pytest.raises(jv.IdentificationError, match="fewer modes"):
-        jv.fit_damped_modes(rec, n_modes=n_modes)
+        jv.fit_damped_modes(rec, initial=(a0, w0))
 
 
 @pytest.mark.parametrize("scale", [1e155, 1e-155])

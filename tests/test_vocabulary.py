@@ -106,10 +106,19 @@ def test_modal_results_have_result_stats_and_throw(free):
     assert peaks.stats["prominence"].shape == (2,)
     with pytest.warns(DeprecationWarning, match="value.omega"):
         np.testing.assert_array_equal(peaks.omega, peaks.value.omega)
+    # The free response itself realizes its two modes; one NaN sample in it, or a record
+    # of NaN only, is non-finite data (not "no modes", which their NaN singular values
+    # would otherwise suggest).
     x = np.asarray(free.x).copy()
+    dt = float(free.t[1] - free.t[0])
+    good = jv.era(x, dt=dt, order=4, throw=False)
+    assert good.result == jv.RESULTS.successful
+    np.testing.assert_allclose(
+        np.sort(good.value.omega), np.sort(np.abs(np.asarray(MODEL.eigenvalues()).imag))[::2], rtol=1e-6
+    )
     x[5, 0] = np.nan
-    bad = np.nan_to_num(x, nan=0.0) * np.nan  # all NaN: nothing to realize
-    sol = jv.era(bad, dt=np.pi / 20, order=4, throw=False)
-    assert sol.result == jv.RESULTS.nonfinite_data
-    with pytest.raises(jv.IdentificationError, match="era"):
-        jv.era(bad, dt=np.pi / 20, order=4)
+    for bad in (x, x * np.nan):
+        sol = jv.era(bad, dt=dt, order=4, throw=False)
+        assert sol.result == jv.RESULTS.nonfinite_data
+        with pytest.raises(jv.IdentificationError, match="era"):
+            jv.era(bad, dt=dt, order=4)

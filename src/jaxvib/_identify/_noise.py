@@ -136,10 +136,32 @@ def _records(data) -> list:
     return list(data)
 
 
-def raw_energies(data, rows: Rows, noise) -> jax.Array:
+def data_scale(rows: Rows) -> jax.Array:
+    """A power of two near the largest |entry| of x, v, a, f (1 when that is 0 or not
+    finite). Dividing every raw channel by it is exact (barring underflow), leaves the
+    estimate of the homogeneous Eq. (2) unchanged and keeps every Gram matrix of the
+    noise-floor diagnosis finite: data scaled by 1e155 square to inf, by 1e-155 to
+    subnormals."""
+    big = jnp.zeros(())
+    for q in _RAW:
+        val = getattr(rows, q)
+        if val is not None and val.size:
+            big = jnp.maximum(big, jnp.max(jnp.where(jnp.isfinite(val), jnp.abs(val), 0.0)))
+    ok = (big > 0) & jnp.isfinite(big)
+    _, e = jnp.frexp(jnp.where(ok, big, 1.0))
+    return jnp.where(ok, jnp.ldexp(jnp.ones(()), e), 1.0)
+
+
+def _scaled(rows: Rows, s) -> Rows:
+    parts = {q: None if getattr(rows, q) is None else getattr(rows, q) / s for q in _RAW}
+    return Rows(**parts, B=rows.B, w=rows.w, steady=rows.steady)
+
+
+def raw_energies(data, rows: Rows, noise, scale=1.0) -> jax.Array:
     """Expected noise energy sum_i w_i sigma_k^2 of each raw channel k of [x v a f] (absent
     quantities left out), summed over the records; for `EstimatedNoise` (and plain least
-    squares) the energy at relative level lambda = 1, i.e. sum_i w_i q_k^2."""
+    squares) the energy at relative level lambda = 1, i.e. sum_i w_i q_k^2. `rows` and the
+    energies are of the data divided by `scale` (`data` itself is not scaled)."""
     recs = _records(data)
     on = ("x", "v", "a") if noise is None else noise.on
     if isinstance(noise, GaussianNoise) and any(isinstance(r, SteadyStateRecord) for r in recs):
@@ -158,13 +180,15 @@ def raw_energies(data, rows: Rows, noise) -> jax.Array:
             tot = 0.0
             for rec in recs:
                 r1 = as_rows(rec)
-                val, w = getattr(r1, q), r1.w
+                val, w = getattr(r1, q) / scale, r1.w
                 if noise.relative is not None:
                     rel2 = jnp.asarray(noise.relative, jnp.float64) ** 2
                     # sigma^2 = rel^2 RMS_clean^2 and RMS_noisy^2 = (1 + rel^2) RMS_clean^2.
                     tot = tot + rel2 / (1 + rel2) * jnp.sum(w[:, None] * val**2, axis=0)
                 else:
-                    sig = jnp.broadcast_to(jnp.asarray(noise.absolute, jnp.float64), val.shape[1:])
+                    sig = jnp.broadcast_to(
+                        jnp.asarray(noise.absolute, jnp.float64) / scale, val.shape[1:]
+                    )
                     tot = tot + jnp.sum(w) * sig**2
             parts.append(tot)
         else:
@@ -222,8 +246,15 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     samples, finiteness), which take precedence."""
     noise = identifier.noise
     checks = identifier.checks
+    # Everything below is computed on the data divided by a power of two near their
+    # largest entry (Gram matrices of data at 1e155 would overflow); P, relative
+    # residuals, singular values of the column-scaled regressor, ratios and the
+    # covariance of P do not depend on it; column norms and noise standard deviations
+    # are scaled back.
+    s_data = data_scale(rows)
+    rows = _scaled(rows, s_data)
     Z, U, w, _ = regression(rows)
-    energies = raw_energies(data, rows, noise)
+    energies = raw_energies(data, rows, noise, s_data)
     N = augmented_noise(regression, rows, energies)
     known = isinstance(noise, GaussianNoise)
     sol = _lstsq.solve_noisy(
@@ -294,7 +325,8 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     # simulation error stay below).
     biased = jnp.asarray(False) if noise is not None else level > 1e-7
     c_dof = jnp.maximum(jnp.sum(w) - Z.shape[1], 1.0)
-    stats["_noise_std"] = jnp.sqrt(jnp.diag(sol.residual_gram) / c_dof)
+    stats["_noise_std"] = jnp.sqrt(jnp.diag(sol.residual_gram) / c_dof) * s_data
+    lst = eqx.tree_at(lambda q: q.column_norms, lst, lst.column_norms * s_data)
     return lst, NoisyFit(P=lst.P, result=res, stats=stats, covariance=cov, biased=biased)
 
 

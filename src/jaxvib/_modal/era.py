@@ -196,8 +196,9 @@ def era(
     if record is not None:
         ok = ok & jnp.isfinite(stats["residual_norm"])
     result = RESULTS.where(ok, RESULTS.successful, RESULTS.realization_failed)
-    result = RESULTS.where(jnp.all(jnp.isfinite(Y)), result, RESULTS.nonfinite_data)
     # No signal (zero singular values) or no clear signal subspace (automatic order).
     result = RESULTS.where((s[0] > 0) & clear, result, RESULTS.no_modes)
+    # Non-finite data first: their singular values are NaN, which is not "no modes".
+    result = RESULTS.where(jnp.all(jnp.isfinite(Y)), result, RESULTS.nonfinite_data)
     sol = ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
     return raise_if_failed(sol, "era") if throw else sol

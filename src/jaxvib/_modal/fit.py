@@ -123,8 +123,10 @@ def fit_damped_modes(
     modes merged into a dependent basis), `stats` (`iterations`, `residual_norm`,
     `basis_pivot_ratio`, `alpha_std` and `omega_std`: first-order standard errors from the
     variable-projection Jacobian, `resolved`: per-mode quality flag, True when both
-    standard errors are below 5 % of |lambda|, alpha > 0 and at least half a cycle fits
-    in the record).
+    standard errors are below 5 % of |lambda|, alpha > 0, at least half a cycle fits
+    in the record and the mode is not spurious), `mode_contributions`, and with the
+    automatic start `dropped`. `RESULTS.spurious_modes` when a returned mode carries less
+    than 1e-6 of the signal or decays within one sample (a given start, or under jit).
 
     **Resolvable modes only.** With the automatic start (`initial` None or `"era"`, outside
     jit) the modes that do not resolve are dropped and the rest refitted (when the fit
@@ -172,7 +174,9 @@ def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped):
     a0, w0 = np.asarray(alpha0), np.asarray(omega0)
     while True:
         flags = np.asarray(sol.stats["resolved"])
-        ok = bool(sol.result == RESULTS.successful)
+        # A fit that converged with some modes carrying no signal (spurious_modes) keeps
+        # its resolved modes like a successful one.
+        ok = bool((sol.result == RESULTS.successful) | (sol.result == RESULTS.spurious_modes))
         if ok and flags.all():
             break
         if ok and flags.any():
@@ -278,6 +282,6 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         "mode_contributions": contrib,
         "alpha_std": a_std,
         "omega_std": w_std,
-        "resolved": resolved & ok,
+        "resolved": resolved & ok & ~spurious,
     }
     return ModalFit(value=DampedModes(alpha, omega, C, S), result=result, stats=stats)
