@@ -484,6 +484,89 @@ def test_long_symmetric_record_never_holds_the_whole_design(monkeypatch):
     assert np.linalg.norm(np.asarray(sol.model.K) - K) <= 1e-10 * np.linalg.norm(K)
 
 
+def _dense_and_blocked(monkeypatch):
+    """Two jitted `ident.fit(rec)`: on the direct path, and on the blocked path (switched
+    on at any size, 128-sample blocks: several blocks, the last padded). Settings that are
+    array leaves (FitChecks thresholds) do not recompile."""
+    import equinox as eqx
+
+    from jaxvib import _lstsq
+
+    dense_fn = eqx.filter_jit(lambda ident, r: ident.fit(r))
+    blocked_fn = eqx.filter_jit(lambda ident, r: ident.fit(r))
+
+    def run(rec, ident):
+        dense = dense_fn(ident, rec)
+        with monkeypatch.context() as mp:
+            mp.setattr(_lstsq, "BLOCKED_ABOVE", 1)
+            mp.setattr(_lstsq, "BLOCK_ROWS", 128)
+            blocked = blocked_fn(ident, rec)  # traced (once per structure) on this path
+        return dense, blocked
+
+    return run
+
+
+@pytest.mark.slow
+def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
+    # The blocked symmetric path gives the same result code and statistics as the direct
+    # one (noise floor, consistency, streamed whiteness), so the code does not depend on
+    # the record length. Note: the reproducer-1 situation (one force on 3 DOFs, 1e-8
+    # relative noise) is identifiable with symmetric matrices (the symmetric design has
+    # full rank on exact data), so it must stay successful and accurate; with the noise
+    # floor tightened it is poorly_determined on both paths. Non-success cases: a DOF that
+    # is decoupled and undriven with its 1e-8 absolute sensor noise stated
+    # (noise_dominated), a symmetric model of a circulatory system, and shuffled v
+    # (whiteness).
+    import jax
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ts = jnp.linspace(0, 60, 601)
+    freqs = jnp.array([0.3, 0.9, 1.7])
+    ph = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (3, 3)))
+    noise = jv.GaussianNoise(absolute=1e-8)
+    Kd = np.array([[3.0, -1, 0], [-1, 2, 0], [0, 0, 1.5]])
+    m_d = jv.StructuralModel(M, 0.02 * Kd, Kd, B=np.eye(3)[:, :2])
+    unexcited = noise(
+        jv.simulate(m_d, jv.Multisine(jnp.ones((2, 3)), freqs, ph[:2]), ts), key=jax.random.key(0)
+    )
+    Kc = K + np.array([[0, 0.3, 0], [-0.3, 0, 0], [0, 0, 0]])
+    m_c = jv.StructuralModel(M, 0.05 * K, Kc, B=np.eye(3), symmetric=False)
+    circulatory = jv.simulate(m_c, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
+    m_3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
+    r3 = jv.simulate(m_3, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
+    perm = np.random.default_rng(3).permutation(ts.shape[0])
+    shuffled = jv.TimeRecord(t=r3.t, x=r3.x, v=r3.v[perm], a=r3.a, f=r3.f, B=r3.B)
+    m_1 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, :1])
+    one_force = jv.GaussianNoise(relative=1e-8)(
+        jv.simulate(m_1, jv.Multisine(jnp.ones((1, 3)), freqs), ts), key=jax.random.key(0)
+    )
+    strict = jv.FitChecks(max_relative_std=1e-10)
+    cases = [
+        (unexcited, jv.ConfigurationSpace(symmetric=True, noise=noise), "noise_dominated"),
+        (circulatory, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
+        (shuffled, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
+        (one_force, jv.ConfigurationSpace(symmetric=True, checks=strict), "poorly_determined"),
+        (one_force, jv.ConfigurationSpace(symmetric=True), "successful"),
+    ]
+    run = _dense_and_blocked(monkeypatch)
+    for rec, ident, want in cases:
+        dense, blocked = run(rec, ident)
+        assert dense.result == getattr(jv.RESULTS, want), want
+        assert blocked.result == dense.result, want
+        for k in ("relative_residual", "relative_std", "noise_to_signal", "autocorrelation"):
+            np.testing.assert_allclose(blocked.stats[k], dense.stats[k], rtol=1e-6, err_msg=k)
+        assert int(blocked.stats["statistical_rank"]) == int(dense.stats["statistical_rank"])
+        if want in ("noise_dominated",):
+            continue  # the estimate there is noise (K[3,3] of the undriven DOF)
+        np.testing.assert_allclose(blocked.model.K, dense.model.K, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            blocked.uncertainty.std, dense.uncertainty.std, rtol=1e-6, atol=1e-300
+        )
+    assert np.linalg.norm(blocked.model.K - K) <= 1e-6 * np.linalg.norm(K)  # one force
+
+
 def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
     m = 2_000_000
     t = np.arange(m) * 1e-3

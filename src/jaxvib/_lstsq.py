@@ -168,21 +168,10 @@ BLOCKED_ABOVE = 2**24
 BLOCK_ROWS = 4096
 
 
-def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None = None):
-    r"""`solve` for a regressor too large to hold: built and reduced block by block.
-
-    `arrays` is a tuple of row-aligned (m, k) arrays and `w` (m,) the row weights;
-    `make(*chunks, w_chunk) -> (Z_b, U_b, w_b)` builds the regression rows of one block of
-    `block` samples (padding rows carry zero weight). Two `lax.scan` passes: the column
-    norms (for the same equilibration as `solve`), then a streaming QR that keeps only the
-    (p + c) x (p + c) triangle $R$ of $[Z_s\ U]$, updated by the QR of $[R; \text{block}]$
-    (the same triangle as one QR of all rows, up to signs). The residual comes from the
-    triangle too: $\|Z_s P_s - U\|^2 = \|R_{11} P_s - R_{12}\|^2 + \|R_{22}\|^2$. Memory is
-    O(block x p + p^2), independent of m.
-    """
-    import jax
-
-    rcond = DEFAULT_RCOND if rcond is None else rcond
+def _blocked_triangle(make, arrays, w, block):
+    """The streaming part of `solve_blocked`: the column norms of Z, the triangle R of the
+    column-scaled [Z_s U], ||U|| (overflow-safe, as big * sqrt(ssq)), the total row
+    weight, and `(xs, rows)` to stream the blocks again."""
     block = BLOCK_ROWS if block is None else block
     m = w.shape[0]
     nb = -(-m // block)
@@ -198,9 +187,9 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
         chunks, wc = x
         Z, U, wr = make(*chunks, wc)
         sw = jnp.sqrt(wr)[:, None]
-        return Z * sw, U * sw
+        return Z * sw, U * sw, wr
 
-    Z0, U0 = jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))
+    Z0, U0, _ = jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))
     p, c = Z0.shape[1], U0.shape[1]
 
     def update(big, ssq, X, axis):
@@ -212,20 +201,43 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
         return nb, ssq
 
     def norms_step(acc, x):
-        Z, U = rows(x)
-        return (*update(acc[0], acc[1], Z, 0), *update(acc[2], acc[3], U, None)), None
+        Z, U, wr = rows(x)
+        return (
+            *update(acc[0], acc[1], Z, 0),
+            *update(acc[2], acc[3], U, None),
+            acc[4] + jnp.sum(wr),
+        ), None
 
-    zero = (jnp.zeros(p), jnp.zeros(p), jnp.zeros(()), jnp.zeros(()))
-    (zb, zs, ub, us), _ = jax.lax.scan(norms_step, zero, xs)
+    zero = (jnp.zeros(p), jnp.zeros(p), jnp.zeros(()), jnp.zeros(()), jnp.zeros(()))
+    (zb, zs, ub, us, wsum), _ = jax.lax.scan(norms_step, zero, xs)
     norms = zb * jnp.sqrt(zs)
     scale = jnp.where(norms > 0, norms, 1.0)
 
     def qr_step(R, x):
-        Z, U = rows(x)
+        Z, U, _ = rows(x)
         A = jnp.concatenate([Z / scale[None, :], U], axis=1)
         return _linalg.qr_r(jnp.concatenate([R, A], axis=0)), None
 
     R, _ = jax.lax.scan(qr_step, jnp.zeros((p + c, p + c)), xs)
+    return R, norms, (ub, us), wsum, (xs, rows)
+
+
+def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None = None):
+    r"""`solve` for a regressor too large to hold: built and reduced block by block.
+
+    `arrays` is a tuple of row-aligned (m, k) arrays and `w` (m,) the row weights;
+    `make(*chunks, w_chunk) -> (Z_b, U_b, w_b)` builds the regression rows of one block of
+    `block` samples (padding rows carry zero weight). Two `lax.scan` passes: the column
+    norms (for the same equilibration as `solve`), then a streaming QR that keeps only the
+    (p + c) x (p + c) triangle $R$ of $[Z_s\ U]$, updated by the QR of $[R; \text{block}]$
+    (the same triangle as one QR of all rows, up to signs). The residual comes from the
+    triangle too: $\|Z_s P_s - U\|^2 = \|R_{11} P_s - R_{12}\|^2 + \|R_{22}\|^2$. Memory is
+    O(block x p + p^2), independent of m.
+    """
+    rcond = DEFAULT_RCOND if rcond is None else rcond
+    R, norms, (ub, us), _, _ = _blocked_triangle(make, arrays, w, block)
+    p = norms.shape[0]
+    scale = jnp.where(norms > 0, norms, 1.0)
     R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
     Ur, s, Vt = _linalg.svd(R11)
     tol = rcond * s[0]
@@ -242,6 +254,8 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
         residual_norm=resid,
         column_norms=norms,
     )
+
+
 # --- Least squares under noise: compensation, noise floor, covariance --------------------
 
 BISECTION_STEPS = 80
@@ -264,8 +278,12 @@ class NoisySolution(eqx.Module):
     covariance_scaled: Float[Array, "pc pc"]
     relative_std: Float[Array, " c"]
     direction_std: Float[Array, " p"]
-    compensated_residual: Float[Array, "m c"]
+    compensated_residual: Float[Array, "m c"] | None
     compensated: bool = eqx.field(static=True)
+    # Sum of the row weights; the residual whiteness when it was computed while streaming
+    # (`solve_noisy_blocked`, which holds no m x c residual).
+    total_weight: Float[Array, ""] | None = None
+    autocorrelation: Float[Array, ""] | None = None
 
 
 def solve_noisy(
@@ -311,6 +329,102 @@ def solve_noisy(
         R11 = jnp.concatenate([Zs, jnp.zeros((p - m, p))])
         R12 = jnp.concatenate([Uw, jnp.zeros((p - m, c))])
         R22 = jnp.zeros((1, c))
+
+    def gram(P):
+        r = Uw - Zs @ P
+        return r.T @ r
+
+    out = _noisy_core(
+        R11,
+        R12,
+        R22,
+        norms,
+        jnp.trace(Uw.T @ Uw),
+        jnp.sum(w),
+        noise,
+        gram,
+        compensate=compensate,
+        estimate=estimate,
+        rcond=rcond,
+    )
+    Ps_c = out.pop("_Ps_c")
+    return NoisySolution(
+        **out, compensated_residual=Uw - Zs @ Ps_c, total_weight=jnp.sum(w)
+    )
+
+
+def solve_noisy_blocked(
+    make,
+    arrays,
+    w: Float[Array, " m"],
+    noise: Float[Array, "q q"],
+    *,
+    compensate: bool,
+    estimate: bool,
+    rcond: float | None = None,
+    block: int | None = None,
+    lags: int = 0,
+) -> NoisySolution:
+    r"""`solve_noisy` for a regressor too large to hold (`make`, `arrays`, `w`, `block` as in
+    `solve_blocked`): everything `solve_noisy` derives from the triangle of $[Z_s\ U]$ and
+    the residual Gram matrices ($\|R [P; -I]\|^2$) comes from the streamed triangle; with
+    `lags` > 0 a third pass streams the compensated residual (the `make` rows of one
+    sample, e.g. the n rows of a symmetric design, side by side, as in `solve_noisy`'s
+    reshape) and accumulates its autocorrelation over lags 1..`lags`, carrying the last
+    `lags` rows from block to block. Memory O(block x p + p^2), independent of m;
+    `compensated_residual` is None and `autocorrelation` holds the largest |normalized
+    autocorrelation|."""
+    rcond = DEFAULT_RCOND if rcond is None else rcond
+    R, norms, (ub, us), wsum, (xs, rows) = _blocked_triangle(make, arrays, w, block)
+    p = norms.shape[0]
+    c = R.shape[0] - p
+    R11, R12, R22 = R[:p, :p], R[:p, p:], R[p:, p:]
+
+    def gram(P):
+        top = R11 @ P - R12
+        return top.T @ top + R22.T @ R22
+
+    Guu = (ub * ub) * us  # tr(U^T W U) = ||U||^2 (the noisy fit is on scaled data)
+    out = _noisy_core(
+        R11, R12, R22, norms, Guu, wsum, noise, gram,
+        compensate=compensate, estimate=estimate, rcond=rcond,
+    )
+    Ps_c = out.pop("_Ps_c")
+    ac = None
+    if lags > 0:
+        scale = jnp.where(norms > 0, norms, 1.0)
+        nblk = xs[1].shape[1]
+        k = (jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))[0].shape[0]
+             // nblk) * c
+        n_lags = min(lags, w.shape[0] - 1)
+
+        def ac_step(acc, x):
+            tail, e, S = acc
+            Z, U, _ = rows(x)
+            r = (U - (Z / scale[None, :]) @ Ps_c).reshape(nblk, k)
+            ext = jnp.concatenate([tail, r])
+            S = S + jnp.stack(
+                [jnp.sum(r * ext[n_lags - j : n_lags - j + nblk], axis=0) for j in range(1, n_lags + 1)]
+            )
+            return (ext[nblk:], e + jnp.sum(r**2, axis=0), S), None
+
+        init = (jnp.zeros((n_lags, k)), jnp.zeros(k), jnp.zeros((n_lags, k)))
+        (_, e, S), _ = jax.lax.scan(ac_step, init, xs)
+        big = e > 1e-6 * jnp.max(e)
+        rho = jnp.abs(S) / jnp.where(big, e, 1.0)[None, :]
+        ac = jnp.max(jnp.where(big[None, :], rho, 0.0)) if n_lags > 0 else jnp.zeros(())
+    return NoisySolution(
+        **out, compensated_residual=None, total_weight=wsum, autocorrelation=ac
+    )
+
+
+def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, estimate, rcond):
+    """`solve_noisy` from the triangle [R11 R12; 0 R22] of the column-scaled [Z_s U]
+    (column norms `norms` of Z), tr(U^T W U) `Guu`, the total weight `wsum` and `gram(P)`,
+    the residual Gram matrix (U - Z_s P)^T W (U - Z_s P) of a scaled solution P."""
+    p, c = R12.shape
+    scale = jnp.where(norms > 0, norms, 1.0)
+
     Ur, s, Vt = _linalg.svd(R11)
     # Directions below the rank threshold are left out (the rank code reports them).
     keep = s > rcond * s[0]
@@ -323,7 +437,6 @@ def solve_noisy(
     Lam = jnp.clip(Lam, 0.0)
     beta = X.T @ (Ur.T @ R12)  # X^T S^-1 V^T (Z_s^T W U)
     gamma = X.T @ (sinv[:, None] * (Vt @ Nzu))
-    Guu = jnp.trace(Uw.T @ Uw)
 
     ols = jnp.sum(R22**2)  # the plain residual energy, without cancellation
 
@@ -353,8 +466,8 @@ def solve_noisy(
     else:
         level = jnp.ones(())
     fractions = level * Lam
-    W = jnp.maximum(jnp.sum(w), 1.0)
-    dof = jnp.maximum(jnp.sum(w) - p, 1.0)
+    W = jnp.maximum(wsum, 1.0)
+    dof = jnp.maximum(wsum - p, 1.0)
     # The compensated estimate at this level (the estimate itself with `compensate`, else
     # only for the diagnosis: how well a consistent estimator could do with these data).
     # (I - lam H) y = S^-1 V^T (Z_s^T W U - lam N_zu) by LU, not through the eigenvectors
@@ -370,8 +483,7 @@ def solve_noisy(
     Ps_c = Vt.T @ (sinv[:, None] * y[:, :c])
     T = Vt.T * sinv[None, :]
     Gc_inv = T @ y[:, c:] @ T.T  # V S^-1 (I - lam H)^-1 S^-1 V^T
-    resid_c = Uw - Zs @ Ps_c
-    Sr_c = resid_c.T @ resid_c / dof
+    Sr_c = gram(Ps_c) / dof
     # cov(P_c, P_c') = Gc^-1 [s_cc' G + g_c g_c'^T / W] Gc^-1, g_c = N_zz P_c - N_zu,c
     # (first order, Gaussian noise, conditional on the level).
     G = Vt.T @ ((s**2)[:, None] * Vt)
@@ -391,11 +503,9 @@ def solve_noisy(
     else:
         Ps = Vt.T @ (sinv[:, None] * (Ur.T @ R12))
         T0 = Vt.T * sinv[None, :]
-        r0 = Uw - Zs @ Ps
-        cov = jnp.kron(r0.T @ r0 / dof, T0 @ T0.T)
+        cov = jnp.kron(gram(Ps) / dof, T0 @ T0.T)
     P = Ps / scale[:, None]
-    resid = Uw - Zs @ Ps
-    Rr = resid.T @ resid
+    Rr = gram(Ps)
     expected = level * (
         jnp.einsum("pc,pq,qc->", Ps_c, Nzz, Ps_c) - 2 * jnp.sum(Ps_c * Nzu) + jnp.trace(Nuu)
     )
@@ -407,7 +517,7 @@ def solve_noisy(
         residual_norm=jnp.sqrt(jnp.trace(Rr)) / jnp.where(Guu > 0, jnp.sqrt(Guu), 1.0),
         column_norms=norms,
     )
-    return NoisySolution(
+    return dict(
         lstsq=lst,
         level=level,
         noise_fractions=fractions,
@@ -416,6 +526,6 @@ def solve_noisy(
         covariance_scaled=cov,
         relative_std=rse,
         direction_std=rse_dir,
-        compensated_residual=resid_c,
         compensated=compensate,
+        _Ps_c=Ps_c,
     )

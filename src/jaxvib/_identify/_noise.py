@@ -240,10 +240,13 @@ class NoisyFit(eqx.Module):
     biased: jax.Array
 
 
-def fit(identifier, data, rows: Rows, regression, base_code):
+def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
     """The shared noisy least-squares fit: estimate, result code, stats, covariance of vec(P)
     (columns of P stacked). `base_code(lstsq_solution)` gives the exact-data codes (rank,
-    samples, finiteness), which take precedence."""
+    samples, finiteness), which take precedence. With `blocked`, a function
+    `(rows, N, compensate=, estimate=, lags=) -> NoisySolution` (e.g. through
+    `_lstsq.solve_noisy_blocked`), the regressor is never built whole (long records); the
+    checks and the result code are the same."""
     noise = identifier.noise
     checks = identifier.checks
     # Everything below is computed on the data divided by a power of two near their
@@ -253,13 +256,17 @@ def fit(identifier, data, rows: Rows, regression, base_code):
     # are scaled back.
     s_data = data_scale(rows)
     rows = _scaled(rows, s_data)
-    Z, U, w, _ = regression(rows)
     energies = raw_energies(data, rows, noise, s_data)
     N = augmented_noise(regression, rows, energies)
     known = isinstance(noise, GaussianNoise)
-    sol = _lstsq.solve_noisy(
-        Z, U, w, N, compensate=noise is not None, estimate=not known, rcond=identifier.rcond
-    )
+    lags = checks.lags if not rows.steady else 0
+    if blocked is None:
+        Z, U, w, _ = regression(rows)
+        sol = _lstsq.solve_noisy(
+            Z, U, w, N, compensate=noise is not None, estimate=not known, rcond=identifier.rcond
+        )
+    else:
+        sol = blocked(rows, N, compensate=noise is not None, estimate=not known, lags=lags)
     lst = sol.lstsq
     base_result = base_code(lst)
     keep = (
@@ -286,10 +293,13 @@ def fit(identifier, data, rows: Rows, regression, base_code):
         inconsistent = ratio > checks.max_residual_ratio
     else:
         inconsistent = rel > checks.max_relative_residual
-    if checks.lags > 0 and not rows.steady:
+    if lags > 0:
         # Whiteness of the compensated residual: the plain least-squares residual on noisy
         # regressors carries the estimator's own bias, which is structured.
-        ac = autocorrelation(sol.compensated_residual, rows.m, checks.lags)
+        if sol.compensated_residual is None:
+            ac = sol.autocorrelation
+        else:
+            ac = autocorrelation(sol.compensated_residual, rows.m, lags)
         ac = jnp.where(rel > checks.whiteness_floor, ac, 0.0)
         inconsistent = inconsistent | (ac > checks.max_autocorrelation)
     else:
@@ -317,14 +327,14 @@ def fit(identifier, data, rows: Rows, regression, base_code):
         "noise_level": level,
     }
     scale = jnp.where(lst.column_norms > 0, lst.column_norms, 1.0)
-    c = U.shape[1]
+    c = sol.residual_gram.shape[0]
     s_vec = jnp.tile(scale, c)
     cov = sol.covariance_scaled / (s_vec[:, None] * s_vec[None, :])
     # Plain least squares on noisy regressors is biased (errors in variables); "noisy"
     # means the level estimated from the residual is above 1e-7 (round-off and
     # simulation error stay below).
     biased = jnp.asarray(False) if noise is not None else level > 1e-7
-    c_dof = jnp.maximum(jnp.sum(w) - Z.shape[1], 1.0)
+    c_dof = jnp.maximum(sol.total_weight - lst.column_norms.shape[0], 1.0)
     stats["_noise_std"] = jnp.sqrt(jnp.diag(sol.residual_gram) / c_dof) * s_data
     lst = eqx.tree_at(lambda q: q.column_norms, lst, lst.column_norms * s_data)
     return lst, NoisyFit(P=lst.P, result=res, stats=stats, covariance=cov, biased=biased)

@@ -138,7 +138,7 @@ class ConfigurationSpace(AbstractIdentifier):
         labels = [f"{qn[nm]} at DOF {i + 1}" for nm in names for i in range(n)]
         return jnp.concatenate(blocks, axis=1), U, rows.w, labels
 
-    def _solve_blocked(self, rows: Rows, block: int | None = None):
+    def _blocked_parts(self, rows: Rows):
         n = rows.n
         U = rows.forces()
         blocks = [rows.a, rows.v, rows.x]
@@ -153,7 +153,25 @@ class ConfigurationSpace(AbstractIdentifier):
             *q, u, wc = chunks
             return symmetric_design(q, n), u.reshape(-1, 1), jnp.repeat(wc, n)
 
-        return _lstsq.solve_blocked(make, (*blocks, U), rows.w, self.rcond, block)
+        return make, (*blocks, U)
+
+    def _solve_blocked(self, rows: Rows, block: int | None = None):
+        make, arrays = self._blocked_parts(rows)
+        return _lstsq.solve_blocked(make, arrays, rows.w, self.rcond, block)
+
+    def _solve_noisy_blocked(self, rows: Rows, N, *, compensate, estimate, lags, block=None):
+        make, arrays = self._blocked_parts(rows)
+        return _lstsq.solve_noisy_blocked(
+            make,
+            arrays,
+            rows.w,
+            N,
+            compensate=compensate,
+            estimate=estimate,
+            rcond=self.rcond,
+            block=block,
+            lags=lags,
+        )
 
     def fit(self, data) -> Identification:
         rows = as_rows(data)
@@ -188,15 +206,14 @@ class ConfigurationSpace(AbstractIdentifier):
             )
 
         nb = len(names)
-        if self.symmetric and self.noise is None and rows.m * n * nb * npar > _lstsq.BLOCKED_ABOVE:
+        blocked = None
+        if self.symmetric and rows.m * n * nb * npar > _lstsq.BLOCKED_ABOVE:
             # Long records: the (m n) x (nb n(n+1)/2) symmetric design is built and reduced
-            # block by block, never held whole (exact-data codes only: the noise-floor and
-            # fit-consistency checks need the whole regressor).
-            lst = self._solve_blocked(rows)
-            return Identification(
-                model=to_model(lst.P), result=base_code(lst), stats=_lstsq.stats(lst, n_samples)
-            )
-        sol, nf = _noise.fit(self, data, rows, self._regression, base_code)
+            # block by block, never held whole; the noise-floor, consistency and whiteness
+            # checks come from the streamed triangle (and a streamed residual), so the
+            # result code does not depend on the record length.
+            blocked = self._solve_noisy_blocked
+        sol, nf = _noise.fit(self, data, rows, self._regression, base_code, blocked)
         P = sol.P
         stats = _lstsq.stats(sol, n_samples)
         noise_std = nf.stats.pop("_noise_std")
