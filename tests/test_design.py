@@ -464,3 +464,12 @@ def test_truss_monte_carlo_confirms_the_bound_ordering(truss_design):
         assert abs(mc[i] - bound[i]) < 3 * se[i] + 0.3 * bound[i], (name, mc, se, bound)
     for i in (1, 2):
         assert mc[i] - mc[0] > 2 * np.hypot(se[i], se[0]), (names[i], mc, se)
+
+
+def test_bang_bang_family_bad_arguments():
+    with pytest.raises(ValueError, match="positive low end"):
+        jv.BangBangFamily((0.0, 2.0))
+    with pytest.raises(ValueError, match="`beta`"):
+        jv.BangBangFamily((0.1, 2.0), beta=0.0)
+    with pytest.raises(ValueError, match="strictly inside the band"):
+        jv.BangBangFamily((0.1, 2.0)).params_of(3.0)
