@@ -214,14 +214,26 @@ def test_missing_meta_does_not_resume_another_studys_chunks(tmp_path):
 def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monkeypatch):
     _mc(tmp_path)
     (tmp_path / "meta.json").write_text("{not json")
-    calls = []
-    from jaxvib._study import _monte_carlo
+    # Count the trials the block engine (issue 15) computes and the chunks the store writes.
+    from jaxvib._study import _store, _trials
 
-    real = _monte_carlo.run_chunk
-    monkeypatch.setattr(_monte_carlo, "run_chunk", lambda *a: calls.append(1) or real(*a))
+    runs, saves = [], []
+    real_run, real_save = _trials.Runner.run, _store.ChunkStore.save
+    monkeypatch.setattr(
+        _trials.Runner, "run", lambda self, start, n: runs.append((start, n)) or real_run(self, start, n)
+    )
+    monkeypatch.setattr(
+        _store.ChunkStore, "save", lambda self, i, *a: saves.append(i) or real_save(self, i, *a)
+    )
     with pytest.warns(jv.StoreWarning, match="meta.json"):
         res = _mc(tmp_path)
-    assert calls == []  # every chunk carries its own hash: all reused
+    assert runs == [] and saves == []  # every chunk carries its own hash: all reused
+    assert res.stats["chunks_loaded"] == 3 and res.complete
+    _assert_same(res, fresh)
+    # The counters do see a recomputation: a chunk removed is run and written again.
+    (tmp_path / "chunk_000002.npz").unlink()
+    res = _mc(tmp_path)
+    assert runs == [(8, 4)] and saves == [2] and res.stats["chunks_loaded"] == 2
     _assert_same(res, fresh)
 
 
@@ -472,6 +484,89 @@ def test_long_symmetric_record_never_holds_the_whole_design(monkeypatch):
     assert np.linalg.norm(np.asarray(sol.model.K) - K) <= 1e-10 * np.linalg.norm(K)
 
 
+def _dense_and_blocked(monkeypatch):
+    """Two jitted `ident.fit(rec)`: on the direct path, and on the blocked path (switched
+    on at any size, 128-sample blocks: several blocks, the last padded). Settings that are
+    array leaves (FitChecks thresholds) do not recompile."""
+    import equinox as eqx
+
+    from jaxvib import _lstsq
+
+    dense_fn = eqx.filter_jit(lambda ident, r: ident.fit(r))
+    blocked_fn = eqx.filter_jit(lambda ident, r: ident.fit(r))
+
+    def run(rec, ident):
+        dense = dense_fn(ident, rec)
+        with monkeypatch.context() as mp:
+            mp.setattr(_lstsq, "BLOCKED_ABOVE", 1)
+            mp.setattr(_lstsq, "BLOCK_ROWS", 128)
+            blocked = blocked_fn(ident, rec)  # traced (once per structure) on this path
+        return dense, blocked
+
+    return run
+
+
+@pytest.mark.slow
+def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
+    # The blocked symmetric path gives the same result code and statistics as the direct
+    # one (noise floor, consistency, streamed whiteness), so the code does not depend on
+    # the record length. Note: the reproducer-1 situation (one force on 3 DOFs, 1e-8
+    # relative noise) is identifiable with symmetric matrices (the symmetric design has
+    # full rank on exact data), so it must stay successful and accurate; with the noise
+    # floor tightened it is poorly_determined on both paths. Non-success cases: a DOF that
+    # is decoupled and undriven with its 1e-8 absolute sensor noise stated
+    # (noise_dominated), a symmetric model of a circulatory system, and shuffled v
+    # (whiteness).
+    import jax
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
+    ts = jnp.linspace(0, 60, 601)
+    freqs = jnp.array([0.3, 0.9, 1.7])
+    ph = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (3, 3)))
+    noise = jv.GaussianNoise(absolute=1e-8)
+    Kd = np.array([[3.0, -1, 0], [-1, 2, 0], [0, 0, 1.5]])
+    m_d = jv.StructuralModel(M, 0.02 * Kd, Kd, B=np.eye(3)[:, :2])
+    unexcited = noise(
+        jv.simulate(m_d, jv.Multisine(jnp.ones((2, 3)), freqs, ph[:2]), ts), key=jax.random.key(0)
+    )
+    Kc = K + np.array([[0, 0.3, 0], [-0.3, 0, 0], [0, 0, 0]])
+    m_c = jv.StructuralModel(M, 0.05 * K, Kc, B=np.eye(3), symmetric=False)
+    circulatory = jv.simulate(m_c, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
+    m_3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
+    r3 = jv.simulate(m_3, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
+    perm = np.random.default_rng(3).permutation(ts.shape[0])
+    shuffled = jv.TimeRecord(t=r3.t, x=r3.x, v=r3.v[perm], a=r3.a, f=r3.f, B=r3.B)
+    m_1 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, :1])
+    one_force = jv.GaussianNoise(relative=1e-8)(
+        jv.simulate(m_1, jv.Multisine(jnp.ones((1, 3)), freqs), ts), key=jax.random.key(0)
+    )
+    strict = jv.FitChecks(max_relative_std=1e-10)
+    cases = [
+        (unexcited, jv.ConfigurationSpace(symmetric=True, noise=noise), "noise_dominated"),
+        (circulatory, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
+        (shuffled, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
+        (one_force, jv.ConfigurationSpace(symmetric=True, checks=strict), "poorly_determined"),
+        (one_force, jv.ConfigurationSpace(symmetric=True), "successful"),
+    ]
+    run = _dense_and_blocked(monkeypatch)
+    for rec, ident, want in cases:
+        dense, blocked = run(rec, ident)
+        assert dense.result == getattr(jv.RESULTS, want), want
+        assert blocked.result == dense.result, want
+        for k in ("relative_residual", "relative_std", "noise_to_signal", "autocorrelation"):
+            np.testing.assert_allclose(blocked.stats[k], dense.stats[k], rtol=1e-6, err_msg=k)
+        assert int(blocked.stats["statistical_rank"]) == int(dense.stats["statistical_rank"])
+        if want in ("noise_dominated",):
+            continue  # the estimate there is noise (K[3,3] of the undriven DOF)
+        np.testing.assert_allclose(blocked.model.K, dense.model.K, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(
+            blocked.uncertainty.std, dense.uncertainty.std, rtol=1e-6, atol=1e-300
+        )
+    assert np.linalg.norm(blocked.model.K - K) <= 1e-6 * np.linalg.norm(K)  # one force
+
+
 def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
     m = 2_000_000
     t = np.arange(m) * 1e-3
@@ -525,13 +620,40 @@ def test_era_and_fit_still_find_real_modes(noise):
 
 @pytest.mark.parametrize("n_modes", [3, 6])
 def test_too_many_modes_are_flagged_spurious(n_modes):
-    _, rec = _free_2dof()
-    sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=False)
+    # Contract (issue 13 item 5, issue 18 reproducer 9): with the automatic start, asking
+    # for more modes than the data hold returns only the modes the data resolve, the true
+    # ones, with `stats["dropped"]` counting the others; where no refit can run (a given
+    # start, or under jit) the extra modes give RESULTS.spurious_modes. Never is a mode
+    # that carries no signal part of a successful result.
+    import jax
+    import jax.numpy as jnp
+
+    m, rec = _free_2dof()
+    lam = np.asarray(m.eigenvalues())
+    true_w = np.sort(np.abs(lam.imag))[::2]
+    for throw in (False, True):
+        sol = jv.fit_damped_modes(rec, n_modes=n_modes, throw=throw)
+        assert sol.result == jv.RESULTS.successful
+        np.testing.assert_allclose(sol.value.omega, true_w, rtol=1e-8)
+        np.testing.assert_allclose(sol.value.alpha, np.sort(-lam.real)[::2], rtol=1e-8)
+        assert int(sol.stats["dropped"]) == n_modes - 2
+        assert np.all(np.asarray(sol.stats["resolved"]))
+        assert np.all(np.asarray(sol.stats["mode_contributions"]) > 1e-3)
+    # Under jit the automatic start cannot refit: the extra modes are flagged.
+    sol = jax.jit(lambda r: jv.fit_damped_modes(r, n_modes=n_modes, throw=False))(rec)
     assert sol.result == jv.RESULTS.spurious_modes
     c = np.asarray(sol.stats["mode_contributions"])
     assert np.sum(c > 1e-6) == 2  # the two real modes carry the signal
+    np.testing.assert_allclose(np.asarray(sol.value.omega)[c > 1e-6], true_w, rtol=1e-8)
+    assert not np.any(np.asarray(sol.stats["resolved"])[c <= 1e-6])
+    # A given start with a mode the data do not hold.
+    a0 = jnp.asarray(np.r_[np.sort(-lam.real)[::2], 0.1])
+    w0 = jnp.asarray(np.r_[true_w, 1.5 * n_modes])
+    sol = jv.fit_damped_modes(rec, initial=(a0, w0), throw=False)
+    assert sol.result == jv.RESULTS.spurious_modes
+    assert np.asarray(sol.stats["resolved"]).tolist() == [True, True, False]
     with pytest.raises(jv.IdentificationError, match="fewer modes"):
-        jv.fit_damped_modes(rec, n_modes=n_modes)
+        jv.fit_damped_modes(rec, initial=(a0, w0))
 
 
 @pytest.mark.parametrize("scale", [1e155, 1e-155])
