@@ -567,6 +567,51 @@ def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     assert np.linalg.norm(blocked.model.K - K) <= 1e-6 * np.linalg.norm(K)  # one force
 
 
+def test_streamed_chebyshev_matches_the_direct_one(monkeypatch):
+    # Long records stream the series fit (a QR triangle updated block by block) and the
+    # Eq. (19) regression: forced here at 20,001 samples with 1,000-sample blocks (the
+    # last padded), it agrees with the direct path that holds the whole basis.
+    import jax
+    import jax.numpy as jnp
+
+    from jaxvib._identify import chebyshev as chm
+
+    m = jv.systems.spring_mass_chain(2)
+    exc = jv.Multisine(
+        jnp.ones((2, 3)),
+        jnp.array([0.3, 0.9, 1.7]),
+        jnp.asarray(np.random.default_rng(0).uniform(0, 6, (2, 3))),
+    )
+    ts = jnp.linspace(0, 20, 20001)
+    rec = jv.simulate(m, exc, ts, x0=jnp.array([0.1, -0.2]), simulator=jv.ZeroOrderHold())
+    rec = jv.measure(rec, quantities=("a", "f"))
+    ident = jv.Chebyshev(max_degree=60)
+    direct = jax.jit(lambda r: ident.fit(r))(rec)
+    monkeypatch.setattr(chm, "BLOCKED_ABOVE_GB", 0.0)
+    monkeypatch.setattr(chm, "BLOCK_ROWS", 1000)
+    assert ident._blocked(rec)
+    streamed = jax.jit(lambda r: ident.fit(r))(rec)
+    assert direct.result == jv.RESULTS.successful and streamed.result == direct.result
+    assert int(streamed.stats["degree"]) == int(direct.stats["degree"])
+    for q in ("MinvK", "MinvC", "D1"):
+        a, b = np.asarray(getattr(direct.model, q)), np.asarray(getattr(streamed.model, q))
+        assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a)), q
+    for a, b in zip(direct.initial_conditions, streamed.initial_conditions, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        streamed.stats["residual_norm"], direct.stats["residual_norm"], rtol=1e-8, atol=1e-13
+    )
+    np.testing.assert_allclose(
+        streamed.stats["expansion_residuals"],
+        direct.stats["expansion_residuals"],
+        rtol=1e-8,
+        atol=1e-13,
+    )
+    # (Held forces are not smooth: the series model itself is good to about 1e-4 here.)
+    ss = jv.StateSpaceModel.from_structural(m)
+    assert np.linalg.norm(streamed.model.MinvK - ss.MinvK) <= 1e-3 * np.linalg.norm(ss.MinvK)
+
+
 def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
     m = 2_000_000
     t = np.arange(m) * 1e-3

@@ -155,10 +155,51 @@ def fit(
     # ||residual||^2 with N terms = floor + the energy of the dropped terms N..N_max-1:
     # tail sums of g^2, free of the cancellation in ||y||^2 - sum(g^2).
     floor2 = jnp.sum((yw - Q @ g) ** 2, axis=0)
+    return _from_triangle(R, g, floor2, jnp.sum(yw**2, axis=0), jnp.sum(w > 0), terms, tol)
+
+
+def fit_blocked(
+    tau: Float[Array, " m"],
+    y: Float[Array, "m c"],
+    w: Float[Array, " m"],
+    N_max: int,
+    terms: int | None = None,
+    tol: float | None = None,
+    block: int = 4096,
+) -> SeriesFit:
+    r"""`fit` for records whose m x N_max basis is too large to hold: the triangle of the
+    weighted $[\Phi\ y]$ is accumulated block by block (`lax.scan`, the QR of
+    [triangle; block rows]), never holding more than `block` rows of the basis. Its
+    leading N_max rows give R and $g = Q^T y$, the trailing c x c triangle the residual
+    floor; the rest is `fit`'s. Memory O(block N_max + N_max^2)."""
+    m, c = y.shape
+    nb = -(-m // block)
+    pad = nb * block - m
+
+    def chunked(a):
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]) if pad else a
+        return a.reshape((nb, block) + a.shape[1:])
+
+    def step(T, x):
+        tb, yb, wb = x
+        sw = jnp.sqrt(wb)[:, None]
+        A = jnp.concatenate([basis(tb, N_max) * sw, yb * sw], axis=1)
+        return _linalg.qr_r(jnp.concatenate([T, A], axis=0)), None
+
+    T, _ = jax.lax.scan(step, jnp.zeros((N_max + c, N_max + c)), (chunked(tau), chunked(y), chunked(w)))
+    R, g, R22 = T[:N_max, :N_max], T[:N_max, N_max:], T[N_max:, N_max:]
+    floor2 = jnp.sum(R22**2, axis=0)
+    yy = jnp.sum(T[:, N_max:] ** 2, axis=0)  # the QR keeps column norms: ||y_c||^2
+    return _from_triangle(R, g, floor2, yy, jnp.sum(w > 0), terms, tol)
+
+
+def _from_triangle(R, g, floor2, yy, m_eff, terms, tol) -> SeriesFit:
+    """The automatic degree, convergence and coefficients from the QR triangle R of the
+    weighted basis, g = Q^T y, the residual floor ||y - Q g||^2 and ||y||^2 per channel."""
+    N_max = R.shape[0]
     tail = jnp.cumsum((g**2)[::-1], axis=0)[::-1]  # tail[N] = sum_{k >= N} g_k^2
     dropped = jnp.concatenate([tail[1:], jnp.zeros((1, g.shape[1]))])  # with N = 1..N_max
-    m_eff = jnp.sum(w > 0)
-    ms = jnp.sum(yw**2, axis=0) / jnp.maximum(m_eff, 1)
+    ms = yy / jnp.maximum(m_eff, 1)
     Ns = jnp.arange(1, N_max + 1)
     dof = jnp.maximum(m_eff - Ns, 1)
     scale = jnp.where(ms > 0, jnp.sqrt(ms), 1.0)
@@ -166,7 +207,7 @@ def fit(
     # Dropped terms count as noise when their energy is within NOISE_Z standard
     # deviations of what white noise of the floor's variance puts there, or at round-off.
     sigma2 = floor2 / jnp.maximum(m_eff - N_max, 1)
-    k = (N_max - Ns).astype(yw.dtype)[:, None]
+    k = (N_max - Ns).astype(g.dtype)[:, None]
     allowed = k * sigma2[None, :] * (1 + NOISE_Z * jnp.sqrt(2 / jnp.maximum(k, 1)))
     allowed = allowed + (ROUNDOFF * scale[None, :]) ** 2 * m_eff
     ok = dropped <= allowed

@@ -32,10 +32,14 @@ def _short_quantity(q):
 # Singular values of the identified M^-1 K below this fraction of the largest count as
 # zero when Eqs. (20)-(21) are solved for the initial conditions (rigid-body modes).
 DEFAULT_IC_RCOND = 1e-8
-# Bounded work: the series fit holds the m x N basis and its QR factor (about three
-# copies); a larger need is refused with a message instead of exhausting memory.
-MAX_BASIS_GB = 3.0
+# The direct series fit holds the m x N basis and its QR factor (about three copies).
 _BASIS_COPIES = 3
+# Above this basis size the series fit and the regression stream over blocks of
+# BLOCK_ROWS samples (memory O(BLOCK_ROWS N + N^2)); the streamed work, m N^2 multiply-adds
+# for the series, is refused above MAX_STREAMED_WORK (hours on a laptop) with a message.
+BLOCKED_ABOVE_GB = 0.5
+BLOCK_ROWS = 4096
+MAX_STREAMED_WORK = 2e12
 
 
 class _Setup(eqx.Module):
@@ -210,14 +214,15 @@ class Chebyshev(AbstractIdentifier):
                 raise ValueError(
                     f"`degree` must be at least {need - 1} for quantity {q!r}, got {self.degree}."
                 )
-        gb = m * N_max * 8 * _BASIS_COPIES / 1e9
-        if gb > MAX_BASIS_GB:
+        work = float(m) * N_max**2
+        if work > MAX_STREAMED_WORK:
+            gb = m * N_max * 8 * _BASIS_COPIES / 1e9
             raise ValueError(
-                f"Chebyshev: a series of up to {N_max} terms on {m} samples needs about "
-                f"{gb:.3g} GB (the {m} x {N_max} basis and its QR factor), more than "
-                f"MAX_BASIS_GB = {MAX_BASIS_GB:g}. A signal needs about "
-                "omega_max (t1 - t0) / 2 + 30 terms: give `max_degree` (or `degree`) near "
-                "that, downsample the record, or identify shorter segments."
+                f"Chebyshev: a series of up to {N_max} terms on {m} samples is {work:.3g} "
+                f"multiply-adds (m N^2) streamed, more than MAX_STREAMED_WORK = "
+                f"{MAX_STREAMED_WORK:g} (a whole basis would need {gb:.3g} GB). A signal "
+                "needs about omega_max (t1 - t0) / 2 + 30 terms: give `max_degree` (or "
+                "`degree`) near that, downsample the record, or identify shorter segments."
             )
         if N_max > m - 2:
             raise ValueError(
@@ -232,36 +237,89 @@ class Chebyshev(AbstractIdentifier):
         # rows whose left side is a differentiated series come from the interior only.
         return jnp.where(jnp.abs(tau) <= 1.0 - 2.0 * self.edge, w, 0.0)
 
-    def _setup(self, rec: TimeRecord) -> _Setup:
+    def _series(self, rec: TimeRecord, block: bool):
         q = self._which(rec)
         m = rec.m
         terms, N_max = self._terms(m, q)
         w = jnp.ones(m) if rec.weights is None else rec.weights
         tau, h = cheb.time_map(rec.t)
-        s = rec.t - rec.t[0]
         meas = getattr(rec, _FIELD[q])
-        sf = cheb.fit(tau, meas, w, N_max, terms, self.tol)
-        c = sf.coef
-        f = [] if rec.f is None else [rec.f]
-        at0 = lambda coef: jnp.sum(coef * ((-1.0) ** jnp.arange(coef.shape[0]))[:, None], axis=0)
+        if block:
+            sf = cheb.fit_blocked(tau, meas, w, N_max, terms, self.tol, BLOCK_ROWS)
+        else:
+            sf = cheb.fit(tau, meas, w, N_max, terms, self.tol)
+        return q, sf, tau, h, w, meas
+
+    @staticmethod
+    def _series_coefs(q, c, h):
+        """The coefficient arrays the regression rows evaluate (static structure per q)."""
         if q == "acceleration":
             c1 = cheb.integrate(c, h)
-            y1 = cheb.evaluate(c1, tau)
-            y = cheb.evaluate(cheb.integrate(c1, h), tau)
-            Z = jnp.concatenate([y, y1, *f, s[:, None], jnp.ones((m, 1))], axis=1)
-            return _Setup(Z, meas, w, sf, None, None, y, y1, meas)
+            return (c1, cheb.integrate(c1, h))
         if q == "velocity":
-            a = cheb.evaluate(cheb.differentiate(c, h), tau)
-            v = cheb.evaluate(c, tau)
-            y = cheb.evaluate(cheb.integrate(c, h), tau)
-            Z = jnp.concatenate([y, v, *f, jnp.ones((m, 1))], axis=1)
-            return _Setup(Z, a, self._interior(w, tau), sf, None, at0(c), y, v, a)
+            return (cheb.differentiate(c, h), c, cheb.integrate(c, h))
         cv = cheb.differentiate(c, h)
-        x = cheb.evaluate(c, tau)
-        v = cheb.evaluate(cv, tau)
-        a = cheb.evaluate(cheb.differentiate(cv, h), tau)
+        return (c, cv, cheb.differentiate(cv, h))
+
+    def _rows(self, q, coefs, tau, s, f, meas, w):
+        """Rows of Eq. (19) at the samples `tau` (physical time from t0 `s`): the regressor
+        Z, the left side, its weights and the (y, y1, a) series (whole records or blocks)."""
+        m = tau.shape[0]
+        f = [] if f is None else [f]
+        if q == "acceleration":
+            y1 = cheb.evaluate(coefs[0], tau)
+            y = cheb.evaluate(coefs[1], tau)
+            Z = jnp.concatenate([y, y1, *f, s[:, None], jnp.ones((m, 1))], axis=1)
+            return Z, meas, w, (y, y1, meas)
+        if q == "velocity":
+            a = cheb.evaluate(coefs[0], tau)
+            v = cheb.evaluate(coefs[1], tau)
+            y = cheb.evaluate(coefs[2], tau)
+            Z = jnp.concatenate([y, v, *f, jnp.ones((m, 1))], axis=1)
+            return Z, a, self._interior(w, tau), (y, v, a)
+        x = cheb.evaluate(coefs[0], tau)
+        v = cheb.evaluate(coefs[1], tau)
+        a = cheb.evaluate(coefs[2], tau)
         Z = jnp.concatenate([x, v, *f], axis=1)
-        return _Setup(Z, a, self._interior(w, tau), sf, at0(c), at0(cv), x, v, a)
+        return Z, a, self._interior(w, tau), (x, v, a)
+
+    def _initial(self, q, c, h):
+        at0 = lambda coef: jnp.sum(coef * ((-1.0) ** jnp.arange(coef.shape[0]))[:, None], axis=0)
+        if q == "acceleration":
+            return None, None
+        if q == "velocity":
+            return None, at0(c)
+        return at0(c), at0(cheb.differentiate(c, h))
+
+    def _setup(self, rec: TimeRecord) -> _Setup:
+        q, sf, tau, h, w, meas = self._series(rec, block=False)
+        s = rec.t - rec.t[0]
+        Z, U, wr, (y, y1, a) = self._rows(q, self._series_coefs(q, sf.coef, h), tau, s, rec.f, meas, w)
+        x0, v0 = self._initial(q, sf.coef, h)
+        return _Setup(Z, U, wr, sf, x0, v0, y, y1, a)
+
+    def _blocked(self, rec: TimeRecord) -> bool:
+        q = self._which(rec)
+        _, N_max = self._terms(rec.m, q)
+        return rec.m * N_max * 8 * _BASIS_COPIES / 1e9 > BLOCKED_ABOVE_GB
+
+    def _solve_blocked(self, rec: TimeRecord):
+        """Series fit and regression streamed over blocks of `BLOCK_ROWS` samples: neither
+        the m x N basis nor the m x (2n + r + 2) regressor is held."""
+        q, sf, tau, h, w, meas = self._series(rec, block=True)
+        coefs = self._series_coefs(q, sf.coef, h)
+        s = rec.t - rec.t[0]
+        arrays = (tau, s, meas) + (() if rec.f is None else (rec.f,))
+
+        def make(tb, sb, mb, *rest):
+            *fb, wb = rest
+            Z, U, wr, _ = self._rows(q, coefs, tb, sb, fb[0] if fb else None, mb, wb)
+            return Z, U, wr
+
+        lst = _lstsq.solve_blocked(make, arrays, w, self.rcond, BLOCK_ROWS)
+        w_reg = w if q == "acceleration" else self._interior(w, tau)
+        x0, v0 = self._initial(q, sf.coef, h)
+        return lst, sf, w_reg, x0, v0
 
     def _labels(self, rec: TimeRecord, q: str) -> list[str]:
         n = rec.n
@@ -285,8 +343,12 @@ class Chebyshev(AbstractIdentifier):
         q = self._which(rec)
         n = rec.n
         r = 0 if rec.f is None else rec.f.shape[1]
-        st = self._setup(rec)
-        sol = _lstsq.solve(st.Z, st.U, st.w, self.rcond)
+        if self._blocked(rec):
+            sol, series, w_reg, sx0, sv0 = self._solve_blocked(rec)
+        else:
+            st = self._setup(rec)
+            sol = _lstsq.solve(st.Z, st.U, st.w, self.rcond)
+            series, w_reg, sx0, sv0 = st.series, st.w, st.x0, st.v0
         P = sol.P
         MinvK, MinvC = -P[:n].T, -P[n : 2 * n].T
         D1 = P[2 * n : 2 * n + r].T if r else jnp.zeros((n, 0))
@@ -304,27 +366,27 @@ class Chebyshev(AbstractIdentifier):
             undet = (null, null)
         elif q == "velocity":
             d2 = P[2 * n + r]
-            v0 = st.v0
+            v0 = sv0
             x0 = -pinv(d2)
             undet = (null, zero)
         else:
-            x0, v0 = st.x0, st.v0
+            x0, v0 = sx0, sv0
             undet = (zero, zero)
-        n_samples = jnp.sum(st.w > 0)
+        n_samples = jnp.sum(w_reg > 0)
         forces_ok = (
-            None if rec.f is None else lambda: _lstsq.force_rank(rec.f, st.w, self.rcond) == r
+            None if rec.f is None else lambda: _lstsq.force_rank(rec.f, w_reg, self.rcond) == r
         )
         data_ok = finite(rec.x, rec.v, rec.a, rec.f)
         lst = _lstsq.result_code(sol, n_samples, data_ok, forces_ok)
         fatal = (lst == RESULTS.nonfinite_data) | (lst == RESULTS.not_enough_samples)
-        result = RESULTS.where(st.series.converged | fatal, lst, RESULTS.series_not_converged)
+        result = RESULTS.where(series.converged | fatal, lst, RESULTS.series_not_converged)
         stats = _lstsq.stats(sol, n_samples)
         stats.update(
-            expansion_residual=jnp.max(st.series.residual),
-            expansion_residuals=st.series.residual,
-            degree=st.series.terms - 1,
-            max_degree=jnp.asarray(st.series.coef.shape[0] - 1),
-            residual_by_degree=st.series.residual_by_terms,
+            expansion_residual=jnp.max(series.residual),
+            expansion_residuals=series.residual,
+            degree=series.terms - 1,
+            max_degree=jnp.asarray(series.coef.shape[0] - 1),
+            residual_by_degree=series.residual_by_terms,
             x0_undetermined=undet[0],
             v0_undetermined=undet[1],
         )
