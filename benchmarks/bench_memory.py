@@ -28,17 +28,34 @@ M, C, K = (np.asarray(getattr(model, k)) for k in "MCK")
 a = np.linalg.solve(M, (f - v @ C.T - x @ K.T).T).T
 rec = jv.TimeRecord(t=np.arange(m) * 1e-3, x=x, v=v, a=a, f=f)
 del x, v, a, f
+if path.startswith("chebyshev"):
+    # Chebyshev needs smooth signals: x(t) a sum of sines over 20 s (m samples), v and a
+    # exact derivatives, f from the equation of motion (B = I); a and f are measured.
+    t = np.linspace(0.0, 20.0, m)
+    w_, ph = np.linspace(0.2, 2.6, 16), rng.uniform(0, 2 * np.pi, (16, n))
+    amp = rng.standard_normal((16, n))
+    x, v, a = np.zeros((m, n)), np.zeros((m, n)), np.zeros((m, n))
+    for k in range(16):
+        arg = w_[k] * t[:, None] + ph[k][None, :]
+        x += amp[k] * np.sin(arg)
+        v += w_[k] * amp[k] * np.cos(arg)
+        a -= w_[k] ** 2 * amp[k] * np.sin(arg)
+    del arg
+    f = a @ M.T + v @ C.T + x @ K.T
+    rec = jv.TimeRecord(t=t, a=a, f=f)
+    del x, v, a, f
 ident = {
     "configuration-space": jv.ConfigurationSpace(),
     "configuration-space --symmetric": jv.ConfigurationSpace(symmetric=True),
     "known_mass, symmetric": jv.ConfigurationSpace(symmetric=True, known_mass=M),
     "state-space": jv.StateSpace(),
+    "chebyshev (max_degree 100)": jv.Chebyshev(max_degree=100),
 }[path]
 t0 = time.perf_counter()
 try:
     sol = jv.identify(rec, ident, throw=False)
     jax.block_until_ready(sol)
-    if "state" in path:
+    if "state" in path or "chebyshev" in path:
         ref = np.linalg.solve(M, K); est = np.asarray(sol.model.MinvK)
     else:
         ref = K; est = np.asarray(sol.model.K)
@@ -56,6 +73,7 @@ PATHS = (
     "configuration-space --symmetric",
     "known_mass, symmetric",
     "state-space",
+    "chebyshev (max_degree 100)",
 )
 
 
@@ -92,10 +110,12 @@ def main(quick: bool = False) -> str:
         )
     lines.append("")
     lines.append(
-        "Chebyshev is not in the table: its default degree grows as sqrt(9 m) (4,243 terms at "
-        "2e6 samples), so its basis alone would be 68 GB; it now refuses such a record with "
-        "a message (fixed `max_degree`, shorter or downsampled record) instead of a "
-        "RESOURCE_EXHAUSTED traceback."
+        "Chebyshev is identified from a and f of a smooth record (sums of sines, 20 s); "
+        "above 0.5 GB of basis it streams the series fit and the regression over "
+        "4096-sample blocks (a QR triangle updated in `lax.scan`), so neither the m x N "
+        "basis nor the regressor is held. Its default degree grows as sqrt(9 m) (4,243 "
+        "terms at 2e6 samples, m N^2 = 3.6e13 multiply-adds): that is refused with a "
+        "message asking for `max_degree` near omega_max (t1 - t0) / 2 + 30."
     )
     return "\n".join(lines)
 
