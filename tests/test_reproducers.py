@@ -727,3 +727,55 @@ def test_unexcited_dofs_is_scale_free():
     x[:, 1] = 0.0
     rows = Rows(x=x, v=x, a=x, f=None, B=None, w=np.ones(5))
     assert unexcited_dofs(rows) == [1]
+
+
+# ---------------------------------------------------------------- 10: Chebyshev noise floor
+def _cheb_record(ts, excitation=None):
+    import jax.numpy as jnp
+
+    m = jv.systems.spring_mass_chain(2)
+    if excitation is None:
+        excitation = jv.Multisine(
+            jnp.ones((2, 3)),
+            jnp.array([0.3, 0.9, 1.7]),
+            jnp.asarray(np.random.default_rng(0).uniform(0, 6, (2, 3))),
+        )
+    rec = jv.simulate(m, excitation, jnp.asarray(ts), x0=jnp.array([0.1, -0.2]))
+    return m, jv.measure(rec, quantities=("a", "f"))
+
+
+def _float32(rec):
+    q = lambda a: np.asarray(a, np.float32).astype(np.float64)
+    return jv.TimeRecord(t=rec.t, a=q(rec.a), f=q(rec.f))
+
+
+@pytest.mark.parametrize("case", ["float32", "random_times", "random_times_float32"])
+def test_chebyshev_accurate_fits_at_the_data_floor_succeed(case):
+    # Reproducer 10: accurate fits of float32-quantised or unevenly sampled smooth data
+    # were series_not_converged (blamed on discontinuous forcing). The convergence test is
+    # now relative to the data's own precision floor.
+    rng = np.random.default_rng(1)
+    ts = np.linspace(0, 20, 801)
+    if case.startswith("random_times"):
+        ts = np.sort(np.r_[0.0, rng.uniform(0, 20, 299), 20.0])  # 301 samples, uneven
+    model, rec = _cheb_record(ts)
+    if case.endswith("float32"):
+        rec = _float32(rec)
+    sol = jv.identify(rec, jv.Chebyshev(), throw=False)
+    assert sol.result == jv.RESULTS.successful
+    ss = jv.StateSpaceModel.from_structural(model)
+    err = np.linalg.norm(sol.model.MinvK - ss.MinvK) / np.linalg.norm(ss.MinvK)
+    assert err < (1e-6 if "float32" in case else 1e-10), err
+    floor = 2.0**-24 if "float32" in case else 1e-14
+    assert float(sol.stats["expansion_residual"]) <= 4 * floor
+
+
+def test_chebyshev_discontinuous_forcing_still_flagged_at_the_float32_floor():
+    import jax.numpy as jnp
+
+    bang = jv.BangBang(jnp.ones(2), np.array([0.3, 0.7]), np.array([0.0, 1.0]))
+    _, rec = _cheb_record(np.linspace(0, 20, 801), bang)
+    for r in (rec, _float32(rec)):
+        sol = jv.identify(r, jv.Chebyshev(), throw=False)
+        assert sol.result == jv.RESULTS.series_not_converged
+        assert float(sol.stats["expansion_residual"]) > 1e-3

@@ -20,6 +20,21 @@ from .. import _linalg
 NOISE_Z = 3.0
 # Round-off floor of a relative RMS residual in float64.
 ROUNDOFF = 1e-14
+# Relative precision of data stored in float32 (half its machine epsilon: the largest
+# relative rounding error). Data whose every sample is a float32 number (a float32
+# recorder, or a float32 file) have this quantisation floor instead of ROUNDOFF.
+FLOAT32_ROUNDOFF = 2.0**-24
+# A relative RMS residual within this factor of the precision floor counts as converged.
+FLOOR_FACTOR = 4.0
+
+
+def data_roundoff(y: Float[Array, "m c"]) -> Float[Array, " c"]:
+    """The precision floor of each channel (relative RMS): `FLOAT32_ROUNDOFF` for a channel
+    whose finite samples are all float32 numbers (quantised), else `ROUNDOFF`. Traceable."""
+    fin = jnp.isfinite(y)
+    y0 = jnp.where(fin, y, 0.0)
+    is32 = jnp.all(y0.astype(jnp.float32).astype(y.dtype) == y0, axis=0)
+    return jnp.where(is32, FLOAT32_ROUNDOFF, ROUNDOFF)
 # The largest default number of terms is sqrt(MAX_TERMS_SQ_PER_SAMPLE * m): least squares
 # on equispaced samples stays well conditioned (cond(basis) < ~15) while N^2 / m <~ 10.
 MAX_TERMS_SQ_PER_SAMPLE = 9
@@ -143,7 +158,9 @@ def fit(
     N..N_max-1 is what white noise at the floor's level puts there (within `NOISE_Z`
     standard deviations of the chi-square count) or below round-off (`ROUNDOFF`). The
     fit is flagged not converged when that N leaves no plateau (fewer than
-    max(4, N_max / 5) spare terms): the residual was still falling at the largest degree,
+    max(4, N_max / 5) spare terms) and the residual is above `FLOOR_FACTOR` times the
+    data's precision floor (`data_roundoff`: float64 round-off, or float32 quantisation
+    for float32-valued channels): the residual was still falling at the largest degree,
     as for discontinuous signals; when a fixed `terms` leaves more than noise in the
     dropped terms; or when `tol` is given and some $\rho_c$ exceeds it.
     """
@@ -155,7 +172,9 @@ def fit(
     # ||residual||^2 with N terms = floor + the energy of the dropped terms N..N_max-1:
     # tail sums of g^2, free of the cancellation in ||y||^2 - sum(g^2).
     floor2 = jnp.sum((yw - Q @ g) ** 2, axis=0)
-    return _from_triangle(R, g, floor2, jnp.sum(yw**2, axis=0), jnp.sum(w > 0), terms, tol)
+    return _from_triangle(
+        R, g, floor2, jnp.sum(yw**2, axis=0), jnp.sum(w > 0), terms, tol, data_roundoff(y)
+    )
 
 
 def fit_blocked(
@@ -190,12 +209,13 @@ def fit_blocked(
     R, g, R22 = T[:N_max, :N_max], T[:N_max, N_max:], T[N_max:, N_max:]
     floor2 = jnp.sum(R22**2, axis=0)
     yy = jnp.sum(T[:, N_max:] ** 2, axis=0)  # the QR keeps column norms: ||y_c||^2
-    return _from_triangle(R, g, floor2, yy, jnp.sum(w > 0), terms, tol)
+    return _from_triangle(R, g, floor2, yy, jnp.sum(w > 0), terms, tol, data_roundoff(y))
 
 
-def _from_triangle(R, g, floor2, yy, m_eff, terms, tol) -> SeriesFit:
+def _from_triangle(R, g, floor2, yy, m_eff, terms, tol, roundoff) -> SeriesFit:
     """The automatic degree, convergence and coefficients from the QR triangle R of the
-    weighted basis, g = Q^T y, the residual floor ||y - Q g||^2 and ||y||^2 per channel."""
+    weighted basis, g = Q^T y, the residual floor ||y - Q g||^2 and ||y||^2 per channel,
+    and the data's precision floor `roundoff` (relative RMS, per channel)."""
     N_max = R.shape[0]
     tail = jnp.cumsum((g**2)[::-1], axis=0)[::-1]  # tail[N] = sum_{k >= N} g_k^2
     dropped = jnp.concatenate([tail[1:], jnp.zeros((1, g.shape[1]))])  # with N = 1..N_max
@@ -209,14 +229,18 @@ def _from_triangle(R, g, floor2, yy, m_eff, terms, tol) -> SeriesFit:
     sigma2 = floor2 / jnp.maximum(m_eff - N_max, 1)
     k = (N_max - Ns).astype(g.dtype)[:, None]
     allowed = k * sigma2[None, :] * (1 + NOISE_Z * jnp.sqrt(2 / jnp.maximum(k, 1)))
-    allowed = allowed + (ROUNDOFF * scale[None, :]) ** 2 * m_eff
+    allowed = allowed + (roundoff[None, :] * scale[None, :]) ** 2 * m_eff
     ok = dropped <= allowed
     first = jnp.argmax(ok, axis=0) + 1  # per channel, 1-based number of terms
     auto = jnp.max(first)
     N = auto if terms is None else jnp.asarray(terms)
     plateau = max(4, N_max // 5)
     at = jnp.clip(N - 1, 0, N_max - 1)
-    converged = (auto <= N_max - plateau) & jnp.all(ok[at])
+    # Converged: a plateau of spare terms (the residual stopped falling), or a residual
+    # at the data's own precision floor (then the series holds the data to their last
+    # digit, whatever the spare terms: short or unevenly sampled records).
+    at_floor = jnp.all(rho[at] <= FLOOR_FACTOR * roundoff)
+    converged = ((auto <= N_max - plateau) | at_floor) & jnp.all(ok[at])
     if tol is not None:
         converged = converged & jnp.all(rho[at] <= tol)
     # Coefficients of the leading N terms: the triangular solve of the leading block,
