@@ -140,9 +140,7 @@ def fit_damped_modes(
     sol.value.eigenvalues(), sol.value.damping_ratios(), sol.stats["iterations"]
     ```
     """
-    if solver is None:
-        solver = default_solver()
-    if not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+    if solver is not None and not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
         raise TypeError(
             "`solver` must be an optimistix least-squares solver such as "
             f"optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()), got {type(solver).__name__}."
@@ -216,6 +214,91 @@ def _contributions(tau, X, w, alpha, omega, C, S):
     return norm / jnp.where(xn > 0, xn, 1.0)
 
 
+# The default iteration stops when the Gauss-Newton step's predicted decrease of the cost
+# is below this fraction of the residual variance (the step is then this fraction of a
+# squared standard error: further steps only move within the noise), or when the step is
+# below _STEP_RTOL of the parameters (noise-free data, quadratic convergence).
+_NOISE_TOL = 0.25
+_STEP_RTOL = 1e-10
+_MAX_HALVINGS = 10
+
+
+def _vp(tau, X, sw, y, scale, damped, xnorm):
+    alpha, omega = _unpack(y, scale, damped)
+    Q, R, norms, QtX, Xw = project(tau, X, sw, alpha, omega)
+    r = (Xw - Q @ QtX) / xnorm
+    return jnp.sum(r**2), r, Q, R, norms, QtX
+
+
+def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
+    """Kaufman's variable-projection Jacobian of the residual, -P_perp (dPhi/dy) coef: each
+    parameter moves only its mode's two basis columns, so it is assembled in closed form."""
+    alpha, omega = _unpack(y, scale, damped)
+    k = omega.shape[0]
+    Phi = basis(tau, alpha, omega) * sw[:, None]
+    coef = _linalg.solve_upper(R, QtX) / norms[:, None]  # (2k, p)
+    C, S = coef[:k][None], coef[k:][None]
+    Pc, Ps = Phi[:, :k, None], Phi[:, k:, None]
+    t = tau[:, None, None]
+    D = t * (Ps * C - Pc * S)  # d/d omega, (m, k, p)
+    if damped:
+        D = jnp.concatenate([-t * (Pc * C + Ps * S), D], axis=1)  # d/d alpha first
+    D = D - jnp.einsum("mi,inp->mnp", Q, jnp.einsum("mi,mnp->inp", Q, D))
+    J = -D * (scale / xnorm)
+    return J.transpose(0, 2, 1).reshape(-1, D.shape[1])
+
+
+def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
+    """Damped Gauss-Newton on the variable-projection residual: Kaufman Jacobian with
+    unit-norm columns, QR step, step halving until the cost decreases, and the noise-floor
+    stopping rule above. Returns (y, steps, converged)."""
+    m, p = X.shape
+    npar = y0.shape[0]
+    n_lin = 2 * npar * p // (2 if damped else 1)
+    dof = jnp.maximum(m * p - npar - n_lin, 1)
+
+    def cond(state):
+        i, _, _, done, _ = state
+        return (i < max_steps) & ~done
+
+    def body(state):
+        i, y, ev, _, _ = state
+        cost, r = ev[0], ev[1]
+        J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, *ev[1:])
+        d = jnp.linalg.norm(J, axis=0)
+        d = jnp.where(d > 0, d, 1.0)
+        Qj, Rj = _linalg.qr(J / d[None, :])
+        g = Qj.T @ r.reshape(-1)
+        step = -_linalg.solve_upper(Rj, g) / d
+        pred = jnp.sum(g**2)
+        small = (pred <= _NOISE_TOL * cost / dof) | (
+            jnp.max(jnp.abs(step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
+        )
+
+        def halve(ls):
+            t, _ = ls
+            t = t / 2
+            return t, _vp(tau, X, sw, y + t * step, scale, damped, xnorm)
+
+        def worse(ls):
+            t, e = ls
+            return (~jnp.isfinite(e[0]) | (e[0] > cost)) & (t > 2.0**-_MAX_HALVINGS)
+
+        t, new = jax.lax.while_loop(
+            worse, halve, (jnp.asarray(1.0), _vp(tau, X, sw, y + step, scale, damped, xnorm))
+        )
+        better = jnp.isfinite(new[0]) & (new[0] <= cost)
+        y = jnp.where(better, y + t * step, y)
+        ev = jax.tree.map(lambda a, b: jnp.where(better, a, b), new, ev)
+        ok = jnp.isfinite(pred) & small
+        return i + 1, y, ev, ok | ~better, ok
+
+    ev0 = _vp(tau, X, sw, y0, scale, damped, xnorm)
+    state = (jnp.asarray(0), y0, ev0, jnp.asarray(False), jnp.asarray(False))
+    steps, y, _, _, converged = jax.lax.while_loop(cond, body, state)
+    return y, steps, converged
+
+
 @eqx.filter_jit
 def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     scale = jnp.max(jnp.abs(omega0))
@@ -224,16 +307,21 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     xnorm = jnp.linalg.norm(X * jnp.sqrt(w)[:, None])
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
     args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
-    res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
-    alpha, omega = _unpack(res.value, scale, damped)
+    if solver is None:
+        y, steps, converged = _gauss_newton(tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps)
+    else:
+        res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
+        y, steps = res.value, res.stats["num_steps"]
+        converged = res.result == optx.RESULTS.successful
+    alpha, omega = _unpack(y, scale, damped)
     # A negative fitted frequency is the same mode with S of opposite sign.
     omega = jnp.abs(omega)
     order = jnp.argsort(omega)
     alpha, omega = alpha[order], omega[order]
     C, S, pivot = amplitudes(tau, X, w, alpha, omega)
-    resid = jnp.linalg.norm(_residual(res.value, args))
+    resid = jnp.linalg.norm(_residual(y, args))
     ok = (
-        (res.result == optx.RESULTS.successful)
+        converged
         & jnp.isfinite(resid)
         & jnp.all(jnp.isfinite(C))
         & jnp.all(jnp.isfinite(S))
@@ -248,7 +336,9 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     )
     # First-order standard errors of (alpha, omega) from the variable-projection Jacobian
     # (Golub-Pereyra): cov = s^2 (J^T J)^-1, s^2 the residual variance.
-    J = jax.jacfwd(_residual)(res.value, args)
+    J = _kaufman_jacobian(
+        tau, args[2], y, scale, damped, xnorm, *_vp(tau, X, args[2], y, scale, damped, xnorm)[1:]
+    )
     nres, npar = J.shape
     dof = jnp.maximum(nres - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
     s2 = resid**2 / dof
@@ -272,7 +362,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & (a_std < _RESOLVED_STD * lam_abs)
     )
     stats = {
-        "iterations": res.stats["num_steps"],
+        "iterations": steps,
         "residual_norm": resid,
         "basis_pivot_ratio": pivot,
         "mode_contributions": contrib,
