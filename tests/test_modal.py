@@ -212,7 +212,9 @@ def test_vmap_over_records_with_throw_false(example2_records):
     )
 
     def one(x, a0, w0):
-        return jv.fit_damped_modes(jv.TimeRecord(free.t, x=x), (a0, w0), max_steps=20, throw=False)
+        # 7 steps: the good starts converge in 6, the poor one needs more (it stops at a
+        # point with an unresolved second mode after 9 steps).
+        return jv.fit_damped_modes(jv.TimeRecord(free.t, x=x), (a0, w0), max_steps=7, throw=False)
 
     sols = jax.vmap(one)(X, *starts)
     codes = [jv.RESULTS.successful, jv.RESULTS.successful, jv.RESULTS.fit_not_converged]

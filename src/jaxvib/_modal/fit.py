@@ -72,7 +72,7 @@ def _initial(record, initial, n_modes, damped, quantity):
 
 
 def default_solver() -> optx.AbstractLeastSquaresSolver:
-    """Gauss-Newton with a QR linear solve (about 30x faster under vmap on CPU than the
+    """An optimistix alternative to the default iteration: Gauss-Newton with a QR linear solve (about 30x faster under vmap on CPU than the
     automatic choice). Built on demand: constructing optimistix solvers initialises the
     JAX backend, which must not happen at import (host device counts are set before)."""
     return optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
@@ -106,17 +106,28 @@ def fit_damped_modes(
       Algorithm, [`jaxvib.era`][], which separates closely spaced modes), `"fft"` (peaks of
       the power spectral density, [`jaxvib.spectral_peaks`][]), a `DampedModes`, or a pair
       `(alpha, omega)`. Under `jit`/`vmap` give the arrays, or `n_modes` with `"era"`.
-    - `solver`: an optimistix least-squares solver, e.g. `optx.GaussNewton(rtol, atol,
-      linear_solver=lx.QR())` (default: QR for the Gauss-Newton step, which is also about
-      30x faster under `vmap` on CPU than the automatic choice) or
-      `optx.LevenbergMarquardt(rtol, atol)`; tolerances act on (alpha, omega) divided by the
-      largest starting frequency.
+    - `solver`: `None` (default) for jaxvib's own variable-projection Gauss-Newton (below),
+      or an optimistix least-squares solver, e.g. `optx.GaussNewton(rtol, atol,
+      linear_solver=lx.QR())` (QR for the step is about 30x faster under `vmap` on CPU than
+      the automatic choice) or `optx.LevenbergMarquardt(rtol, atol)`; their tolerances act
+      on (alpha, omega) divided by the largest starting frequency.
     - `max_steps`: iteration budget.
     - `damped`: fit the damped model (default) or the undamped Eq. (46).
     - `n_modes`: number of modes for the automatic start (default: ERA's order choice).
     - `quantity`: `"x"` (default when measured), `"v"` or `"a"`; the model form is the same.
     - `throw`: raise when the fit does not converge; with `throw=False` the code is in
       `result` (use this under `jax.vmap`).
+
+    **Default iteration.** Gauss-Newton on the 2k nonlinear unknowns with Kaufman's
+    variable-projection Jacobian (assembled in closed form: each unknown moves two basis
+    columns), unit-norm Jacobian columns, and the step halved (up to 10 times) until the
+    cost decreases. It stops at the noise floor: when the step's predicted cost decrease
+    $\|J\delta\|^2$ is below a quarter of the residual variance $s^2 = \|r\|^2/\nu$, i.e.
+    the step is under half a standard error (in the metric $J^TJ/s^2$) and further steps
+    only move within the noise; on noise-free data, when the step is below 1e-10 of the
+    unknowns. A step that cannot decrease the cost ends the iteration as not converged.
+    So a converged fit may hold modes the data do not resolve (they wander within their
+    large standard errors): read `stats["resolved"]`.
 
     **Returns:** a [`jaxvib.ModalFit`][]: `value` (a [`jaxvib.DampedModes`][], modes sorted by
     omega), `result` (`RESULTS.fit_not_converged` if the iteration did not converge, or two
@@ -335,7 +346,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         (result == RESULTS.successful) & jnp.any(spurious), RESULTS.spurious_modes, result
     )
     # First-order standard errors of (alpha, omega) from the variable-projection Jacobian
-    # (Golub-Pereyra): cov = s^2 (J^T J)^-1, s^2 the residual variance.
+    # (Kaufman's form of Golub-Pereyra's): cov = s^2 (J^T J)^-1, s^2 the residual variance.
     J = _kaufman_jacobian(
         tau, args[2], y, scale, damped, xnorm, *_vp(tau, X, args[2], y, scale, damped, xnorm)[1:]
     )
