@@ -1,13 +1,16 @@
 """Damped-modal fit and ERA: jaxvib vs scipy.optimize.least_squares and mdof's ERA.
 
 Same free-response data for every method (a lightly damped 8-DOF spring-mass chain, c = 9
-N s/m, zeta 0.014-0.15; impulse on every mass; 1000 samples at dt = 0.25 s; 8 channels);
-Gaussian noise of 0%, 1% and 5% of each channel's RMS, fixed keys.
+N s/m, zeta 0.014-0.15; impulse on every mass; 1200 samples at dt = 0.25 s; 8 channels);
+Gaussian noise of 0%, 1% and 5% of each channel's RMS, fixed keys, 20 seeds per noisy level.
 
 - jaxvib `fit_damped_modes` (Gauss-Newton on optimistix, variable projection) and
   scipy `least_squares` (MINPACK Levenberg-Marquardt, analytic Jacobian, all 2k + 2kp
   unknowns of Eq. 58) start from the same ERA estimate.
-- jaxvib `era` vs mdof `realize.era` (Juang and Pappa), both at order 16.
+- jaxvib `era` vs mdof `realize.era` (Juang and Pappa), both at order 16; mdof's Hankel
+  size (`horizon` = `nc`) tuned on the first 1 % trials (best median worst-frequency error
+  of MDOF_HORIZONS), the choice printed. scipy LM (seconds per fit) runs on the first
+  SCIPY_TRIALS trials of each level only.
 
 The numpy baselines run in a subprocess with one BLAS thread. Timings are per fit, after
 warm-up; "batched" is one `jax.vmap` call over all trials of a noise level.
@@ -22,7 +25,9 @@ import time
 
 import numpy as np
 
-DT, M_SAMPLES, ORDER = 0.25, 1000, 16
+DT, M_SAMPLES, ORDER = 0.25, 1200, 16
+MDOF_HORIZONS = (50, 100, 150, 300)
+SCIPY_TRIALS = 2
 
 
 def _match(est_w, est_z, true_w, true_z):
@@ -82,10 +87,11 @@ def _scipy_fit(t, X, a0, w0):
     return a, np.abs(w), sol.nfev
 
 
-def _mdof_era(X):
+def _mdof_era(X, horizon=None):
     from mdof import realize
 
-    A, _, _, _ = realize.era(X.T[:, None, :], order=ORDER)
+    kw = {} if horizon is None else {"horizon": horizon, "nc": horizon}
+    A, _, _, _ = realize.era(X.T[:, None, :], order=ORDER, **kw)
     lam = np.log(np.linalg.eigvals(A).astype(complex)) / DT
     lam = lam[lam.imag > 0]
     return -lam.real, lam.imag
@@ -94,18 +100,31 @@ def _mdof_era(X):
 def _baseline(path):
     d = np.load(path)
     t = d["t"]
-    out = {"scipy": [], "mdof": []}
-    for key in sorted(k for k in d.files if k.startswith("X_")):
+    true_w, true_z = d["true_w"], d["true_z"]
+    keys = sorted(k for k in d.files if k.startswith("X_"))
+    # Tune mdof's Hankel size on the first 1 % trials (worst-frequency error, median).
+    tune = [k for k in keys if k.startswith("X_010_")][:5]
+    score = {}
+    for h in MDOF_HORIZONS:
+        errs = []
+        for k in tune:
+            a, w = _mdof_era(d[k], h)
+            errs.append(_match(w, a / np.hypot(a, w), true_w, true_z)[0])
+        score[h] = float(np.median(errs))
+    horizon = min(score, key=score.get)
+    out = {"scipy": [], "mdof": [], "horizon": horizon, "score": score}
+    for key in keys:
         X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
-        t0 = time.perf_counter()
-        a, w, nfev = _scipy_fit(t, X, a0, w0)
-        ts = time.perf_counter() - t0  # one run: LM fits take seconds
-        out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
-        _mdof_era(X)  # warm-up (imports, caches)
+        if int(key.split("_")[2]) < SCIPY_TRIALS:
+            t0 = time.perf_counter()
+            a, w, nfev = _scipy_fit(t, X, a0, w0)
+            ts = time.perf_counter() - t0  # one run: LM fits take seconds
+            out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
+        _mdof_era(X, horizon)  # warm-up (imports, caches)
         tm = []
         for _ in range(3):
             t0 = time.perf_counter()
-            a, w = _mdof_era(X)
+            a, w = _mdof_era(X, horizon)
             tm.append(time.perf_counter() - t0)
         tm = min(tm)
         out["mdof"].append([key, a.tolist(), w.tolist(), tm])
@@ -120,7 +139,7 @@ def main(quick: bool = False) -> str:
 
     import jaxvib as jv
 
-    trials = 2 if quick else 4
+    trials = 3 if quick else 20
     noises = (0.0, 0.01, 0.05)
     model = jv.systems.spring_mass_chain(c=9.0)
     lam = np.asarray(model.eigenvalues())
@@ -142,7 +161,8 @@ def main(quick: bool = False) -> str:
 
     fit_batch = eqx.filter_jit(jax.vmap(lambda x, a0, w0: fit_one(x, a0, w0)))
 
-    data = {"t": t}
+    data = {"t": t, "true_w": true_w, "true_z": true_z}
+    load0 = os.getloadavg()[0]
     rows = {}
     for lvl in noises:
         Xs, A0, W0 = [], [], []
@@ -221,7 +241,12 @@ def main(quick: bool = False) -> str:
         "",
         f"8-DOF chain, c = 9 N s/m (zeta {true_z.min():.3f}-{true_z.max():.3f}), impulse on every mass, "
         f"{M_SAMPLES} samples at dt = {DT} s, 8 channels; {trials} noise trials per level "
-        "(one at 0%). Errors: worst relative error over the 8 modes, median over trials.",
+        "(one at 0%). Errors: worst relative error over the 8 modes, median over trials. "
+        f"scipy LM on the first {SCIPY_TRIALS} trials per level only. mdof ERA: order {ORDER}, "
+        f"horizon = nc = {base['horizon']} (tuned over {MDOF_HORIZONS}: median worst-frequency "
+        f"error at 1 % {', '.join(f'{h}: {e:.1e}' for h, e in base['score'].items())}). "
+        f"Load average (1 min) at start / end: {load0:.1f} / {os.getloadavg()[0]:.1f} on "
+        f"{os.cpu_count()} logical cores shared with other jobs.",
         "",
         "| noise | jaxvib GN freq | scipy LM freq | jaxvib GN zeta | scipy LM zeta | jaxvib ERA freq | mdof ERA freq | jaxvib ERA zeta | mdof ERA zeta | GN converged |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -230,8 +255,8 @@ def main(quick: bool = False) -> str:
         "",
         "Time per fit (s, warm; numpy baselines single-threaded) and ratios (baseline / jaxvib):",
         "",
-        "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib GN iterations | scipy LM nfev |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib ERA + GN | mdof ERA / (ERA + GN) | jaxvib GN iterations (median, max) | scipy LM nfev |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for lvl in noises:
         r = rows[lvl]
@@ -259,13 +284,15 @@ def main(quick: bool = False) -> str:
         nfev = int(np.median([e[4] for e in sc]))
         timing.append(
             f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
-            f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | {int(np.median(r['iters']))} | {nfev} |"
+            f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | "
+            f"{r['t_era'] + r['t_one']:.3g} | {t_md / (r['t_era'] + r['t_one']):.1f} | "
+            f"{int(np.median(r['iters']))}, {max(r['iters'])} | {nfev} |"
         )
     notes = [
         "",
         "The worst mode dominates the noisy errors: with noise the weakest, most damped modes "
         "are the first to go, for every method. GN not converged means the result code "
-        "`fit_not_converged` within 100 steps (the estimate is still returned). 'One' is "
+        "`fit_not_converged` (100 steps, or a step that cannot lower the cost; the estimate is still returned). 'One' is "
         "all trials fitted in sequence, per fit; 'batched' is one `vmap` over the same "
         "trials, per fit: its while loop runs until the slowest trial stops (100 steps when "
         "one does not converge), so on CPU it wins only when all trials converge alike. "
