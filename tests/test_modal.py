@@ -2,6 +2,7 @@
 
 import jax
 import jax.numpy as jnp
+import lineax as lx
 import numpy as np
 import optimistix as optx
 import pytest
@@ -167,6 +168,28 @@ def test_fit_chain_all_eight_modes_from_era(c):
     assert w_err < EIGHT_DIGITS and a_err < EIGHT_DIGITS
     if c == 45.0:
         assert float(jnp.max(sol.value.damping_ratios())) > 0.7  # the heavily damped top mode
+
+
+def test_noise_floor_stop_is_fast_and_as_accurate_as_full_convergence():
+    # 2 % noise on a 4-DOF chain: the default iteration stops at the noise floor in a few
+    # steps; optimistix Gauss-Newton iterated to rtol 1e-10 lands within a small fraction
+    # of a standard error of it.
+    model = jv.systems.spring_mass_chain(n=4, c=9.0)
+    ts = jnp.arange(600) * 0.5
+    rec = jv.simulate(model, jv.Impulse(CHAIN_J[:4]), ts, simulator=ZOH)
+    rec = jv.GaussianNoise(relative=0.02, on=("x",))(rec, key=jax.random.key(3))
+    start = jv.era(rec, order=8).value
+    fast = jv.fit_damped_modes(rec, start)
+    full = jv.fit_damped_modes(rec, start, solver=optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()))
+    assert fast.result == jv.RESULTS.successful and full.result == jv.RESULTS.successful
+    assert int(fast.stats["iterations"]) <= 6 < int(full.stats["iterations"])
+    assert np.all(np.asarray(fast.stats["resolved"]))
+    for q in ("alpha", "omega"):
+        dev = np.abs(np.asarray(getattr(fast.value, q)) - np.asarray(getattr(full.value, q)))
+        assert np.all(dev < 0.5 * np.asarray(fast.stats[q + "_std"])), q
+    # The standard errors are honest: the truth is within 4 of them.
+    lam = _true_eigs(model)
+    assert np.all(np.abs(np.asarray(fast.value.omega) - lam.imag) < 4 * np.asarray(fast.stats["omega_std"]))
 
 
 def test_fit_membrane_close_modes_from_era():
