@@ -99,7 +99,9 @@ def _fmt(x):
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
 
 
-def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
+def comparison(
+    seeds: int, levels=(0.01, 0.05), quick: bool = False, era: bool = False, tune: int = 5
+) -> str:
     model = chain8()
     ref = jv.StateSpaceModel.from_structural(model)
     w0, z0 = _modal(model.eigenvalues())
@@ -139,14 +141,14 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
             oe.append([ew, ez, eK, eC])
         peers = {}
         tools = [("mdof SRIM", _srim, (40,) if quick else (20, 40, 80))]
-        if not quick:  # OKID-ERA took over 5 minutes per fit on the shared 2-core machine
-            tools.append(("mdof OKID-ERA", _okid_era, (40, 80)))
+        if era:  # OKID-ERA took over 5 minutes per fit on the shared 2-core machine
+            tools.append(("mdof OKID-ERA", _okid_era, (40,)))
         for name, fn, grid in tools:
-            # "Tuned": the horizon with the smallest median frequency error on the seeds.
-            best = None
-            for h in grid:
+            # "Tuned": the horizon with the smallest median worst frequency error on the
+            # first `tune` seeds; that horizon is then run on every seed.
+            def run_peer(h, subset):
                 errs, times, cpus = [], [], []
-                for rec in recs:
+                for rec in subset:
                     try:
                         t0, c0 = time.perf_counter(), time.process_time()
                         lam = fn(rec, h)
@@ -156,11 +158,14 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
                         errs.append(list(_errors(w, z, w0, z0)))
                     except Exception:  # noqa: BLE001 - a failing setting is skipped
                         errs.append([np.inf, np.inf])
-                med = _median_row(errs)
-                if best is None or med[0] < best[0][0]:
-                    tm = (float(np.median(times)), float(np.median(cpus))) if times else (np.nan,) * 2
-                    best = (med, tm, h)
-            peers[name] = best
+                return errs, times, cpus
+
+            scores = {h: _median_row(run_peer(h, recs[:tune])[0])[0] for h in grid[1:]}
+            scores[grid[0]] = _median_row(run_peer(grid[0], recs[:tune])[0])[0] if scores else 0.0
+            h = min(scores, key=scores.get)
+            errs, times, cpus = run_peer(h, recs)
+            tm = (float(np.median(times)), float(np.median(cpus))) if times else (np.nan,) * 2
+            peers[name] = (_median_row(errs), tm, h)
         lines.append(
             f"| {level:.0%} | Cramér-Rao bound | {_fmt(crb_row[0])} | {_fmt(crb_row[1])} | "
             f"{_fmt(crb_row[2])} | {_fmt(crb_row[3])} | | |"
@@ -185,48 +190,115 @@ def comparison(seeds: int, levels=(0.01, 0.05), quick: bool = False) -> str:
     return "\n".join(lines)
 
 
-def calibration(trials: int) -> str:
+def calibration(trials: int, m: int = 600, chunk: int = 50) -> str:
     model = jv.systems.spring_mass_chain(
         3, m=[1.0, 1.5, 0.8], k=[40.0, 30.0, 25.0], c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:]
     )
-    ts = jnp.arange(600) * 0.05
-    u = jax.random.normal(jax.random.key(3), (600, 1))
+    ts = jnp.arange(m) * 0.05
+    u = jax.random.normal(jax.random.key(3), (m, 1))
     rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold())
     clean = jv.measure(rec, quantities=("a", "f"))
     noise = jv.GaussianNoise(relative=0.01, on=("a",))
     crb = jv.cramer_rao(model, clean.f, ts, noise=noise)
-    w0 = np.asarray(crb.frequencies)
+    w0, z0 = np.asarray(crb.frequencies), np.asarray(crb.damping_ratios)
 
     @jax.jit
-    def run(keys):
-        def one(key):
-            sol = jv.identify(noise(clean, key=key), jv.OutputError(), throw=False)
-            return sol.result._value, sol.uncertainty.frequencies, sol.uncertainty.frequency_std
+    @jax.vmap
+    def run(key):
+        sol = jv.identify(noise(clean, key=key), jv.OutputError(), throw=False)
+        U = sol.uncertainty
+        return (sol.result._value, U.theta, U.frequencies, U.frequency_std, U.damping_ratios,
+                U.damping_std)
 
-        return jax.lax.map(one, keys)
-
-    keys = jax.random.split(jax.random.key(11), trials)
+    # Independent noise draws, vmapped in chunks (one compilation).
+    keys = jax.random.split(jax.random.key(12), trials)
     t0 = time.perf_counter()
-    codes, w, sw = (np.asarray(q) for q in run(keys))
+    parts = [
+        [np.asarray(q) for q in run(keys[i : i + chunk])] for i in range(0, trials, chunk)
+    ]
     elapsed = time.perf_counter() - t0
+    codes, theta, w, sw, z, sz = (np.concatenate(c) for c in zip(*parts, strict=True))
     good = codes == jv.RESULTS.successful._value
-    w, sw = w[good], sw[good]
-    spread = w.std(axis=0, ddof=1)
-    cover = np.mean(np.abs(w - w0) <= 1.959964 * sw, axis=0)
+    theta, w, sw, z, sz = theta[good], w[good], sw[good], z[good], sz[good]
+    N = int(good.sum())
+    P = theta.shape[1]
+    F = np.linalg.inv(np.asarray(crb.covariance)[:P, :P])
+    e = theta - np.asarray(crb.theta)
+    maha = float(np.mean(np.einsum("ip,pq,iq->i", e, F, e)) / P)
+    z95 = 1.959964
     lines = [
-        f"{int(good.sum())}/{trials} trials successful (compile + run {elapsed:.0f} s).",
+        f"{N}/{trials} trials successful (compile + run {elapsed:.0f} s wall).",
         "",
-        "| mode | frequency (rad/s) | Monte Carlo std / bound | mean reported std / bound | "
-        "95 % CI coverage |",
-        "|---|---|---|---|---|",
+        "| mode | quantity | true value | Monte Carlo std / bound | variance / bound | "
+        "mean reported std / bound | bias / its standard error | 95 % CI coverage |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for i in range(3):
-        b = float(crb.frequency_std[i])
-        lines.append(
-            f"| {i + 1} | {w0[i]:.4f} | {spread[i] / b:.3f} | {sw[:, i].mean() / b:.3f} | "
-            f"{cover[i]:.1%} |"
-        )
+        for name, est, se, true, b in (
+            ("frequency (rad/s)", w, sw, w0, crb.frequency_std),
+            ("damping ratio", z, sz, z0, crb.damping_std),
+        ):
+            b = float(b[i])
+            sd = est[:, i].std(ddof=1)
+            bias_t = (est[:, i].mean() - true[i]) / (sd / np.sqrt(N))
+            cover = np.mean(np.abs(est[:, i] - true[i]) <= z95 * se[:, i])
+            lines.append(
+                f"| {i + 1} | {name} | {true[i]:.4f} | {sd / b:.3f} | {(sd / b) ** 2:.3f} | "
+                f"{se[:, i].mean() / b:.3f} | {bias_t:+.2f} | {cover:.1%} |"
+            )
+    lo, hi = (float(v) / N for v in _binom_band(N))
+    lines += [
+        "",
+        f"All {P} model parameters (M^-1K, M^-1C, D1) at once: mean of e^T F e / P = "
+        f"{maha:.3f} (1 when the covariance equals the bound; sampling range "
+        f"+-{3 * np.sqrt(2 / (P * N)):.3f} at 3 sigma). Coverage of a correct 95 % "
+        f"interval with {N} trials lies in {lo:.1%}-{hi:.1%} (99.9 % binomial range).",
+    ]
     return "\n".join(lines)
+
+
+def _binom_band(n, p=0.95, tail=5e-4):
+    from scipy import stats
+
+    return stats.binom.ppf(tail, n, p), stats.binom.isf(tail, n, p)
+
+
+def profile(level: float = 0.01) -> str:
+    """Where one 4800-sample fit's time goes: the subspace start, the Gauss-Newton passes
+    and the final Fisher information / uncertainty, each jitted and timed after compiling."""
+    model = chain8()
+    clean = _record(model, M_SAMPLES, key=0)
+    rec = jv.GaussianNoise(relative=level, on=("a",))(clean, key=jax.random.key(100))
+    start = jax.jit(lambda r: jv.Subspace(physical=True).fit(r).model)
+    s0 = start(rec)
+    full = jax.jit(lambda r: jv.identify(r, jv.OutputError(), throw=False))
+    warm = jax.jit(lambda r, m0: jv.identify(r, jv.OutputError(initial=m0), throw=False))
+    srim_t = []
+
+    def timed(f, *a):
+        jax.block_until_ready(jax.tree_util.tree_leaves(f(*a)))
+        out = []
+        for _ in range(3):
+            c0 = time.process_time()
+            res = f(*a)
+            jax.block_until_ready(jax.tree_util.tree_leaves(res))
+            out.append(time.process_time() - c0)
+        return min(out), res
+
+    t_start, _ = timed(start, rec)
+    t_full, sol = timed(full, rec)
+    t_warm, _ = timed(warm, rec, s0)
+    for _ in range(3):
+        c0 = time.process_time()
+        _srim(rec, 40)
+        srim_t.append(time.process_time() - c0)
+    it = int(sol.stats["iterations"])
+    return (
+        f"Profile of one fit at {level:.0%} noise (process CPU s, best of 3): whole "
+        f"OutputError {t_full:.2f} s ({it} Gauss-Newton iterations); its subspace start alone "
+        f"{t_start:.2f} s; OutputError from that start (Gauss-Newton + Fisher information + "
+        f"uncertainty) {t_warm:.2f} s; mdof SRIM (horizon 40) {min(srim_t):.2f} s."
+    )
 
 
 def main(quick: bool = False) -> str:
@@ -240,6 +312,8 @@ def main(quick: bool = False) -> str:
         "",
         comparison(seeds, quick=quick),
         "",
+        profile(),
+        "",
         f"Calibration: 3-DOF chain, accelerations, 600 samples, 1 % noise, {trials} trials.",
         "",
         calibration(trials),
@@ -250,4 +324,11 @@ def main(quick: bool = False) -> str:
 if __name__ == "__main__":
     import sys
 
-    print(main(quick="--quick" in sys.argv))
+    if "--calibration" in sys.argv:
+        print(calibration(int(sys.argv[-1])))
+    elif "--profile" in sys.argv:
+        print(profile())
+    elif "--comparison" in sys.argv:
+        print(comparison(int(sys.argv[-1]), quick="--quick" in sys.argv))
+    else:
+        print(main(quick="--quick" in sys.argv))

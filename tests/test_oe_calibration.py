@@ -7,6 +7,7 @@ ranges at about 99.9 % for a correct implementation (fixed keys: deterministic).
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 import scipy.stats as st
 
 import jaxvib as jv
@@ -31,6 +32,7 @@ def _binomial_band(n, p=LEVEL, tail=5e-4):
     return st.binom.ppf(tail, n, p) / n, st.binom.isf(tail, n, p) / n
 
 
+@pytest.mark.slow  # ~25 s of CPU, most of it compiling the vmapped fit
 def test_intervals_cover_at_the_nominal_rate_and_spread_matches_the_bound():
     model, clean, noise = _setup()
     crb = jv.cramer_rao(model, clean.f, clean.t, noise=noise)
