@@ -49,7 +49,9 @@ def chain8():
 def _record(model, m, key):
     ts = jnp.arange(m) * DT
     u = jax.random.normal(jax.random.key(key), (m, model.r))
-    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold())
+    rec = jv.simulate(
+        model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold()
+    )
     return jv.measure(rec, quantities=("a", "f"))
 
 
@@ -84,7 +86,10 @@ def _okid_era(rec, horizon):
     import mdof
 
     A, _, _, _ = mdof.sysid(
-        np.asarray(rec.f).T, np.asarray(rec.a).T, method="okid-era", order=ORDER,
+        np.asarray(rec.f).T,
+        np.asarray(rec.a).T,
+        method="okid-era",
+        order=ORDER,
         horizon=horizon,
     )
     return _discrete_to_continuous(A)
@@ -146,7 +151,7 @@ def comparison(
         for name, fn, grid in tools:
             # "Tuned": the horizon with the smallest median worst frequency error on the
             # first `tune` seeds; that horizon is then run on every seed.
-            def run_peer(h, subset):
+            def run_peer(h, subset, fn=fn):
                 errs, times, cpus = [], [], []
                 for rec in subset:
                     try:
@@ -196,7 +201,9 @@ def calibration(trials: int, m: int = 600, chunk: int = 50) -> str:
     )
     ts = jnp.arange(m) * 0.05
     u = jax.random.normal(jax.random.key(3), (m, 1))
-    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold())
+    rec = jv.simulate(
+        model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold()
+    )
     clean = jv.measure(rec, quantities=("a", "f"))
     noise = jv.GaussianNoise(relative=0.01, on=("a",))
     crb = jv.cramer_rao(model, clean.f, ts, noise=noise)
@@ -207,15 +214,19 @@ def calibration(trials: int, m: int = 600, chunk: int = 50) -> str:
     def run(key):
         sol = jv.identify(noise(clean, key=key), jv.OutputError(), throw=False)
         U = sol.uncertainty
-        return (sol.result._value, U.theta, U.frequencies, U.frequency_std, U.damping_ratios,
-                U.damping_std)
+        return (
+            sol.result._value,
+            U.theta,
+            U.frequencies,
+            U.frequency_std,
+            U.damping_ratios,
+            U.damping_std,
+        )
 
     # Independent noise draws, vmapped in chunks (one compilation).
     keys = jax.random.split(jax.random.key(12), trials)
     t0 = time.perf_counter()
-    parts = [
-        [np.asarray(q) for q in run(keys[i : i + chunk])] for i in range(0, trials, chunk)
-    ]
+    parts = [[np.asarray(q) for q in run(keys[i : i + chunk])] for i in range(0, trials, chunk)]
     elapsed = time.perf_counter() - t0
     codes, theta, w, sw, z, sz = (np.concatenate(c) for c in zip(*parts, strict=True))
     good = codes == jv.RESULTS.successful._value

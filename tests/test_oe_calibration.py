@@ -17,12 +17,14 @@ LEVEL = 0.95
 
 
 def _setup():
-    model = jv.systems.spring_mass_chain(2, m=[1.0, 0.8], k=[40.0, 25.0], c=[0.4, 0.15],
-                                         B=np.eye(2)[:, 1:])
+    model = jv.systems.spring_mass_chain(
+        2, m=[1.0, 0.8], k=[40.0, 25.0], c=[0.4, 0.15], B=np.eye(2)[:, 1:]
+    )
     ts = jnp.arange(200) * 0.05
     u = jax.random.normal(jax.random.key(3), (200, 1))
-    rec = jv.simulate(model, jv.Sampled(ts, u, interpolation="zoh"), ts,
-                      simulator=jv.ZeroOrderHold())
+    rec = jv.simulate(
+        model, jv.Sampled(ts, u, interpolation="zoh"), ts, simulator=jv.ZeroOrderHold()
+    )
     clean = jv.measure(rec, quantities=("a", "f"))
     noise = jv.GaussianNoise(relative=0.01, on=("a",))
     return model, clean, noise
@@ -42,11 +44,16 @@ def test_intervals_cover_at_the_nominal_rate_and_spread_matches_the_bound():
     def run(key):
         sol = jv.identify(noise(clean, key=key), jv.OutputError(), throw=False)
         ci = sol.uncertainty.intervals(LEVEL)
-        return (sol.result._value, sol.uncertainty.theta, ci["frequencies"],
-                ci["damping_ratios"], sol.uncertainty.frequency_std)
+        return (
+            sol.result._value,
+            sol.uncertainty.theta,
+            ci["frequencies"],
+            ci["damping_ratios"],
+            sol.uncertainty.frequency_std,
+        )
 
-    codes, theta, (w_lo, w_hi), (z_lo, z_hi), w_std = (
-        jax.tree_util.tree_map(np.asarray, run(jax.random.split(jax.random.key(21), TRIALS)))
+    codes, theta, (w_lo, w_hi), (z_lo, z_hi), w_std = jax.tree_util.tree_map(
+        np.asarray, run(jax.random.split(jax.random.key(21), TRIALS))
     )
     assert np.all(codes == jv.RESULTS.successful._value)
     w0, z0 = np.asarray(crb.frequencies), np.asarray(crb.damping_ratios)
