@@ -11,9 +11,18 @@ The bound's row: the median of the worst errors of Gaussian draws with the Cram√
 standard deviations (modes treated as independent), and the bound's rms relative error
 of M^-1 K and M^-1 C.
 
-Calibration (second table): a 3-DOF chain, 600 samples, 1 % noise, many trials under one
-vmapped, jitted OutputError: the Monte Carlo standard deviation of each modal frequency
-against the bound, and how often the reported 95 % interval covers the truth.
+SRIM's horizon is tuned (20, 40, 80) on the first 5 seeds and then run on every seed;
+OKID-ERA only with `comparison(..., era=True)` (over 5 minutes per fit here).
+
+Calibration (second table): a 3-DOF chain, 600 samples, 1 % noise, many independent
+trials of one vmapped, jitted OutputError: the Monte Carlo spread of each modal frequency
+and damping ratio against the bound, the mean reported standard error, the bias in units
+of its standard error, how often the reported 95 % interval covers the truth, and the
+all-parameter check mean(e^T F e)/P (1 when the covariance equals the bound).
+`profile()` splits one fit's CPU time into the subspace start and the Gauss-Newton part.
+
+Sections run separately: `python bench_output_error.py --comparison 20`,
+`--calibration 500`, `--profile`.
 
 Times: wall-clock and process CPU seconds per fit after compilation, medians over the
 seeds, on a shared 2-core CPU (other jobs' load inflates wall time several-fold; the CPU
