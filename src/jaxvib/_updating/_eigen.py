@@ -5,13 +5,16 @@ import functools
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
+from jax.custom_derivatives import SymbolicZero
 
 from .. import _linalg
 
 # Eigenvalue pairs closer than this (relative to the largest) are treated as repeated:
 # the eigenvector derivative within their subspace is not defined and is set to zero.
 _REPEATED = 1e-10
-_SERIES_TOL = 1e-12
+_SERIES_TOL = 1e-10
+_SQRT_EPS = 2.0**-26
 
 
 def _all_modes(K, M):
@@ -88,19 +91,22 @@ class SubspaceModes(eqx.Module):
     k + `guard` converged modes come from the modal formula, the rest from the series
     $-(K_s - \mu_j M)^{-1} = -\sum_p \mu_j^p (K_s^{-1}M)^p K_s^{-1}$ on the complement of
     those modes ($\mu_j = \lambda_j + s$), which converges with ratio
-    $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-12 of the sum.
+    $\lambda_j/\lambda_{k+\text{guard}+1}$; summed until a term is below 1e-10 of the sum.
 
     **Arguments:** `guard` (extra converged modes, default max(8, k/2)), `block` (block
-    size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a 1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in
-    rad^2/s^2, default 0: K must be positive definite; for free-free models with
-    rigid-body modes pass a shift of the order of the lowest elastic eigenvalue).
+    size, default k + guard + 10), `tol` (1e-8: the rounding floor of the vectors of a
+    1000-DOF beam is about 1e-10), `max_iter` (500), `shift` (s in rad^2/s^2; default
+    None: $s = \sqrt{\epsilon}\,\mathrm{tr}K/\mathrm{tr}M$, a few millionths of the mean
+    eigenvalue, so $K + sM$ is positive definite also for free-free models with
+    rigid-body modes, which then come first with eigenvalues ~0; small against the
+    eigenvalues that set the convergence, so fixed models converge as with s = 0).
     """
 
     guard: int | None = eqx.field(static=True, default=None)
     block: int | None = eqx.field(static=True, default=None)
     tol: float = eqx.field(static=True, default=1e-8)
     max_iter: int = eqx.field(static=True, default=500)
-    shift: float = eqx.field(static=True, default=0.0)
+    shift: float | None = eqx.field(static=True, default=None)
 
     def sizes(self, n: int, k: int) -> tuple[int, int]:
         g = max(8, k // 2) if self.guard is None else self.guard
@@ -114,23 +120,68 @@ class SubspaceModes(eqx.Module):
         return _subspace_modes(K, M, k, self)
 
 
+def _cho_plain(L, Y):
+    return _linalg.solve_upper_t(L, _linalg.solve_lower(L, Y))
+
+
+@custom_vmap
+def _cho_cols(L, Y):
+    return _cho_plain(L, Y)
+
+
+@_cho_cols.def_vmap
+def _cho_cols_rule(axis_size, in_batched, L, Y):
+    # The derivative series and jacfwd batch the right-hand sides only (one factor L, many
+    # tangents): one LAPACK call with the batch folded into the columns instead of
+    # `axis_size` narrow ones. A batched L (vmap over models) goes one matrix at a time.
+    l_batched, y_batched = in_batched
+    if l_batched:
+        out = jax.vmap(_cho_plain, in_axes=(0, 0 if y_batched else None))(L, Y)
+    else:
+        n = Y.shape[1]
+        cols = jnp.moveaxis(Y, 0, -1).reshape(n, -1)
+        out = jnp.moveaxis(_cho_cols(L, cols).reshape(Y.shape[1:] + (axis_size,)), -1, 0)
+    return out, True
+
+
+@jax.custom_jvp
+def _cho_solve(L, Y):
+    r"""$(LL^T)^{-1}Y$ for a lower Cholesky factor L and Y of shape (n,) or (n, c)."""
+    return _cho_cols(L, Y)
+
+
+@_cho_solve.defjvp
+def _cho_solve_jvp(primals, tangents):
+    return jax.jvp(_cho_plain, primals, tangents)
+
+
 def _subspace_primal(K, M, k, opts):
     n = K.shape[0]
     s_count, b = opts.sizes(n, k)
-    s = jnp.asarray(opts.shift, dtype=K.dtype)
+    if opts.shift is None:
+        s = _SQRT_EPS * jnp.trace(K) / jnp.trace(M)
+    else:
+        s = jnp.asarray(opts.shift, dtype=K.dtype)
     Ks = K + s * M
     L = _linalg.cholesky((Ks + Ks.T) / 2)
 
     def inv(y):
-        return _linalg.solve_upper_t(L, _linalg.solve_lower(L, y))
+        return _cho_solve(L, y)
 
     X0 = jax.random.normal(jax.random.key(0), (n, b))
 
     def ritz(X):
-        Y = inv(M @ X)
-        Y = Y / jnp.linalg.norm(Y, axis=0, keepdims=True)
-        mu, Q = _all_modes(Y.T @ Ks @ Y, Y.T @ M @ Y)
-        return mu, Y @ Q
+        MX = M @ X
+        Y = inv(MX)
+        # Orthonormal basis Q = Y R^-1 of the block (from a random start, or a block close
+        # to n, the columns of Y are numerically dependent and Y^T M Y is singular), and
+        # the projected stiffness from Ks Q = M X R^-1 (Bathe's form: no product with Ks,
+        # whose large entries cancel in the low modes; a 1000-DOF beam keeps ~1e-7 relative
+        # error in omega_1 from Q^T Ks Q, this form is at rounding once R is well conditioned).
+        Q, R = _linalg.qr(Y)
+        KsQ = _linalg.solve_lower(R.T, MX.T).T
+        mu, V = _all_modes(Q.T @ KsQ, Q.T @ M @ Q)
+        return mu, Q @ V
 
     def change(X, X_old):
         # M-norm of the change of each of the k + guard lowest Ritz vectors (signs aligned).
@@ -160,15 +211,20 @@ def _subspace_modes(K, M, k, opts):
     return lam[:k], Phi[:, :k]
 
 
-@_subspace_modes.defjvp
 def _subspace_modes_jvp(k, opts, primals, tangents):
     K, M = primals
-    dK, dM = tangents
+    # Symbolic zeros: a fixed mass (stiffness-only updating) or stiffness costs nothing.
+    dK, dM = (None if isinstance(t, SymbolicZero) else t for t in tangents)
     lam, Phi, s, inv, _ = _subspace_primal(K, M, k, opts)
     lk, Pk = lam[:k], Phi[:, :k]
-    r = dK @ Pk - (dM @ Pk) * lk[None, :]  # (dK - lambda_j dM) phi_j
+    if dK is None and dM is None:
+        return (lk, Pk), (jnp.zeros_like(lk), jnp.zeros_like(Pk))
+    dMP = None if dM is None else dM @ Pk
+    r = 0.0 if dK is None else dK @ Pk
+    r = r if dMP is None else r - dMP * lk[None, :]  # (dK - lambda_j dM) phi_j
+    r = jnp.broadcast_to(r, Pk.shape)
     G = Phi.T @ r  # on the converged modes
-    B = Phi.T @ (dM @ Pk)
+    B = jnp.zeros_like(G) if dMP is None else Phi.T @ dMP
     dlam = jnp.diagonal(G[:k, :k])
     diff = lk[None, :] - lam[:, None]
     sep = jnp.abs(diff) > _REPEATED * jnp.max(jnp.abs(lam))
@@ -194,3 +250,6 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
 
     _, _, y = jax.lax.while_loop(cond, body, (jnp.asarray(0), t0, t0))
     return (lk, Pk), (dlam, Phi @ coef - y)
+
+
+_subspace_modes.defjvp(_subspace_modes_jvp, symbolic_zeros=True)
