@@ -240,3 +240,17 @@ def test_study_runs_output_error_vmapped():
     assert set(res.errors) == {"MinvK", "MinvC", "D1"}
     assert np.all(res.result == jv.RESULTS.successful._value)
     assert np.all(res.errors["MinvK"] < 1e-2)
+
+
+def test_fewer_sensors_with_the_parametrised_chain_builder():
+    # Issue 14's builder (not a hand-written structure): all nine element parameters of
+    # jv.parametrised_chain (springs, masses, dashpots) from accelerations at two of its
+    # three DOFs and the tip force, by output error from a 5 %-off start.
+    pm = jv.parametrised_chain(3, m=M_DIAG, k=K_EL, c=C_EL, B=np.eye(3)[:, 2:])
+    dofs = (0, 2)
+    full = _white_record(pm.model(), m=400, key=3)
+    rec = jv.TimeRecord(t=full.t, a=full.a[:, list(dofs)], f=full.f, B=np.asarray(pm.B)[list(dofs)])
+    nominal = pm.with_theta(pm.theta * (1 + 0.05 * np.cos(np.arange(pm.theta.size))))
+    sol = jv.identify(rec, jv.OutputError(structure=nominal, dofs=dofs))
+    assert sol.uncertainty.names == pm.names
+    assert rel_err(sol.uncertainty.theta, pm.theta) < EIGHT_DIGITS
