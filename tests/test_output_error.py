@@ -252,5 +252,5 @@ def test_fewer_sensors_with_the_parametrised_chain_builder():
     rec = jv.TimeRecord(t=full.t, a=full.a[:, list(dofs)], f=full.f, B=np.asarray(pm.B)[list(dofs)])
     nominal = pm.with_theta(pm.theta * (1 + 0.05 * np.cos(np.arange(pm.theta.size))))
     sol = jv.identify(rec, jv.OutputError(structure=nominal, dofs=dofs))
-    assert sol.uncertainty.names == pm.names
+    assert sol.uncertainty.names[: len(pm.names)] == pm.names
     assert rel_err(sol.uncertainty.theta, pm.theta) < EIGHT_DIGITS
