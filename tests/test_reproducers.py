@@ -567,6 +567,51 @@ def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     assert np.linalg.norm(blocked.model.K - K) <= 1e-6 * np.linalg.norm(K)  # one force
 
 
+def test_streamed_chebyshev_matches_the_direct_one(monkeypatch):
+    # Long records stream the series fit (a QR triangle updated block by block) and the
+    # Eq. (19) regression: forced here at 20,001 samples with 1,000-sample blocks (the
+    # last padded), it agrees with the direct path that holds the whole basis.
+    import jax
+    import jax.numpy as jnp
+
+    from jaxvib._identify import chebyshev as chm
+
+    m = jv.systems.spring_mass_chain(2)
+    exc = jv.Multisine(
+        jnp.ones((2, 3)),
+        jnp.array([0.3, 0.9, 1.7]),
+        jnp.asarray(np.random.default_rng(0).uniform(0, 6, (2, 3))),
+    )
+    ts = jnp.linspace(0, 20, 20001)
+    rec = jv.simulate(m, exc, ts, x0=jnp.array([0.1, -0.2]), simulator=jv.ZeroOrderHold())
+    rec = jv.measure(rec, quantities=("a", "f"))
+    ident = jv.Chebyshev(max_degree=60)
+    direct = jax.jit(lambda r: ident.fit(r))(rec)
+    monkeypatch.setattr(chm, "BLOCKED_ABOVE_GB", 0.0)
+    monkeypatch.setattr(chm, "BLOCK_ROWS", 1000)
+    assert ident._blocked(rec)
+    streamed = jax.jit(lambda r: ident.fit(r))(rec)
+    assert direct.result == jv.RESULTS.successful and streamed.result == direct.result
+    assert int(streamed.stats["degree"]) == int(direct.stats["degree"])
+    for q in ("MinvK", "MinvC", "D1"):
+        a, b = np.asarray(getattr(direct.model, q)), np.asarray(getattr(streamed.model, q))
+        assert np.max(np.abs(a - b)) <= 1e-10 * np.max(np.abs(a)), q
+    for a, b in zip(direct.initial_conditions, streamed.initial_conditions, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(
+        streamed.stats["residual_norm"], direct.stats["residual_norm"], rtol=1e-8, atol=1e-13
+    )
+    np.testing.assert_allclose(
+        streamed.stats["expansion_residuals"],
+        direct.stats["expansion_residuals"],
+        rtol=1e-8,
+        atol=1e-13,
+    )
+    # (Held forces are not smooth: the series model itself is good to about 1e-4 here.)
+    ss = jv.StateSpaceModel.from_structural(m)
+    assert np.linalg.norm(streamed.model.MinvK - ss.MinvK) <= 1e-3 * np.linalg.norm(ss.MinvK)
+
+
 def test_chebyshev_on_a_huge_record_is_a_clear_error_not_resource_exhausted():
     m = 2_000_000
     t = np.arange(m) * 1e-3
@@ -682,3 +727,55 @@ def test_unexcited_dofs_is_scale_free():
     x[:, 1] = 0.0
     rows = Rows(x=x, v=x, a=x, f=None, B=None, w=np.ones(5))
     assert unexcited_dofs(rows) == [1]
+
+
+# ---------------------------------------------------------------- 10: Chebyshev noise floor
+def _cheb_record(ts, excitation=None):
+    import jax.numpy as jnp
+
+    m = jv.systems.spring_mass_chain(2)
+    if excitation is None:
+        excitation = jv.Multisine(
+            jnp.ones((2, 3)),
+            jnp.array([0.3, 0.9, 1.7]),
+            jnp.asarray(np.random.default_rng(0).uniform(0, 6, (2, 3))),
+        )
+    rec = jv.simulate(m, excitation, jnp.asarray(ts), x0=jnp.array([0.1, -0.2]))
+    return m, jv.measure(rec, quantities=("a", "f"))
+
+
+def _float32(rec):
+    q = lambda a: np.asarray(a, np.float32).astype(np.float64)
+    return jv.TimeRecord(t=rec.t, a=q(rec.a), f=q(rec.f))
+
+
+@pytest.mark.parametrize("case", ["float32", "random_times", "random_times_float32"])
+def test_chebyshev_accurate_fits_at_the_data_floor_succeed(case):
+    # Reproducer 10: accurate fits of float32-quantised or unevenly sampled smooth data
+    # were series_not_converged (blamed on discontinuous forcing). The convergence test is
+    # now relative to the data's own precision floor.
+    rng = np.random.default_rng(1)
+    ts = np.linspace(0, 20, 801)
+    if case.startswith("random_times"):
+        ts = np.sort(np.r_[0.0, rng.uniform(0, 20, 299), 20.0])  # 301 samples, uneven
+    model, rec = _cheb_record(ts)
+    if case.endswith("float32"):
+        rec = _float32(rec)
+    sol = jv.identify(rec, jv.Chebyshev(), throw=False)
+    assert sol.result == jv.RESULTS.successful
+    ss = jv.StateSpaceModel.from_structural(model)
+    err = np.linalg.norm(sol.model.MinvK - ss.MinvK) / np.linalg.norm(ss.MinvK)
+    assert err < (1e-6 if "float32" in case else 1e-10), err
+    floor = 2.0**-24 if "float32" in case else 1e-14
+    assert float(sol.stats["expansion_residual"]) <= 4 * floor
+
+
+def test_chebyshev_discontinuous_forcing_still_flagged_at_the_float32_floor():
+    import jax.numpy as jnp
+
+    bang = jv.BangBang(jnp.ones(2), np.array([0.3, 0.7]), np.array([0.0, 1.0]))
+    _, rec = _cheb_record(np.linspace(0, 20, 801), bang)
+    for r in (rec, _float32(rec)):
+        sol = jv.identify(r, jv.Chebyshev(), throw=False)
+        assert sol.result == jv.RESULTS.series_not_converged
+        assert float(sol.stats["expansion_residual"]) > 1e-3
