@@ -120,8 +120,9 @@ def fit_damped_modes(
 
     **Default iteration.** Gauss-Newton on the 2k nonlinear unknowns with Kaufman's
     variable-projection Jacobian (assembled in closed form: each unknown moves two basis
-    columns), unit-norm Jacobian columns, and the step halved (up to 10 times) until the
-    cost decreases. It stops at the noise floor: when the step's predicted cost decrease
+    columns), unit-norm Jacobian columns, a truncated-SVD step (a mode carrying no signal,
+    or a direction two merged modes leave undetermined, gets no step), and the step
+    halved (up to 10 times) until the cost decreases. It stops at the noise floor: when the step's predicted cost decrease
     $\|J\delta\|^2$ is below a quarter of the residual variance $s^2 = \|r\|^2/\nu$, i.e.
     the step is under half a standard error (in the metric $J^TJ/s^2$) and further steps
     only move within the noise; on noise-free data, when the step is below 1e-10 of the
@@ -236,6 +237,8 @@ def _contributions(tau, X, w, alpha, omega, C, S):
 _NOISE_TOL = 0.25
 _STEP_RTOL = 1e-10
 _MAX_HALVINGS = 10
+_DEAD_COLUMN = 1e-7
+_SVD_RCOND = 1e-10
 
 
 def _vp(tau, X, sw, y, scale, damped, xnorm):
@@ -265,8 +268,8 @@ def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
 
 def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
     """Damped Gauss-Newton on the variable-projection residual: Kaufman Jacobian with
-    unit-norm columns, QR step, step halving until the cost decreases, and the noise-floor
-    stopping rule above. Returns (y, steps, converged)."""
+    unit-norm columns, truncated-SVD step, step halving until the cost decreases, and the
+    noise-floor stopping rule above. Returns (y, steps, converged)."""
     m, p = X.shape
     npar = y0.shape[0]
     n_lin = 2 * npar * p // (2 if damped else 1)
@@ -280,11 +283,18 @@ def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
         i, y, ev, _, _ = state
         cost, r = ev[0], ev[1]
         J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, *ev[1:])
+        # Unit columns; a column below _DEAD_COLUMN of the largest belongs to a mode that
+        # carries no signal (its parameters are undetermined): it gets no step, and
+        # neither do exactly dependent directions (two merged modes), by the
+        # truncated-SVD solve.
         d = jnp.linalg.norm(J, axis=0)
-        d = jnp.where(d > 0, d, 1.0)
-        Qj, Rj = _linalg.qr(J / d[None, :])
-        g = Qj.T @ r.reshape(-1)
-        step = -_linalg.solve_upper(Rj, g) / d
+        live = d > _DEAD_COLUMN * jnp.max(d)
+        d = jnp.where(live, d, 1.0)
+        U, sv, Vt = _linalg.svd(jnp.where(live[None, :], J / d[None, :], 0.0))
+        g = U.T @ r.reshape(-1)
+        keep = sv > _SVD_RCOND * sv[0]
+        g = jnp.where(keep, g, 0.0)
+        step = -(Vt.T @ (g / jnp.where(keep, sv, 1.0))) / d
         pred = jnp.sum(g**2)
         small = (pred <= _NOISE_TOL * cost / dof) | (
             jnp.max(jnp.abs(step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
