@@ -180,7 +180,9 @@ def test_noise_floor_stop_is_fast_and_as_accurate_as_full_convergence():
     rec = jv.GaussianNoise(relative=0.02, on=("x",))(rec, key=jax.random.key(3))
     start = jv.era(rec, order=8).value
     fast = jv.fit_damped_modes(rec, start)
-    full = jv.fit_damped_modes(rec, start, solver=optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()))
+    full = jv.fit_damped_modes(
+        rec, start, solver=optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR())
+    )
     assert fast.result == jv.RESULTS.successful and full.result == jv.RESULTS.successful
     assert int(fast.stats["iterations"]) <= 6 < int(full.stats["iterations"])
     assert np.all(np.asarray(fast.stats["resolved"]))
@@ -189,7 +191,9 @@ def test_noise_floor_stop_is_fast_and_as_accurate_as_full_convergence():
         assert np.all(dev < 0.5 * np.asarray(fast.stats[q + "_std"])), q
     # The standard errors are honest: the truth is within 4 of them.
     lam = _true_eigs(model)
-    assert np.all(np.abs(np.asarray(fast.value.omega) - lam.imag) < 4 * np.asarray(fast.stats["omega_std"]))
+    assert np.all(
+        np.abs(np.asarray(fast.value.omega) - lam.imag) < 4 * np.asarray(fast.stats["omega_std"])
+    )
 
 
 def test_fit_membrane_close_modes_from_era():

@@ -154,7 +154,9 @@ def fit_damped_modes(
     sol.value.eigenvalues(), sol.value.damping_ratios(), sol.stats["iterations"]
     ```
     """
-    if solver is not None and not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+    if solver is not None and not isinstance(
+        solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
+    ):
         raise TypeError(
             "`solver` must be an optimistix least-squares solver such as "
             f"optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()), got {type(solver).__name__}."
@@ -333,7 +335,9 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
     args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
     if solver is None:
-        y, steps, converged = _gauss_newton(tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps)
+        y, steps, converged = _gauss_newton(
+            tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps
+        )
     else:
         res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
         y, steps = res.value, res.stats["num_steps"]
