@@ -24,6 +24,8 @@ _BASIS_RCOND = 1e-11
 # A mode is resolved when the standard errors of its alpha and omega are below this
 # fraction of |lambda|, it is positively damped and shows at least half a cycle.
 _RESOLVED_STD = 0.05
+# ... and its part of the fitted signal is this many times the noise level for its unknowns.
+_NOISE_MODE = 3.0
 
 
 def _residual(y, args):
@@ -136,7 +138,8 @@ def fit_damped_modes(
     `basis_pivot_ratio`, `alpha_std` and `omega_std`: first-order standard errors from the
     variable-projection Jacobian, `resolved`: per-mode quality flag, True when both
     standard errors are below 5 % of |lambda|, alpha > 0, at least half a cycle fits
-    in the record and the mode is not spurious), `mode_contributions`, and with the
+    in the record, the mode is not spurious and its part of the fit is over 3 times what
+    its unknowns would pick up from the residual's noise), `mode_contributions`, and with the
     automatic start `dropped`. `RESULTS.spurious_modes` when a returned mode carries less
     than 1e-6 of the signal or decays within one sample (a given start, or under jit).
 
@@ -381,6 +384,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         a_std, w_std = jnp.zeros_like(omega), std_y[order]
     lam_abs = jnp.sqrt(alpha**2 + omega**2)
     T = tau[-1] - tau[0]
+    k_modes = omega.shape[0]
     resolved = (
         jnp.isfinite(omega)
         & jnp.isfinite(w_std)
@@ -389,6 +393,9 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & ((alpha > 0) | (not damped))
         & (w_std < _RESOLVED_STD * lam_abs)
         & (a_std < _RESOLVED_STD * lam_abs)
+        # Above the noise: a mode's part of the fit exceeds _NOISE_MODE times what its
+        # nonlinear and amplitude unknowns pick up from pure noise (~ sqrt(n s^2)).
+        & (contrib > _NOISE_MODE * jnp.sqrt((npar // k_modes + 2 * X.shape[1]) * s2))
     )
     stats = {
         "iterations": steps,
