@@ -296,8 +296,10 @@ def main(quick: bool = False) -> str:
         "all trials fitted in sequence, per fit; 'batched' is one `vmap` over the same "
         "trials, per fit: its while loop runs until the slowest trial stops (100 steps when "
         "one does not converge), so on CPU it wins only when all trials converge alike. "
-        "scipy is the mean over the same trials. The Gauss-Newton step uses lineax's QR; "
-        "with optimistix's automatic linear solver the vmapped fit was ~30x slower on CPU.",
+        "scipy is the mean over the same trials. jaxvib GN is `fit_damped_modes`' default "
+        "iteration (Kaufman variable-projection Jacobian, truncated-SVD step, noise-floor "
+        "stop); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
+        "mdof's ERA alone.",
     ]
     return "\n".join(lines + timing + notes) + "\n"
 
