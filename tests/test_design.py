@@ -296,6 +296,7 @@ def test_bang_bang_family_gradient_matches_finite_differences():
         assert abs(float(fd)) > 0
 
 
+@pytest.mark.slow  # one design compiled: 53 s on the loaded 2-core machine
 def test_designed_bang_bang_beats_the_plain_bang_bang():
     """Switching frequency and phase designed (starts vmapped, one start at the plain
     1 rad/s square wave): the hard bang-bang it returns has 1 N RMS (= its peak) and a lower
@@ -463,3 +464,12 @@ def test_truss_monte_carlo_confirms_the_bound_ordering(truss_design):
         assert abs(mc[i] - bound[i]) < 3 * se[i] + 0.3 * bound[i], (name, mc, se, bound)
     for i in (1, 2):
         assert mc[i] - mc[0] > 2 * np.hypot(se[i], se[0]), (names[i], mc, se)
+
+
+def test_bang_bang_family_bad_arguments():
+    with pytest.raises(ValueError, match="positive low end"):
+        jv.BangBangFamily((0.0, 2.0))
+    with pytest.raises(ValueError, match="`beta`"):
+        jv.BangBangFamily((0.1, 2.0), beta=0.0)
+    with pytest.raises(ValueError, match="strictly inside the band"):
+        jv.BangBangFamily((0.1, 2.0)).params_of(3.0)

@@ -52,13 +52,27 @@ class ModelUpdate(eqx.Module):
     stats: dict[str, Any]
 
 
+# optimistix stops when both the step and the change of every residual are below
+# atol + rtol |.|. At the rounding floor of a large FE model the whitened residuals still
+# jitter: a 1000-DOF beam's omega_1 moves by ~4e-7 relative (4e-5 standard errors at 1 %)
+# under a 1e-13 change of theta, because its assembled K (condition ~4e11) carries entry
+# rounding that shifts the low eigenvalues by that much; the Gauss-Newton steps there are
+# ~1e-7 in log theta. So the solver sees the residual in units of _F_SCALE standard errors
+# (a Gauss-Newton step does not depend on that scale): the residual test means "changed by
+# less than 1e-3 standard errors", and the step test is |dz| < 1e-6 (1 + |z|) in log theta.
+# Gauss-Newton converges quadratically on exact data, so the last iterate is then ~1e-12
+# from the solution on small models (or at the floor, ~1e-7, on the 1000-DOF beam).
+_F_SCALE = 1e3
+
+
 def _default_solver():
-    # Steps in log theta below 1e-8 stop it. Gauss-Newton converges quadratically on exact
-    # data, so the last iterate is then at the rounding floor (about 1e-9 for a 100-DOF FE
-    # beam, whose K has condition ~1e9); tighter tolerances are never met there. SVD
-    # (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test at
-    # the solution can name the undetermined parameters.
-    return optx.GaussNewton(rtol=1e-8, atol=1e-8, linear_solver=lx.SVD())
+    # SVD (minimum-norm) steps, so a rank-deficient problem gives no NaN and the rank test
+    # at the solution can name the undetermined parameters.
+    return optx.GaussNewton(rtol=1e-6, atol=1e-6, linear_solver=lx.SVD())
+
+
+def _solver_residual(z, args):
+    return _residual(z, args) / _F_SCALE
 
 
 def _model_modes(pm, theta, n_candidates, eigensolver):
@@ -71,17 +85,19 @@ def default_eigensolver(n: int):
 
     The dense path reduces to M^-1/2 K M^-1/2, whose low modes carry rounding of about
     eps lambda_max / lambda_j (1e-7 for a 100-DOF FE beam); shift-invert iteration resolves
-    them to rounding (1e-12 measured on the same beam). Above 50 DOFs K must therefore be
-    positive definite unless `SubspaceModes(shift=...)` is passed."""
+    them to rounding (1e-12 measured on the same beam). Its default shift makes K + sM
+    positive definite, so free-free models (rigid-body modes) need no argument."""
     return DenseModes() if n <= 50 else SubspaceModes()
 
 
-def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver):
-    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver)
+def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver, lam_phi=None):
+    lam, Phi = _model_modes(pm, theta, n_candidates, eigensolver) if lam_phi is None else lam_phi
     sens = np.asarray(modes.sensors)
     macs = mac(modes.shapes, Phi[sens])
-    # Rigid-body modes (zero frequency) are never paired with a measured vibration mode.
-    rigid = lam <= 1e-10 * jnp.max(jnp.abs(lam))
+    # Rigid-body modes (zero frequency, up to the rounding of a large free-free model) are
+    # never paired with a measured vibration mode.
+    floor = jnp.maximum(1e-10 * jnp.max(jnp.abs(lam)), 1e-6 * jnp.min(modes.omega) ** 2)
+    rigid = lam <= floor
     macs = jnp.where(rigid[None, :], -1.0, macs)
     return jnp.argmax(macs, axis=1)
 
@@ -141,13 +157,18 @@ def update_model(
     - `regularisation`: the Tikhonov weight mu (default 0: none). Choose it with
       [`jaxvib.l_curve`][] (misfit against parameter change over a grid of mu) or by the stated rule mu = 1 / prior_relative_std^2 (a Gaussian
       prior on log theta).
-    - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps, rtol = atol
-      = 1e-8 on log theta).
+    - `solver`: an optimistix least-squares solver (default Gauss-Newton with SVD steps,
+      rtol = atol = 1e-6). It sees the whitened residual divided by 1000, so its residual
+      test (`atol`) is in thousands of standard errors: the default stops when no residual
+      changes by more than 1e-3 standard errors and the step in log theta is below
+      1e-6 (1 + |log theta / theta_0|), robust to the rounding floor of large FE models.
     - `n_candidates`: how many of the lowest model modes the pairing searches (default:
       all n up to 3 k + 6).
     - `eigensolver`: `DenseModes()` (all modes; default up to 50 DOFs) or
       `SubspaceModes(...)` (only the lowest, shift-invert subspace iteration; default
-      above 50 DOFs: K must be positive definite, or pass `SubspaceModes(shift=...)`), both with exact eigenvalue and eigenvector derivatives.
+      above 50 DOFs; free-free models work with its default shift), both with exact
+      eigenvalue and eigenvector derivatives. Rigid-body modes (eigenvalue ~0, or below
+      1e-6 of the lowest measured omega^2) are never paired with a measured mode.
     - `throw`: raise (with an explanation naming the undetermined parameters) when the
       result is not successful; with `throw=False` the code is in `result`.
 
@@ -213,7 +234,7 @@ def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
     args = (pm, modes, pairs, nc, weight, eigensolver)
     f = pm.free_index.size
     z0 = jnp.zeros(f)
-    res = optx.least_squares(_residual, solver, z0, args, max_steps=max_steps, throw=False)
+    res = optx.least_squares(_solver_residual, solver, z0, args, max_steps=max_steps, throw=False)
     finite = jnp.all(jnp.isfinite(res.value))
     # A failed solve (non-finite) is analysed at the prior instead.
     z = jnp.where(finite, res.value, z0)
@@ -245,7 +266,7 @@ def _update(pm, modes, weight, solver, max_steps, nc, eigensolver):
         "residual_norm": jnp.linalg.norm(r),
         "chi2_per_dof": jnp.sum(r**2) / jnp.maximum(nd - modes.k - f, 1),
         "pairs": pairs,
-        "pairs_final": _pair(pm, theta, modes, nc, eigensolver),
+        "pairs_final": _pair(pm, theta, modes, nc, eigensolver, (lam, Phi)),
         "mac": jnp.diagonal(final_mac),
         "frequency_errors": jnp.sqrt(jnp.clip(lam[pairs], 0.0)) - modes.omega,
         "singular_values": s,
