@@ -24,6 +24,8 @@ _BASIS_RCOND = 1e-11
 # A mode is resolved when the standard errors of its alpha and omega are below this
 # fraction of |lambda|, it is positively damped and shows at least half a cycle.
 _RESOLVED_STD = 0.05
+# ... and its part of the fitted signal is this many times the noise level for its unknowns.
+_NOISE_MODE = 3.0
 
 
 def _residual(y, args):
@@ -120,8 +122,9 @@ def fit_damped_modes(
 
     **Default iteration.** Gauss-Newton on the 2k nonlinear unknowns with Kaufman's
     variable-projection Jacobian (assembled in closed form: each unknown moves two basis
-    columns), unit-norm Jacobian columns, and the step halved (up to 10 times) until the
-    cost decreases. It stops at the noise floor: when the step's predicted cost decrease
+    columns), unit-norm Jacobian columns, a truncated-SVD step (a mode carrying no signal,
+    or a direction two merged modes leave undetermined, gets no step), and the step
+    halved (up to 10 times) until the cost decreases. It stops at the noise floor: when the step's predicted cost decrease
     $\|J\delta\|^2$ is below a quarter of the residual variance $s^2 = \|r\|^2/\nu$, i.e.
     the step is under half a standard error (in the metric $J^TJ/s^2$) and further steps
     only move within the noise; on noise-free data, when the step is below 1e-10 of the
@@ -135,7 +138,8 @@ def fit_damped_modes(
     `basis_pivot_ratio`, `alpha_std` and `omega_std`: first-order standard errors from the
     variable-projection Jacobian, `resolved`: per-mode quality flag, True when both
     standard errors are below 5 % of |lambda|, alpha > 0, at least half a cycle fits
-    in the record and the mode is not spurious), `mode_contributions`, and with the
+    in the record, the mode is not spurious and its part of the fit is over 3 times what
+    its unknowns would pick up from the residual's noise), `mode_contributions`, and with the
     automatic start `dropped`. `RESULTS.spurious_modes` when a returned mode carries less
     than 1e-6 of the signal or decays within one sample (a given start, or under jit).
 
@@ -153,7 +157,9 @@ def fit_damped_modes(
     sol.value.eigenvalues(), sol.value.damping_ratios(), sol.stats["iterations"]
     ```
     """
-    if solver is not None and not isinstance(solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser):
+    if solver is not None and not isinstance(
+        solver, optx.AbstractLeastSquaresSolver | optx.AbstractMinimiser
+    ):
         raise TypeError(
             "`solver` must be an optimistix least-squares solver such as "
             f"optx.GaussNewton(rtol=1e-10, atol=1e-12, linear_solver=lx.QR()), got {type(solver).__name__}."
@@ -236,6 +242,8 @@ def _contributions(tau, X, w, alpha, omega, C, S):
 _NOISE_TOL = 0.25
 _STEP_RTOL = 1e-10
 _MAX_HALVINGS = 10
+_DEAD_COLUMN = 1e-7
+_SVD_RCOND = 1e-10
 
 
 def _vp(tau, X, sw, y, scale, damped, xnorm):
@@ -265,8 +273,8 @@ def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
 
 def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
     """Damped Gauss-Newton on the variable-projection residual: Kaufman Jacobian with
-    unit-norm columns, QR step, step halving until the cost decreases, and the noise-floor
-    stopping rule above. Returns (y, steps, converged)."""
+    unit-norm columns, truncated-SVD step, step halving until the cost decreases, and the
+    noise-floor stopping rule above. Returns (y, steps, converged)."""
     m, p = X.shape
     npar = y0.shape[0]
     n_lin = 2 * npar * p // (2 if damped else 1)
@@ -280,11 +288,18 @@ def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
         i, y, ev, _, _ = state
         cost, r = ev[0], ev[1]
         J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, *ev[1:])
+        # Unit columns; a column below _DEAD_COLUMN of the largest belongs to a mode that
+        # carries no signal (its parameters are undetermined): it gets no step, and
+        # neither do exactly dependent directions (two merged modes), by the
+        # truncated-SVD solve.
         d = jnp.linalg.norm(J, axis=0)
-        d = jnp.where(d > 0, d, 1.0)
-        Qj, Rj = _linalg.qr(J / d[None, :])
-        g = Qj.T @ r.reshape(-1)
-        step = -_linalg.solve_upper(Rj, g) / d
+        live = d > _DEAD_COLUMN * jnp.max(d)
+        d = jnp.where(live, d, 1.0)
+        U, sv, Vt = _linalg.svd(jnp.where(live[None, :], J / d[None, :], 0.0))
+        g = U.T @ r.reshape(-1)
+        keep = sv > _SVD_RCOND * sv[0]
+        g = jnp.where(keep, g, 0.0)
+        step = -(Vt.T @ (g / jnp.where(keep, sv, 1.0))) / d
         pred = jnp.sum(g**2)
         small = (pred <= _NOISE_TOL * cost / dof) | (
             jnp.max(jnp.abs(step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
@@ -323,7 +338,9 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
     args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
     if solver is None:
-        y, steps, converged = _gauss_newton(tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps)
+        y, steps, converged = _gauss_newton(
+            tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps
+        )
     else:
         res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
         y, steps = res.value, res.stats["num_steps"]
@@ -367,6 +384,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         a_std, w_std = jnp.zeros_like(omega), std_y[order]
     lam_abs = jnp.sqrt(alpha**2 + omega**2)
     T = tau[-1] - tau[0]
+    k_modes = omega.shape[0]
     resolved = (
         jnp.isfinite(omega)
         & jnp.isfinite(w_std)
@@ -375,6 +393,9 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & ((alpha > 0) | (not damped))
         & (w_std < _RESOLVED_STD * lam_abs)
         & (a_std < _RESOLVED_STD * lam_abs)
+        # Above the noise: a mode's part of the fit exceeds _NOISE_MODE times what its
+        # nonlinear and amplitude unknowns pick up from pure noise (~ sqrt(n s^2)).
+        & (contrib > _NOISE_MODE * jnp.sqrt((npar // k_modes + 2 * X.shape[1]) * s2))
     )
     stats = {
         "iterations": steps,
