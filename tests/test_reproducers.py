@@ -782,3 +782,33 @@ def test_chebyshev_discontinuous_forcing_still_flagged_at_the_float32_floor():
         sol = jv.identify(r, jv.Chebyshev(), throw=False)
         assert sol.result == jv.RESULTS.series_not_converged
         assert float(sol.stats["expansion_residual"]) > 1e-3
+
+
+# A decoupled DOF that no force reaches, with absolute sensor noise: its homogeneous
+# equation gives the trivial row (zero mass), which the noise-floor checks cannot see
+# (the estimated level follows each channel's own signal). Found by the issue-18 follow-up.
+@pytest.mark.parametrize("symmetric", [False, True])
+def test_undriven_decoupled_dof_with_absolute_noise_is_not_successful(symmetric):
+    import jax
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, 0], [0, 0, 1.5]])
+    m = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, :2])
+    exc = jv.Multisine(jnp.array([[1.0, 0.5, 0.2], [0.3, 1.0, 0.4]]), jnp.array([0.3, 0.9, 1.7]))
+    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 601))
+    noisy = jv.GaussianNoise(absolute=1e-6)(rec, key=jax.random.key(0))
+    ident = jv.ConfigurationSpace(symmetric=symmetric)
+    sol = jv.identify(noisy, ident, throw=False)
+    assert sol.result == jv.RESULTS.poorly_determined
+    with pytest.raises(jv.IdentificationError, match=r"DOF\(s\) 3 is zero or negative"):
+        jv.identify(noisy, ident)
+    # The same DOF driven (a force on every DOF): the fit is right and successful.
+    m3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
+    exc3 = jv.Multisine(
+        jnp.array([[1.0, 0.5, 0.2], [0.3, 1.0, 0.4], [0.2, 0.4, 1.0]]), jnp.array([0.3, 0.9, 1.7])
+    )
+    rec3 = jv.simulate(m3, exc3, jnp.linspace(0, 60, 601))
+    ok = jv.identify(jv.GaussianNoise(absolute=1e-6)(rec3, key=jax.random.key(0)), ident)
+    assert ok.result == jv.RESULTS.successful
+    assert np.max(np.abs(np.asarray(ok.model.M) - M)) < 1e-3 * np.max(M)

@@ -10,7 +10,7 @@ from .._checks import as_float, check_positive_definite, check_square, check_sym
 from .._lstsq import finite
 from .._measure import GaussianNoise
 from .._model import StructuralModel
-from .._solution import Identification
+from .._solution import RESULTS, Identification
 from . import _noise
 from ._diagnose import explain_regression
 from ._noise import EstimatedNoise, FitChecks
@@ -228,10 +228,30 @@ class ConfigurationSpace(AbstractIdentifier):
                 for k in range(P.shape[0])
             ]
         unc = _noise.uncertainty(pnames, P, nf.covariance, nf.biased, to_model, to_mats, noise_std)
-        return Identification(model=to_model(P), result=nf.result, stats=stats, uncertainty=unc)
+        model = to_model(P)
+        result = nf.result
+        if self.known_mass is None:
+            # A DOF that no force reaches (directly or through symmetric couplings) has a
+            # homogeneous equation: noisy regressors then give its row the trivial
+            # solution, a zero (or negative) mass that every other check accepts.
+            massless = jnp.any(~_massive(model.M))
+            result = RESULTS.where(
+                (result == RESULTS.successful) & massless, RESULTS.poorly_determined, result
+            )
+        return Identification(model=model, result=result, stats=stats, uncertainty=unc)
 
     def explain(self, data, solution):
         rows = as_rows(data)
+        if self.known_mass is None and solution.result == RESULTS.poorly_determined:
+            bad = np.flatnonzero(~np.asarray(_massive(solution.model.M))) + 1
+            if bad.size:
+                return (
+                    f"ConfigurationSpace: the identified mass at DOF(s) "
+                    f"{', '.join(map(str, bad))} is zero or negative: no force reaches "
+                    "these DOFs, so their equations of motion are homogeneous and noisy data "
+                    "give them the trivial solution. Apply a force at (or coupled to) these "
+                    "DOFs, or give `known_mass`."
+                )
         Z, _, w, labels = self._regression(rows)
         Zw = np.asarray(Z) * np.sqrt(np.asarray(w))[:, None]
         return explain_regression(
@@ -243,3 +263,9 @@ class ConfigurationSpace(AbstractIdentifier):
             needs_forces=None if self.known_mass is not None else rows.n,
             noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
         )
+
+
+def _massive(M):
+    """Which DOFs have a positive identified mass (diagonal above 1e-10 of the largest)."""
+    d = jnp.diagonal(M)
+    return d > 1e-10 * jnp.max(jnp.abs(d))
