@@ -50,7 +50,10 @@ class ConfigurationSpace(AbstractIdentifier):
       `None` (default): plain least squares, whose diagnostics use a relative noise level
       on x, v, a estimated from the residual.
     - `checks`: [`jaxvib.FitChecks`][] thresholds of the noise-floor and consistency
-      checks (`poorly_determined`, `inconsistent_fit`).
+      checks (`poorly_determined`, `inconsistent_fit`). Without `known_mass`, an identified
+      mass that is zero or negative at some DOF (diagonal at or below 1e-10 of the largest:
+      no force reaches that DOF, so its equation is homogeneous and noisy data give it the
+      trivial solution) is also `poorly_determined`, and `explain` names the DOFs.
 
     Every fit reports `stats["relative_residual"]`, `"residual_ratio"` (residual over what
     the given noise explains; NaN without a given noise), `"autocorrelation"` (residual
