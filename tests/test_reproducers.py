@@ -801,7 +801,7 @@ def test_undriven_decoupled_dof_with_absolute_noise_is_not_successful(symmetric)
     ident = jv.ConfigurationSpace(symmetric=symmetric)
     sol = jv.identify(noisy, ident, throw=False)
     assert sol.result == jv.RESULTS.poorly_determined
-    with pytest.raises(jv.IdentificationError, match=r"DOF\(s\) 3 is zero or negative"):
+    with pytest.raises(jv.IdentificationError, match=r"mass at DOF\(s\) 3 is zero or negative"):
         jv.identify(noisy, ident)
     # The same DOF driven (a force on every DOF): the fit is right and successful.
     m3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))

@@ -237,7 +237,8 @@ class ConfigurationSpace(AbstractIdentifier):
             # A DOF that no force reaches (directly or through symmetric couplings) has a
             # homogeneous equation: noisy regressors then give its row the trivial
             # solution, a zero (or negative) mass that every other check accepts.
-            massless = jnp.any(~_massive(model.M))
+            # Part of the identifiability check: off with `max_relative_std=inf`.
+            massless = jnp.any(~_massive(model.M)) & jnp.isfinite(self.checks.max_relative_std)
             result = RESULTS.where(
                 (result == RESULTS.successful) & massless, RESULTS.poorly_determined, result
             )
@@ -245,19 +246,19 @@ class ConfigurationSpace(AbstractIdentifier):
 
     def explain(self, data, solution):
         rows = as_rows(data)
+        massless = ""
         if self.known_mass is None and solution.result == RESULTS.poorly_determined:
             bad = np.flatnonzero(~np.asarray(_massive(solution.model.M))) + 1
             if bad.size:
-                return (
-                    f"ConfigurationSpace: the identified mass at DOF(s) "
-                    f"{', '.join(map(str, bad))} is zero or negative: no force reaches "
-                    "these DOFs, so their equations of motion are homogeneous and noisy data "
-                    "give them the trivial solution. Apply a force at (or coupled to) these "
-                    "DOFs, or give `known_mass`."
+                massless = (
+                    f" The identified mass at DOF(s) {', '.join(map(str, bad))} is zero or "
+                    "negative: no force reaches these DOFs, so their equations of motion are "
+                    "homogeneous and noisy data give them the trivial solution. Apply a force "
+                    "at (or coupled to) these DOFs, or give `known_mass`."
                 )
         Z, _, w, labels = self._regression(rows)
         Zw = np.asarray(Z) * np.sqrt(np.asarray(w))[:, None]
-        return explain_regression(
+        text = explain_regression(
             solution,
             rows,
             Zw,
@@ -266,6 +267,7 @@ class ConfigurationSpace(AbstractIdentifier):
             needs_forces=None if self.known_mass is not None else rows.n,
             noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
         )
+        return text + massless
 
 
 def _massive(M):
