@@ -12,18 +12,3 @@ import jax  # noqa: E402
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
-
-# Known integration gaps of this release (found when issues 12-18 were merged together),
-# each a real defect or a test that the merged behaviour outgrew, listed here so that they
-# stay visible (non-strict xfail: a fix shows up as XPASS). See the closing note.
-KNOWN_GAPS = {
-}
-
-
-def pytest_collection_modifyitems(config, items):
-    import pytest
-
-    for item in items:
-        for prefix, reason in KNOWN_GAPS.items():
-            if item.nodeid == prefix or item.nodeid.startswith(prefix + "["):
-                item.add_marker(pytest.mark.xfail(reason=reason, strict=False))
