@@ -89,10 +89,30 @@ def _jax_child(B: int, path: str) -> None:
         jax.vmap(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False).model.K)
     )
     single = jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False).model.K)
+
+    def diagnosed(r):  # K with the result code, rank and condition number (kept, not DCE'd)
+        sol = jv.identify(r, jv.ConfigurationSpace(), throw=False)
+        return sol.model.K, sol.result, sol.stats["rank"], sol.stats["condition_number"]
+
     t_batch = _time(batched, recs)
     err = _rel(np.asarray(batched(recs)), np.asarray(model.K))
-    t_one = _time(single, jax.tree.map(lambda x: x[0], recs), repeat=20)
-    print(json.dumps({"batch": t_batch, "latency": t_one, "error": err}))
+    one = jax.tree.map(lambda x: x[0], recs)
+    t_one = _time(single, one, repeat=20)
+    t_diag = _time(jax.jit(diagnosed), one, repeat=20)
+    t_full = _time(
+        jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False)), one, repeat=20
+    )
+    print(
+        json.dumps(
+            {
+                "batch": t_batch,
+                "latency": t_one,
+                "latency_diagnosed": t_diag,
+                "latency_full": t_full,
+                "error": err,
+            }
+        )
+    )
 
 
 def _run(code_or_args, env_extra, *argv):
@@ -129,7 +149,12 @@ def main(quick: bool = False) -> str:
             K0 = np.load(data)["K"]
             rows.append((B, jx["batch"], npr["batch"], jx["error"], _rel(np.load(out), K0)))
             if latency is None:
-                latency = (jx["latency"], npr["latency"])
+                latency = (
+                    jx["latency"],
+                    npr["latency"],
+                    jx["latency_diagnosed"],
+                    jx["latency_full"],
+                )
     out = [
         "## Batched transient identification (configuration space)",
         "",
@@ -147,11 +172,15 @@ def main(quick: bool = False) -> str:
     ]
     for B, tj, tn, ej, en in rows:
         out.append(f"| {B} | {tj:.3f} | {tn:.3f} | {tn / tj:.2f} | {ej:.1e} | {en:.1e} |")
-    tj, tn = latency
+    tj, tn, td, tf = latency
     out += [
         "",
-        f"Single-record latency: jaxvib (jitted) {tj * 1e3:.2f} ms, numpy lstsq "
-        f"{tn * 1e3:.2f} ms (numpy / jaxvib = {tn / tj:.2f}).",
+        f"Single-record latency (best of 20, after compilation): jaxvib (jitted, K only) "
+        f"{tj * 1e3:.2f} ms, numpy lstsq {tn * 1e3:.2f} ms (numpy / jaxvib = {tn / tj:.2f}); "
+        f"jaxvib returning K with the result code, rank and condition number "
+        f"{td * 1e3:.2f} ms ({tn / td:.2f}); the whole `Identification` (noise-floor, "
+        f"whiteness and identifiability checks, standard errors) {tf * 1e3:.2f} ms "
+        f"({tn / tf:.2f}).",
     ]
     return "\n".join(out)
 

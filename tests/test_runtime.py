@@ -43,6 +43,8 @@ def _run(code: str, **env_overrides) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAXVIB_", "JAX_"))}
     env.pop("XLA_FLAGS", None)
     env["PYTHONPATH"] = SRC
+    # Never the user's own ~/.cache: the default folder goes under this run's temporary one.
+    env["XDG_CACHE_HOME"] = os.path.join(os.environ.get("JAXVIB_CACHE_DIR", "/tmp"), "xdg")
     env.update(env_overrides)
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300
@@ -51,11 +53,15 @@ def _run(code: str, **env_overrides) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_cache_is_opt_in_and_defaults_to_a_per_user_folder(tmp_path):
-    assert _run(PROBE, XDG_CACHE_HOME=str(tmp_path))["cache_dir"] is None
-    got = _run(PROBE, XDG_CACHE_HOME=str(tmp_path), JAXVIB_CACHE="1")
+def test_cache_is_on_by_default_in_a_per_user_folder(tmp_path):
+    got = _run(PROBE, XDG_CACHE_HOME=str(tmp_path))
     assert got["cache_dir"] == str(tmp_path / "jaxvib" / "jax")
     assert (tmp_path / "jaxvib" / "jax").is_dir()
+    assert _run(PROBE, XDG_CACHE_HOME=str(tmp_path), JAXVIB_CACHE="0")["cache_dir"] is None
+    # A folder that cannot be created means no cache, not a failed import.
+    (tmp_path / "file").write_text("")
+    bad = _run(PROBE, JAXVIB_CACHE_DIR=str(tmp_path / "file" / "cache"))
+    assert bad["cache_dir"] is None and "unavailable" in bad["applied"]["cache"]
 
 
 def test_cache_moved_disabled_and_the_users_setting_wins(tmp_path):
@@ -81,9 +87,9 @@ def test_second_process_reuses_the_persistent_cache(tmp_path):
     assert second["K_error"] == first["K_error"] < 1e-8
 
 
-def test_one_cpu_device_per_core_on_request():
+def test_one_cpu_device_per_core_by_default():
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert _run(PROBE)["cpu_devices"] == 1
+    assert _run(PROBE)["cpu_devices"] == cores
     assert _run(PROBE, JAXVIB_HOST_DEVICES="auto")["cpu_devices"] == cores
     assert _run(PROBE, JAXVIB_HOST_DEVICES="1")["cpu_devices"] == 1
     assert _run(PROBE, JAXVIB_HOST_DEVICES="3")["cpu_devices"] == 3

@@ -86,13 +86,16 @@ ONE = textwrap.dedent("""
     import jaxvib as jv
     from test_study import KEY, study
     r = jv.monte_carlo(study(), trials=100, key=KEY, chunk_size=32, progress=False)
-    np.savez({out!r}, lam=r.eigenvalues, K=r.estimates["K"], result=r.result)
-    print(json.dumps(dict(devices=len(jax.devices()), block=r.stats["block"])))
+    k = r.summary["matrix_relative_error"]["K"]
+    np.savez({out!r}, lam=r.eigenvalues, result=r.result, **r.estimates,
+             **{{"K_" + f: k[f] for f in ("mean", "std", "quantiles", "mean_se", "std_se")}})
+    print(json.dumps(dict(devices=r.stats["devices"], block=r.stats["block"])))
 """)
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES")}
+    drop = ("XLA_FLAGS", "JAX_NUM_CPU_DEVICES", "JAXVIB_HOST_DEVICES")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     env.update(PYTHONPATH=SRC, **extra)
     return env
 
@@ -102,14 +105,18 @@ def _as_result(path):
         return {k: z[k] for k in z.files}
 
 
-def test_all_core_setting_does_not_change_any_statistic(tmp_path):
+def test_all_core_default_does_not_change_any_statistic(tmp_path):
+    # One device here; a fresh process with jaxvib's defaults (one CPU device per core).
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    here = jv.monte_carlo(study(), trials=100, key=KEY, chunk_size=32, progress=False)
+    here = jv.monte_carlo(
+        study(), trials=100, key=KEY, chunk_size=32, progress=False, devices=jax.devices()[:1]
+    )
+    assert here.stats["devices"] == 1
     out = tmp_path / "one.npz"
     code = ONE.format(tests=TESTS, out=str(out))
     run = subprocess.run(
         [sys.executable, "-c", code],
-        env=_env(JAXVIB_HOST_DEVICES="auto"),
+        env=_env(),
         capture_output=True,
         text=True,
         timeout=600,
@@ -120,7 +127,11 @@ def test_all_core_setting_does_not_change_any_statistic(tmp_path):
     np.testing.assert_array_equal(one["result"], here.result)
     # Equal to rounding (XLA may vectorise differently on another device count).
     np.testing.assert_allclose(one["lam"], here.eigenvalues, rtol=1e-9, atol=0)
-    np.testing.assert_allclose(one["K"], here.estimates["K"], rtol=1e-9, atol=0)
+    for nm in ("M", "C", "K"):
+        np.testing.assert_allclose(one[nm], here.estimates[nm], rtol=1e-9, atol=0)
+    k = here.summary["matrix_relative_error"]["K"]
+    for f in ("mean", "std", "quantiles", "mean_se", "std_se"):
+        np.testing.assert_allclose(one["K_" + f], k[f], rtol=1e-7, atol=0)
 
 
 DIST = textwrap.dedent("""

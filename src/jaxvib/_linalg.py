@@ -55,6 +55,7 @@ eigvals = _one_at_a_time(jnp.linalg.eigvals)
 eigh = _one_at_a_time(lambda a: tuple(jnp.linalg.eigh(a)))
 solve_upper = _one_at_a_time(lambda a, b: jax.scipy.linalg.solve_triangular(a, b, lower=False))
 qr = _one_at_a_time(lambda a: tuple(jnp.linalg.qr(a, mode="reduced")))
+qr_complete = _one_at_a_time(lambda a: tuple(jnp.linalg.qr(a, mode="complete")))
 eig = _one_at_a_time(lambda a: tuple(jnp.linalg.eig(a)))
 cholesky = _one_at_a_time(jnp.linalg.cholesky)
 

@@ -4,7 +4,6 @@ import abc
 
 import equinox as eqx
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from jaxtyping import Array, Complex, Float
 
 from . import _linalg
@@ -160,9 +159,9 @@ class StructuralModel(AbstractModel):
         $E^T K E = \mathrm{diag}(\omega^2)$ (Eqs. 34-35), omega ascending in rad/s.
         Rigid-body modes have omega = 0."""
         L = _linalg.cholesky(self.M)
-        Kt = jsl.solve_triangular(L, jsl.solve_triangular(L, self.K, lower=True).T, lower=True)
+        Kt = _linalg.solve_lower(L, _linalg.solve_lower(L, self.K).T)
         w2, V = _linalg.eigh((Kt + Kt.T) / 2)
-        E = jsl.solve_triangular(L.T, V, lower=False)
+        E = _linalg.solve_upper(L.T, V)
         return jnp.sqrt(jnp.clip(w2, 0.0)), E
 
     @eqx.filter_jit
@@ -174,8 +173,8 @@ class StructuralModel(AbstractModel):
         the real parts of eig(M^-1 K), never from the symmetric part of K. An eigenvalue
         clearly below zero (indefinite K: a divergent mode) gives NaN, not 0; rigid-body
         modes (zero up to round-off) give 0."""
-        L = jnp.linalg.cholesky(self.M)
-        Kt = jsl.solve_triangular(L, jsl.solve_triangular(L, self.K, lower=True).T, lower=True)
+        L = _linalg.cholesky(self.M)
+        Kt = _linalg.solve_lower(L, _linalg.solve_lower(L, self.K).T)
         w2_sym = _linalg.eigh((Kt + Kt.T) / 2)[0]
         w2_gen = _linalg.eigvals(self.mass_solve(self.K)).real
         scale = jnp.max(jnp.abs(self.K))

@@ -1,30 +1,32 @@
 """Process-wide JAX settings that jaxvib applies once, when it is imported.
 
-1. **Persistent compilation cache, on request** (`JAXVIB_CACHE=1`, or `JAXVIB_CACHE_DIR`
-   set). Compiled programs are stored on disk, so a second process (a rerun of `jaxvib
-   reproduce`, a study resumed tomorrow) loads them instead of compiling again. It is not
-   the default: jaxlib 0.10 segfaulted once writing an executable to the cache during this
-   release's test run. Folder: `$JAXVIB_CACHE_DIR`, else `$XDG_CACHE_HOME/jaxvib/jax`,
-   else `~/.cache/jaxvib/jax`. `JAXVIB_NO_CACHE=1` turns it off. The user's own JAX
-   settings win: with `JAX_COMPILATION_CACHE_DIR` (or `jax_compilation_cache_dir` set before
+1. **Persistent compilation cache, on by default.** Compiled programs are stored on disk,
+   so a second process (a rerun of `jaxvib reproduce`, a study resumed tomorrow) loads them
+   instead of compiling again. Folder: `$JAXVIB_CACHE_DIR`, else
+   `$XDG_CACHE_HOME/jaxvib/jax`, else `~/.cache/jaxvib/jax` (per user; it grows with every
+   new program shape and may be deleted at any time). `JAXVIB_NO_CACHE=1` (or
+   `JAXVIB_CACHE=0`) turns it off; `JAXVIB_CACHE_DIR` moves it. The user's own JAX settings
+   win: with `JAX_COMPILATION_CACHE_DIR` (or `jax_compilation_cache_dir` set before
    `import jaxvib`), or with the cache disabled (`jax_enable_compilation_cache=False`),
    jaxvib leaves the cache alone. jaxvib also caches programs that compile in under JAX's
    default 1 s (its identifiers compile in ~0.1-0.5 s each), unless
-   `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` is set.
-2. **One CPU device per core, on request.** XLA shows a CPU as one device; a Monte Carlo
-   study shards its trials over devices. With `JAXVIB_HOST_DEVICES=auto` (or a count), if
+   `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` is set. A folder that cannot be created
+   (read-only home) means no cache, not an error.
+2. **One CPU device per core, by default.** XLA shows a CPU as one device; a Monte Carlo
+   study shards its trials over devices, so this is what makes a study use every core. If
    JAX has not started its backends yet and the user has not chosen a CPU device count
    (`JAX_NUM_CPU_DEVICES`, `jax_num_cpu_devices`, or
    `--xla_force_host_platform_device_count` in `XLA_FLAGS`), jaxvib sets
-   `jax_num_cpu_devices` to the number of cores this process may use. It is not the
-   default: identifiers whose LAPACK calls are not all routed through `_linalg` (e.g.
-   OutputError's matrix exponentials) deadlocked in jaxlib's batched LAPACK kernels when
-   two CPU devices ran them at once. Effect on the user's
-   process: `jax.devices("cpu")` lists that many devices (`jax.devices()` too when the CPU
-   is the default backend); arrays still go to the first device unless placed elsewhere;
-   nothing changes on a GPU backend, and no environment variable is changed (child
-   processes are not affected). Unset or `JAXVIB_HOST_DEVICES=1` keeps one device; any
-   other positive integer asks for that many.
+   `jax_num_cpu_devices` to the number of cores this process may use (its CPU affinity).
+   `JAXVIB_HOST_DEVICES=1` keeps JAX's single CPU device; a positive integer asks for that
+   many; `auto` (the default) one per core. Effect on the user's process:
+   `jax.devices("cpu")` lists that many devices (`jax.devices()` too when the CPU is the
+   default backend); arrays and jitted functions still go to the first device unless
+   placed elsewhere; nothing changes on a GPU backend, and no environment variable is changed (child processes are
+   not affected). Every LAPACK call the identifiers make under `vmap` goes through
+   `_linalg` (one matrix at a time on CPU): jaxlib's batched LAPACK kernels deadlocked when
+   two CPU devices ran them at once (see `_linalg`). A custom identifier that calls
+   `jnp.linalg` under `vmap` directly should use `JAXVIB_HOST_DEVICES=1` or `_linalg`.
 """
 
 import os
@@ -72,10 +74,9 @@ def _setup_cache() -> None:
     if _truthy(os.environ.get("JAXVIB_NO_CACHE")):
         applied["cache"] = "disabled by JAXVIB_NO_CACHE"
         return
-    if not (_truthy(os.environ.get("JAXVIB_CACHE")) or os.environ.get("JAXVIB_CACHE_DIR")):
-        # Opt-in: jaxlib 0.10 segfaulted writing an executable to the persistent cache
-        # (compilation_cache.put_executable_and_time) in this release's integration run.
-        applied["cache"] = "off (opt in with JAXVIB_CACHE=1 or JAXVIB_CACHE_DIR)"
+    flag = os.environ.get("JAXVIB_CACHE")
+    if flag is not None and flag.strip() and not _truthy(flag):
+        applied["cache"] = "disabled by JAXVIB_CACHE"
         return
     if jax.config.jax_compilation_cache_dir is not None:
         applied["cache"] = "the user's jax_compilation_cache_dir"
@@ -104,9 +105,9 @@ def _setup_cache() -> None:
 
 def _setup_devices() -> None:
     requested = os.environ.get("JAXVIB_HOST_DEVICES", "").strip()
-    if requested.lower() == "auto":
+    if requested.lower() in ("", "auto"):
         count = cores()
-    elif requested:
+    else:
         try:
             count = int(requested)
         except ValueError:
@@ -116,8 +117,6 @@ def _setup_devices() -> None:
                 f"JAXVIB_HOST_DEVICES must be 'auto' (one CPU device per core) or a positive "
                 f"integer (1 keeps JAX's single CPU device), got {requested!r}."
             )
-    else:
-        count = 1
     if backends_initialised():
         applied["host_devices"] = "JAX had already started"
         return

@@ -9,7 +9,6 @@ of $T_0 .. T_{N-1}$; nothing is ever converted to monomials.
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jaxtyping import Array, Float, Int
 
@@ -249,7 +248,7 @@ def _from_triangle(R, g, floor2, yy, m_eff, terms, tol, roundoff) -> SeriesFit:
     keep = idx < N
     Rm = jnp.where(keep[:, None] & keep[None, :], R, jnp.eye(N_max))
     gm = jnp.where(keep[:, None], g, 0.0)
-    coef = jsl.solve_triangular(Rm, gm, lower=False)
+    coef = _linalg.solve_upper(Rm, gm)
     return SeriesFit(
         coef=coef,
         terms=N,

@@ -2,7 +2,6 @@
 the damped-modal fit (`fit.py`) and ERA's amplitude step (`era.py`)."""
 
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from jaxtyping import Array, Float
 
 from .. import _linalg
@@ -32,7 +31,7 @@ def amplitudes(tau, X, w, alpha, omega):
     pivot ratio (smallest / largest |diag R| of the column-normalised QR)."""
     sw = jnp.sqrt(w)
     Q, R, norms, QtX, Xw = project(tau, X, sw, alpha, omega)
-    coef = jsl.solve_triangular(R, QtX, lower=False) / norms[:, None]
+    coef = _linalg.solve_upper(R, QtX) / norms[:, None]
     k = omega.shape[0]
     d = jnp.abs(jnp.diag(R))
     return coef[:k].T, coef[k:].T, jnp.min(d) / jnp.max(d)

@@ -4,7 +4,6 @@ projection on optimistix."""
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import lineax as lx
 import numpy as np
 import optimistix as optx
@@ -375,7 +374,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     dof = jnp.maximum(nres - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
     s2 = resid**2 / dof
     R = _linalg.qr_r(J)
-    Rinv = jsl.solve_triangular(R, jnp.eye(npar), lower=False)
+    Rinv = _linalg.solve_upper(R, jnp.eye(npar))
     std_y = jnp.sqrt(s2 * jnp.sum(Rinv**2, axis=1)) * scale
     if damped:
         k = npar // 2

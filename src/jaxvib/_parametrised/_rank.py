@@ -17,7 +17,7 @@ def null_share(Zs, rcond):
     _, s, Vt = _linalg.svd(R)
     if Vt.shape[0] < f:  # fewer rows than unknowns: pad with the missing null directions
         s = jnp.concatenate([s, jnp.zeros(f - Vt.shape[0])])
-        Vt = jnp.linalg.qr(Vt.T, mode="complete")[0].T
+        Vt = _linalg.qr_complete(Vt.T)[0].T
     null = s <= rcond * s[0]
     return s, jnp.sum(jnp.where(null[:, None], Vt**2, 0.0), axis=0), Vt, null
 
