@@ -122,8 +122,8 @@ def _env(devices: int | None = None, blas_threads: int = 1, cache: str | None = 
     )
     for var in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "XLA_FLAGS"):
         env.pop(var, None)
-    if devices:  # default: jaxvib's own (one CPU device per core)
-        env["JAXVIB_HOST_DEVICES"] = str(devices)
+    # default: every core (JAXVIB_HOST_DEVICES=auto; jaxvib's own default is one device)
+    env["JAXVIB_HOST_DEVICES"] = str(devices) if devices else "auto"
     if cache:
         env["JAXVIB_CACHE_DIR"] = cache
     return env

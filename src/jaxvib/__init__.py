@@ -2,8 +2,8 @@
 
 Importing jaxvib turns on 64-bit floats in JAX (`jax_enable_x64`): identification to
 eight digits needs float64 throughout. It also turns on JAX's persistent compilation cache
-in a per-user folder and, on a CPU, one JAX device per core (see `_runtime.py` and the
-README: `JAXVIB_NO_CACHE=1`, `JAXVIB_CACHE_DIR`, `JAXVIB_HOST_DEVICES=1`).
+in a per-user folder (see `_runtime.py` and the README: `JAXVIB_NO_CACHE=1`,
+`JAXVIB_CACHE_DIR`); one CPU device per core on request (`JAXVIB_HOST_DEVICES=auto`).
 """
 
 import jax as _jax

@@ -12,21 +12,49 @@
    default 1 s (its identifiers compile in ~0.1-0.5 s each), unless
    `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` is set. A folder that cannot be created
    (read-only home) means no cache, not an error.
-2. **One CPU device per core, by default.** XLA shows a CPU as one device; a Monte Carlo
-   study shards its trials over devices, so this is what makes a study use every core. If
+2. **One CPU device per core, on request** (`JAXVIB_HOST_DEVICES=auto`, or a count). XLA
+   shows a CPU as one device; a Monte Carlo study shards its trials over devices, so this is
+   what makes a study use every core. If
    JAX has not started its backends yet and the user has not chosen a CPU device count
    (`JAX_NUM_CPU_DEVICES`, `jax_num_cpu_devices`, or
    `--xla_force_host_platform_device_count` in `XLA_FLAGS`), jaxvib sets
    `jax_num_cpu_devices` to the number of cores this process may use (its CPU affinity).
-   `JAXVIB_HOST_DEVICES=1` keeps JAX's single CPU device; a positive integer asks for that
-   many; `auto` (the default) one per core. Effect on the user's process:
+   Unset or `JAXVIB_HOST_DEVICES=1` keeps JAX's single CPU device; a positive integer asks
+   for that many; `auto` one per core. It is NOT the default, because
+   `Study(identifier=OutputError())` (tests/test_output_error.py::
+   test_study_runs_output_error_vmapped) deadlocked on two host devices in session 12 (0 %
+   CPU for minutes; gdb: two XLA pool threads inside `lapack_dtrsm_ffi`,
+   `TriMatrixEquationSolverKernel`, i.e. a batched triangular solve splitting its batch
+   over the pool, not routed through `_linalg`; probably a derivative, since `_linalg`'s
+   `custom_jvp` rules call the plain batched functions, but not verified). Effect on the user's process:
    `jax.devices("cpu")` lists that many devices (`jax.devices()` too when the CPU is the
    default backend); arrays and jitted functions still go to the first device unless
    placed elsewhere; nothing changes on a GPU backend, and no environment variable is changed (child processes are
-   not affected). Every LAPACK call the identifiers make under `vmap` goes through
-   `_linalg` (one matrix at a time on CPU): jaxlib's batched LAPACK kernels deadlocked when
-   two CPU devices ran them at once (see `_linalg`). A custom identifier that calls
-   `jnp.linalg` under `vmap` directly should use `JAXVIB_HOST_DEVICES=1` or `_linalg`.
+   not affected). The identifiers' LAPACK calls under `vmap` go through `_linalg` (one
+   matrix at a time on CPU) because jaxlib's batched LAPACK kernels deadlock when two CPU
+   devices run them at once; the hang above shows one batched call is still left. A
+   custom identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
+
+Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine at load
+average 20-29, session 12 of issue 15; each command under `timeout`):
+
+- Two host devices (why it stays opt-in: the deadlock above): OutputError and Subspace studies (the `tests/helpers.py` cases, 64
+  trials in blocks of 16 per device, both devices at once) 2 and 3 times (Chebyshev once), all
+  trials successful, none hung; the Study, sweep, resume, CLI, two-process and
+  contract Monte Carlo tests (every registered identifier) passed with
+  `JAXVIB_HOST_DEVICES=auto`; but the smaller OutputError study test above hung in two
+  runs (the second confirmed: 0 % CPU for over 2 minutes, then the gdb backtraces above). Before that run the triangular solves left outside
+  `_linalg` (Chebyshev series, modal basis and covariance, the models' `modes` and
+  `natural_frequencies`, the parametrised null space's complete QR) were routed through
+  it (their primal calls; their derivatives still call the batched functions).
+- Cache: test files run with the cache on in a fresh folder (runtime, Study and contract
+  Monte Carlo, Chebyshev/modal/parametrised, CLI/identify/state-space cold and then warm
+  from the same folder) and benchmark processes reusing a filled folder (bench_study,
+  bench_startup) did not crash. Writing the cache cost 2.7 s against 111 s of
+  compilation (2.4 %) in a study process. The segfault once seen inside
+  `put_executable_and_time` in an earlier release's test run did not recur; full test
+  runs also crash about once inside XLA's compiler (`backend_compile_and_load`) without
+  the cache, and pytest reruns a crashed worker (pyproject).
 """
 
 import os
@@ -105,8 +133,10 @@ def _setup_cache() -> None:
 
 def _setup_devices() -> None:
     requested = os.environ.get("JAXVIB_HOST_DEVICES", "").strip()
-    if requested.lower() in ("", "auto"):
+    if requested.lower() == "auto":
         count = cores()
+    elif not requested:
+        count = 1  # opt-in: see the docstring (an OutputError study deadlocked on 2 devices)
     else:
         try:
             count = int(requested)

@@ -376,8 +376,8 @@ def monte_carlo(
     trial (rank deficient, too few samples, ...) is a result code, never an exception.
     Trials run `jax.vmap`ped in blocks of a fixed size per device (one compiled program
     per device, whatever the number of trials: the last block is padded), every device
-    at once (on a CPU, one device per core by default: `import jaxvib` asks JAX for them;
-    `JAXVIB_HOST_DEVICES=1` keeps one). On a cluster
+    at once (on a CPU, several devices with `JAXVIB_HOST_DEVICES=auto` or
+    `use_host_devices`). On a cluster
     (`jax.distributed.initialize()` in every process first) the blocks are split over the
     devices of all processes and the results gathered, so every process returns the whole
     result. `result.stats` reports compile and run time separately.
