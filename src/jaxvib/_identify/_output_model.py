@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import _linalg
+from .._checks import concrete
 from .._model import StateSpaceModel, StructuralModel, _sort_eigenvalues, _state_matrix
 
 QUANTITIES = ("x", "v", "a")
@@ -45,7 +46,14 @@ class Structure(eqx.Module):
     - `"state-space"`: theta = [vec(M^-1 K), vec(M^-1 C), vec(D1)] (row-major), all free.
     - `"structural"`: theta = [triu(C), triu(K)] with the mass `known_mass` and the force
       distribution `B` known (symmetric C and K; the known mass fixes the scale).
-    - `"parametrised"`: theta = the physical parameters of `pmodel` (`pmodel.model(theta)`).
+    - `"parametrised"`: theta = the FREE physical parameters of `pmodel` (those its `free`
+      mask marks; all when it has none), the fixed ones held at their nominal values in
+      `pmodel.theta` (`pmodel.model(full theta)`).
+
+    The fit's solver steps in `to_unknowns(theta)` coordinates (identity, except for the
+    parametrised parameters that `pmodel.positive` marks: log(theta / nominal), so every
+    step keeps them positive and the model physical; `from_unknowns` inverts it).
+    Covariances, names and standard errors stay in theta.
     """
 
     kind: str = eqx.field(static=True)
@@ -62,7 +70,60 @@ class Structure(eqx.Module):
             return 2 * n * n + n * r
         if self.kind == "structural":
             return n * (n + 1)
-        return int(np.size(self.pmodel.theta))
+        return int(self._free_index.size)
+
+    # --- the parametrised structure's free mask and positivity ------------------------
+    @property
+    def _free_index(self) -> np.ndarray:
+        free = getattr(self.pmodel, "free", None)
+        q = int(np.size(self.pmodel.theta))
+        if free is None:
+            return np.arange(q)
+        return np.flatnonzero(np.asarray(free, dtype=bool))
+
+    @property
+    def _all_free(self) -> bool:
+        return self._free_index.size == int(np.size(self.pmodel.theta))
+
+    def _nominal(self):
+        return jnp.asarray(self.pmodel.theta, dtype=jnp.float64)
+
+    def full_theta(self, theta):
+        """All parameters of `pmodel`: the nominal values with the free ones replaced."""
+        if self._all_free:
+            return theta
+        return self._nominal().at[self._free_index].set(theta)
+
+    def _positive(self):
+        pos = getattr(self.pmodel, "positive", None)
+        if pos is None:
+            return None
+        return np.asarray(pos, dtype=bool)[self._free_index]
+
+    def to_unknowns(self, theta):
+        """The solver's coordinates of a parameter vector (see the class docstring)."""
+        pos = None if self.kind != "parametrised" else self._positive()
+        if pos is None or not pos.any():
+            return theta
+        nom = self._nominal()[self._free_index]
+        ratio = jnp.where(pos, theta / jnp.where(pos, nom, 1.0), 1.0)
+        return jnp.where(pos, jnp.log(jnp.where(ratio > 0, ratio, jnp.nan)), theta)
+
+    def from_unknowns(self, w):
+        """Inverse of `to_unknowns`."""
+        pos = None if self.kind != "parametrised" else self._positive()
+        if pos is None or not pos.any():
+            return w
+        nom = self._nominal()[self._free_index]
+        return jnp.where(pos, nom * jnp.exp(jnp.where(pos, w, 0.0)), w)
+
+    def unknown_scale(self, theta0):
+        """Typical size of each solver coordinate of a parametrised structure at the start
+        theta0: 1 for log coordinates, else |theta0| (1 where zero)."""
+        a = jnp.abs(theta0)
+        a = jnp.where(a > 0, a, 1.0)
+        pos = self._positive()
+        return a if pos is None else jnp.where(pos, 1.0, a)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -80,9 +141,10 @@ class Structure(eqx.Module):
                 f"K[{i + 1},{j + 1}]" for i, j in iu
             )
         names = getattr(self.pmodel, "names", None)
+        q = int(np.size(self.pmodel.theta))
         if names is None:
-            return tuple(f"theta[{k + 1}]" for k in range(self.size))
-        return tuple(names)
+            names = tuple(f"theta[{k + 1}]" for k in range(q))
+        return tuple(names[i] for i in self._free_index)
 
     def matrices(self, theta):
         """(M^-1 K, M^-1 C, D1) of the parameter vector."""
@@ -97,7 +159,7 @@ class Structure(eqx.Module):
             C, K = _sym(theta[:k], n), _sym(theta[k:], n)
             rhs = jnp.concatenate([K, C, self.B], axis=1)
         else:
-            mdl = self.pmodel.model(theta)
+            mdl = self.pmodel.model(self.full_theta(theta))
             rhs = jnp.concatenate([mdl.K, mdl.C, mdl.B], axis=1)
             return tuple(jnp.split(mdl.mass_solve(rhs), [n, 2 * n], axis=1))
         return tuple(jnp.split(_linalg.solve(self.known_mass, rhs), [n, 2 * n], axis=1))
@@ -112,21 +174,14 @@ class Structure(eqx.Module):
             return StructuralModel(
                 self.known_mass, _sym(theta[:k], n), _sym(theta[k:], n), self.B, check=False
             )
-        return self.pmodel.model(theta)
+        return self.pmodel.model(self.full_theta(theta))
 
     def pack(self, model) -> jax.Array:
         """The parameter vector of a model (a StructuralModel, a StateSpaceModel, or for
         parametrised structures a parameter vector or parametrised model)."""
         n = self.n
         if self.kind == "parametrised":
-            if is_parametrised(model):
-                return jnp.asarray(model.theta, dtype=jnp.float64)
-            if isinstance(model, StructuralModel | StateSpaceModel):
-                raise TypeError(
-                    "`initial=` for a parametrised structure must be a parameter vector or a "
-                    "parametrised model, not a matrix model."
-                )
-            return jnp.asarray(model, dtype=jnp.float64).reshape(-1)
+            return self._pack_parametrised(model)
         if self.kind == "state-space":
             if isinstance(model, StructuralModel):
                 model = StateSpaceModel.from_structural(model)
@@ -161,8 +216,57 @@ class Structure(eqx.Module):
         if self.kind == "structural":
             mdl = self.model(theta)
             return {"C": mdl.C, "K": mdl.K}
-        mdl = self.pmodel.model(theta)
+        mdl = self.model(theta)
         return {"theta": theta, "M": mdl.M, "C": mdl.C, "K": mdl.K}
+
+    def mark_undetermined(self, theta, Fs, uncertainty, tol: float = 1e-14):
+        """For a parametrised structure: the parameters that the data do not determine
+        (a share above `NULL_SHARE` of the null space of the scaled Fisher matrix `Fs`,
+        eigenvalues <= `tol` of the largest, the rank test of the fit) become NaN in
+        `theta` and in `uncertainty.theta` / `.std`: reported by name (`explain`), not
+        returned as numbers. Other structures: unchanged."""
+        if self.kind != "parametrised":
+            return theta, uncertainty
+        from .._parametrised._rank import NULL_SHARE
+
+        P = self.size
+        w, V = _linalg.eigh(Fs)
+        null = w <= tol * w[-1]
+        share = jnp.sum(jnp.where(null[None, :], V**2, 0.0), axis=1)[:P]
+        und = share > NULL_SHARE
+        theta = jnp.where(und, jnp.nan, theta)
+        std = uncertainty.std.at[:P].set(jnp.where(und, jnp.nan, uncertainty.std[:P]))
+        uncertainty = eqx.tree_at(lambda u: (u.theta, u.std), uncertainty, (theta, std))
+        return theta, uncertainty
+
+    def _pack_parametrised(self, model) -> jax.Array:
+        # A parametrised model (its values at the free positions), a vector of all q
+        # parameters, or a vector of the free ones only.
+        if isinstance(model, StructuralModel | StateSpaceModel):
+            raise TypeError(
+                "`initial=` for a parametrised structure must be a parameter vector or a "
+                "parametrised model, not a matrix model."
+            )
+        q, idx = int(np.size(self.pmodel.theta)), self._free_index
+        theta = model.theta if is_parametrised(model) else model
+        theta = jnp.asarray(theta, dtype=jnp.float64).reshape(-1)
+        if theta.shape[0] == q:
+            theta = theta[idx] if not self._all_free else theta
+        elif theta.shape[0] != idx.size:
+            raise ValueError(
+                f"`initial=` must hold all {q} parameters or the {idx.size} free ones "
+                f"{self.names}, got {theta.shape[0]} values."
+            )
+        pos = self._positive()
+        if pos is not None and concrete(theta):
+            vals = np.asarray(theta)
+            bad = [nm for nm, v, p in zip(self.names, vals, pos, strict=True) if p and v <= 0]
+            if bad:
+                raise ValueError(
+                    f"`initial=` gives non-positive values to the positive parameters {bad}; "
+                    "start them at positive values (or mark them not positive)."
+                )
+        return theta
 
 
 def make_structure(structure, *, n: int, r: int, known_mass=None, B=None) -> Structure:
@@ -198,6 +302,17 @@ def make_structure(structure, *, n: int, r: int, known_mass=None, B=None) -> Str
         "`structure` must be 'state-space', 'structural' or a parametrised model (with "
         f"`.model(theta)` and `.theta`), got {structure!r}."
     )
+
+
+def check_parametrised_initial(structure, initial) -> None:
+    """Construction-time check of a parameter-vector `initial=` for a parametrised
+    `structure` (length, positivity), while the values are concrete."""
+    if not is_parametrised(structure) or initial is None or not concrete(initial):
+        return
+    if isinstance(initial, eqx.Module) and not is_parametrised(initial):
+        return  # an identifier or a matrix model: checked where it is used
+    S = Structure("parametrised", 0, 0, pmodel=structure)
+    S._pack_parametrised(initial)
 
 
 class Sensors(eqx.Module):

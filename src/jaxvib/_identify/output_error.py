@@ -14,10 +14,18 @@ import optimistix as optx
 
 from .. import _linalg
 from .._model import StateSpaceModel, StructuralModel
+from .._parametrised._rank import describe_null_space
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
 from .._uncertainty import build, scaled_inverse, state_names
-from ._output_model import QUANTITIES, is_parametrised, make_sensors, make_structure, predict
+from ._output_model import (
+    QUANTITIES,
+    check_parametrised_initial,
+    is_parametrised,
+    make_sensors,
+    make_structure,
+    predict,
+)
 from .base import AbstractIdentifier
 
 
@@ -231,6 +239,7 @@ class OutputError(AbstractIdentifier):
                 "`structure` must be 'state-space', 'structural' or a parametrised model "
                 f"(with `.model(theta)` and `.theta`), got {self.structure!r}."
             )
+        check_parametrised_initial(self.structure, self.initial)
 
     # --- the identifier contract ------------------------------------------------------
     def truth(self, model: StructuralModel) -> dict[str, jax.Array]:
@@ -376,11 +385,15 @@ class OutputError(AbstractIdentifier):
                 out.append(jnp.where(d.mask[k], (yk - d.Y[k]) / sig[None, :], 0.0).ravel())
             return jnp.concatenate(out)
 
+        def to_params(z):  # solver coordinates -> parameters (positivity: Structure)
+            p = z * scale
+            return jnp.concatenate([S.from_unknowns(p[:P]), p[P:]])
+
         def scaled(z, sig):
-            return residuals(z * scale, sig)
+            return residuals(to_params(z), sig)
 
         solver = _default_solver() if self.solver is None else self.solver
-        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
+        z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
 
         def run(z, sig):
             return optx.least_squares(
@@ -404,7 +417,7 @@ class OutputError(AbstractIdentifier):
             zfinal = sol.value
         else:
             sol1 = run(z0, sig_signal)
-            rms1 = channel_rms(sol1.value * scale)
+            rms1 = channel_rms(to_params(sol1.value))
             # Weights 1/sigma_c from each channel's residual RMS (the ML noise estimate),
             # normalised to the first pass's overall level: the estimate depends only on
             # the relative weights, and the convergence test (on residual and parameter
@@ -432,7 +445,7 @@ class OutputError(AbstractIdentifier):
             steps = sol1.stats["num_steps"] + steps2
             result = RESULTS.where(first == RESULTS.successful, res2, first)
             zfinal = value
-        params = zfinal * scale
+        params = to_params(zfinal)
         theta = params[:P]
         rms = channel_rms(params)
         total = jnp.sum(count)
@@ -460,6 +473,7 @@ class OutputError(AbstractIdentifier):
         )
         names = S.names + (state_names(n, K) if est_g0 else ())
         unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
+        theta, unc = S.mark_undetermined(theta, Fs, unc)  # parametrised: NaN, named by explain
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
             "iterations": steps,
@@ -499,13 +513,19 @@ class OutputError(AbstractIdentifier):
             w, V = np.linalg.eigh(F / np.outer(dd, dd))
             v = V[:, 0]
             top = np.argsort(-np.abs(v))[:4]
-            lines.append(
-                f"The output sensitivities have rank {int(st['rank'])} < {int(st['unknowns'])} "
-                "unknowns; the data do not determine the combination of "
-                + ", ".join(unc.names[i] for i in top)
-                + ". Add sensors or excitations, or use a structure with fewer parameters "
-                "(known mass, parametrised model)."
-            )
+            if is_parametrised(self.structure):  # the undetermined parameters by name
+                lines += describe_null_space(unc.names, w, V.T, w <= 1e-14 * w[-1])
+                lines.append(
+                    "Add sensors or excitations that involve them, or fix them with `with_free`."
+                )
+            else:
+                lines.append(
+                    f"The output sensitivities have rank {int(st['rank'])} < "
+                    f"{int(st['unknowns'])} unknowns; the data do not determine the "
+                    "combination of " + ", ".join(unc.names[i] for i in top)
+                    + ". Add sensors or excitations, or use a structure with fewer "
+                    "parameters (known mass, parametrised model)."
+                )
         if "iterations" in st:
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
@@ -520,8 +540,7 @@ def _block_scale(S, theta0):
     elif S.kind == "structural":
         sizes = [n * (n + 1) // 2] * 2
     else:
-        a = jnp.abs(theta0)
-        return jnp.where(a > 0, a, 1.0)
+        return S.unknown_scale(theta0)
     out, start = [], 0
     for s in sizes:
         blk = theta0[start : start + s]
