@@ -123,6 +123,7 @@ from ._study import (  # noqa: E402
 )
 from ._uncertainty import Uncertainty as Uncertainty, cramer_rao as cramer_rao  # noqa: E402
 from ._updating import (  # noqa: E402
+    BandedModes as BandedModes,
     DamageLocalisation as DamageLocalisation,
     DenseModes as DenseModes,
     LCurve as LCurve,

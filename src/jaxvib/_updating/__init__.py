@@ -1,3 +1,4 @@
+from ._banded import BandedModes as BandedModes
 from ._eigen import (
     DenseModes as DenseModes,
     SubspaceModes as SubspaceModes,

@@ -157,7 +157,6 @@ def _cho_solve_jvp(primals, tangents):
 
 def _subspace_primal(K, M, k, opts):
     n = K.shape[0]
-    s_count, b = opts.sizes(n, k)
     if opts.shift is None:
         s = _SQRT_EPS * jnp.trace(K) / jnp.trace(M)
     else:
@@ -168,10 +167,19 @@ def _subspace_primal(K, M, k, opts):
     def inv(y):
         return _cho_solve(L, y)
 
+    mu, X, it = _subspace_iterate(n, lambda x: M @ x, inv, k, opts)
+    return mu - s, X, s, inv, it
+
+
+def _subspace_iterate(n, mmul, inv, k, opts):
+    """Shift-invert block iteration with Rayleigh-Ritz steps, for any representation of
+    M (`mmul(X)` = M X) and of the shifted stiffness (`inv(Y)` = Ks^-1 Y): the k + guard
+    lowest Ritz values of Ks (shifted eigenvalues) and M-orthonormal vectors."""
+    s_count, b = opts.sizes(n, k)
     X0 = jax.random.normal(jax.random.key(0), (n, b))
 
     def ritz(X):
-        MX = M @ X
+        MX = mmul(X)
         Y = inv(MX)
         # Orthonormal basis Q = Y R^-1 of the block (from a random start, or a block close
         # to n, the columns of Y are numerically dependent and Y^T M Y is singular), and
@@ -180,15 +188,15 @@ def _subspace_primal(K, M, k, opts):
         # error in omega_1 from Q^T Ks Q, this form is at rounding once R is well conditioned).
         Q, R = _linalg.qr(Y)
         KsQ = _linalg.solve_lower(R.T, MX.T).T
-        mu, V = _all_modes(Q.T @ KsQ, Q.T @ M @ Q)
+        mu, V = _all_modes(Q.T @ KsQ, Q.T @ mmul(Q))
         return mu, Q @ V
 
     def change(X, X_old):
         # M-norm of the change of each of the k + guard lowest Ritz vectors (signs aligned).
         Xs, Xo = X[:, :s_count], X_old[:, :s_count]
-        sign = jnp.sign(jnp.sum(Xs * (M @ Xo), axis=0))
+        sign = jnp.sign(jnp.sum(Xs * mmul(Xo), axis=0))
         D = Xs - Xo * sign[None, :]
-        return jnp.max(jnp.sqrt(jnp.abs(jnp.sum(D * (M @ D), axis=0))))
+        return jnp.max(jnp.sqrt(jnp.abs(jnp.sum(D * mmul(D), axis=0))))
 
     def cond(state):
         it, _, X, X_old = state
@@ -202,7 +210,7 @@ def _subspace_primal(K, M, k, opts):
     mu0, X1 = ritz(X0)
     mu1, X2 = ritz(X1)
     it, mu, X, _ = jax.lax.while_loop(cond, body, (jnp.asarray(2), mu1, X2, X1))
-    return mu[:s_count] - s, X[:, :s_count], s, inv, it
+    return mu[:s_count], X[:, :s_count], it
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(2, 3))
@@ -217,10 +225,18 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
     dK, dM = (None if isinstance(t, SymbolicZero) else t for t in tangents)
     lam, Phi, s, inv, _ = _subspace_primal(K, M, k, opts)
     lk, Pk = lam[:k], Phi[:, :k]
-    if dK is None and dM is None:
-        return (lk, Pk), (jnp.zeros_like(lk), jnp.zeros_like(Pk))
+    dKP = None if dK is None else dK @ Pk
     dMP = None if dM is None else dM @ Pk
-    r = 0.0 if dK is None else dK @ Pk
+    return _subspace_tangents(lam, Phi, s, inv, lambda x: M @ x, dKP, dMP, k, opts)
+
+
+def _subspace_tangents(lam, Phi, s, inv, mmul, dKP, dMP, k, opts):
+    """(primal, tangent) of the k lowest modes from the converged k + guard ones, given
+    dK Phi_k and dM Phi_k (None: a symbolic zero)."""
+    lk, Pk = lam[:k], Phi[:, :k]
+    if dKP is None and dMP is None:
+        return (lk, Pk), (jnp.zeros_like(lk), jnp.zeros_like(Pk))
+    r = 0.0 if dKP is None else dKP
     r = r if dMP is None else r - dMP * lk[None, :]  # (dK - lambda_j dM) phi_j
     r = jnp.broadcast_to(r, Pk.shape)
     G = Phi.T @ r  # on the converged modes
@@ -231,7 +247,7 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
     coef = jnp.where(sep, G / jnp.where(sep, diff, 1.0), 0.0)
     j = jnp.arange(k)
     coef = coef.at[j, j].set(-0.5 * B[j, j])
-    MPhi = M @ Phi
+    MPhi = mmul(Phi)
 
     def project(t):  # onto the M-orthogonal complement of the converged modes
         return t - Phi @ (MPhi.T @ t)
@@ -245,7 +261,7 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
 
     def body(state):
         p, t, y = state
-        t = project(inv(M @ t)) * mu[None, :]
+        t = project(inv(mmul(t))) * mu[None, :]
         return p + 1, t, y + t
 
     _, _, y = jax.lax.while_loop(cond, body, (jnp.asarray(0), t0, t0))

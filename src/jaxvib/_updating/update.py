@@ -16,6 +16,7 @@ from .._model import StructuralModel
 from .._parametrised._rank import NULL_SHARE, describe_null_space, null_share
 from .._parametrised.base import AbstractParametrisedModel
 from .._solution import RESULTS, IdentificationError, error_if_failed, message
+from ._banded import BandedModes, bandwidth
 from ._eigen import DenseModes, SubspaceModes, mac
 from ._modes import MeasuredModes
 
@@ -76,18 +77,29 @@ def _solver_residual(z, args):
 
 
 def _model_modes(pm, theta, n_candidates, eigensolver):
+    if isinstance(eigensolver, BandedModes) and hasattr(pm, "row"):
+        # Blocks straight from the element entries: no dense matrix, no dense tangents.
+        return eigensolver.modes_of(pm, theta, n_candidates)
     M, _, K = pm.matrices(theta)
     return eigensolver(K, M, n_candidates)
 
 
-def default_eigensolver(n: int):
-    """Dense (all modes) up to 50 DOFs, shift-invert subspace iteration above.
+def default_eigensolver(n: int, pm=None):
+    """Dense (all modes) up to 50 DOFs, shift-invert subspace iteration above: on
+    block-tridiagonal matrices (`BandedModes`) when `pm` is an element assembly whose
+    bandwidth is at most n / 8 (FE meshes numbered along their length), else dense.
 
     The dense path reduces to M^-1/2 K M^-1/2, whose low modes carry rounding of about
     eps lambda_max / lambda_j (1e-7 for a 100-DOF FE beam); shift-invert iteration resolves
     them to rounding (1e-12 measured on the same beam). Its default shift makes K + sM
     positive definite, so free-free models (rigid-body modes) need no argument."""
-    return DenseModes() if n <= 50 else SubspaceModes()
+    if n <= 50:
+        return DenseModes()
+    if pm is not None and hasattr(pm, "row") and concrete(pm.row):
+        w = bandwidth(pm)
+        if w <= n // 8:
+            return BandedModes(bandwidth=w)
+    return SubspaceModes()
 
 
 def _pair(pm, theta, modes: MeasuredModes, n_candidates, eigensolver, lam_phi=None):
@@ -203,7 +215,13 @@ def update_model(
     if not k <= nc <= n:
         raise ValueError(f"`n_candidates` must lie in [{k}, {n}], got {n_candidates}.")
     solver = _default_solver() if solver is None else solver
-    eigensolver = default_eigensolver(n) if eigensolver is None else eigensolver
+    eigensolver = default_eigensolver(n, pm) if eigensolver is None else eigensolver
+    if isinstance(eigensolver, BandedModes) and hasattr(pm, "row") and concrete(pm.row):
+        if bandwidth(pm) > eigensolver.b:
+            raise ValueError(
+                f"`eigensolver`: the model's bandwidth is {bandwidth(pm)}, more than the "
+                f"BandedModes block size {eigensolver.b}; give bandwidth={bandwidth(pm)}."
+            )
     sol = eqx.filter_jit(_update)(
         pm, modes, jnp.asarray(regularisation, float), solver, max_steps, nc, eigensolver
     )
@@ -294,7 +312,7 @@ def explain_update(parametrised, modes: MeasuredModes, solution: ModelUpdate) ->
         # Recompute the null space at the solution and name it.
         nc = min(pm.n, 3 * modes.k + 6)
         nc = max(nc, int(np.max(st["pairs"])) + 1)
-        args = (pm, modes, st["pairs"], nc, jnp.asarray(0.0), default_eigensolver(pm.n))
+        args = (pm, modes, st["pairs"], nc, jnp.asarray(0.0), default_eigensolver(pm.n, pm))
         z = pm.to_unconstrained(pm.restrict(solution.theta))
         J = jax.jacfwd(lambda zz: _residual(zz, args))(z)[: modes.k * (1 + len(modes.sensors))]
         norms = jnp.linalg.norm(J, axis=0)
