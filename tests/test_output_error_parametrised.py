@@ -141,17 +141,18 @@ def test_parameter_the_data_do_not_determine_is_named_not_returned():
 
 
 def test_cramer_rao_of_a_masked_model_bounds_the_free_parameters_only():
-    truss = jv.parametrised_truss(B=np.eye(8)[:, [4, 3]]).with_free(["k1", "k2", "k5"])
-    ts = jnp.arange(64) * 1.0
-    u = jax.random.normal(jax.random.key(1), (64, 2))
-    crb = jv.cramer_rao(truss, u, ts, noise=1e-3 * np.ones(3), dofs=(1, 4, 7),
-                        initial_state="known")
-    assert crb.names == ("k1", "k2", "k5")
-    full = jv.cramer_rao(truss.with_free(truss.names), u, ts, noise=1e-3 * np.ones(3),
-                         dofs=(1, 4, 7), initial_state="known")
-    idx = [truss.index(nm) for nm in ("k1", "k2", "k5")]
-    # Fixing parameters can only tighten the bound on the others; the Fisher entries of
-    # the free ones are the same.
+    chain = jv.parametrised_chain(3, m=[1.0, 1.5, 0.8], k=[40.0, 30.0, 25.0],
+                                  c=[0.3, 0.8, 0.2], B=np.eye(3)[:, 2:])
+    free = ("k1", "k2", "c2")
+    ts = jnp.arange(100) * 0.05
+    u = jax.random.normal(jax.random.key(1), (100, 1))
+    kw = dict(noise=1e-3 * np.ones(2), dofs=(0, 2), initial_state="known")
+    crb = jv.cramer_rao(chain.with_free(free), u, ts, **kw)
+    full = jv.cramer_rao(chain, u, ts, **kw)
+    assert crb.names == free and crb.theta.shape == (3,)
+    idx = [chain.index(nm) for nm in free]
+    # The Fisher entries of the free parameters are those of the full problem; fixing the
+    # others can only tighten the bound on them.
     np.testing.assert_allclose(np.asarray(crb.fisher), np.asarray(full.fisher)[np.ix_(idx, idx)],
                                rtol=1e-10)
     assert np.all(np.asarray(crb.std) <= np.asarray(full.std)[idx] * (1 + 1e-9))

@@ -165,6 +165,15 @@ def test_bad_arguments():
             jv.SubspaceModes(guard=1, block=8, shift=0.1),
             3,
         ),
+        # Block-tridiagonal: 60 DOFs in 4 blocks of 16 (padded to 64), and the truss
+        # (bandwidth 7) in one block; both from the dense matrices (`__call__`).
+        (jv.fe_beam(30, zones=3), 6, jv.BandedModes(bandwidth=3), 0),
+        (
+            jv.parametrised_truss(k=[30.0, 36, 42, 48, 40]),
+            6,
+            jv.BandedModes(bandwidth=7, guard=1, block=8, shift=0.1),
+            3,
+        ),
     ],
 )
 def test_subspace_modes_match_dense_with_derivatives(pm, k, solver, rigid):
