@@ -8,7 +8,9 @@ zones; "measured" = exact modes of the beam with two damaged zones (EI3 -20 %, E
 MAC pairing at the nominal model are identical.
 
 - jaxvib: Gauss-Newton on optimistix with exact JAX sensitivities (shift-invert subspace
-  iteration for the lowest modes, `SubspaceModes`, the default above 50 DOFs), one jit.
+  iteration for the lowest modes on block-tridiagonal matrices, `BandedModes`, the
+  default above 50 DOFs for banded models), one jit. The 1000-DOF case also runs with
+  the dense `SubspaceModes()` (the default before `BandedModes`) in the same run.
 - scipy: `least_squares(method="trf", jac="2-point")`, each residual through
   `scipy.sparse.linalg.eigsh(K, k, M, sigma=0)` on sparse matrices (shift-invert ARPACK,
   the lowest modes only; the best scipy tool for large FE models).
@@ -64,17 +66,19 @@ def _problem(n_el, zones, n_modes, stride, path):
     return b, data
 
 
-def _child_jax(n_el, zones, n_modes, stride, path):
+def _child_jax(n_el, zones, n_modes, stride, path, solver="default"):
     import jaxvib as jv
 
     b, data = _problem(n_el, zones, n_modes, stride, path)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     nc = n_modes + 5
+    es = jv.SubspaceModes() if solver == "dense" else None
     t0 = time.perf_counter()
-    sol = jv.update_model(b, data, n_candidates=nc)
+    sol = jv.update_model(b, data, n_candidates=nc, eigensolver=es)
     sol.theta.block_until_ready()
     first = time.perf_counter() - t0
     t0, c0 = time.perf_counter(), time.process_time()
-    sol = jv.update_model(b, data, n_candidates=nc)
+    sol = jv.update_model(b, data, n_candidates=nc, eigensolver=es)
     sol.theta.block_until_ready()
     second, cpu = time.perf_counter() - t0, time.process_time() - c0
     truth = np.load(path)["truth"]
@@ -88,6 +92,7 @@ def _child_jax(n_el, zones, n_modes, stride, path):
                 "iterations": int(sol.stats["iterations"]),
                 "error": err,
                 "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                "before_mb": before,
             }
         )
     )
@@ -171,20 +176,29 @@ def _run(args, env_extra):
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
-def main(quick: bool = False) -> str:
+def main(quick: bool = False, only_dofs: int | None = None) -> str:
     rows = []
+    cases = CASES_QUICK if quick else CASES_FULL
+    if only_dofs is not None:
+        cases = [c for c in CASES_FULL if 2 * c[0] == only_dofs]
     with tempfile.TemporaryDirectory() as tmp:
-        for case in CASES_QUICK if quick else CASES_FULL:
+        for case in cases:
             path = os.path.join(tmp, f"beam{case[0]}.npz")
-            jx = _run([os.path.abspath(__file__), "--child-jax", *map(str, case), path], ONE_THREAD)
-            sp = _run([os.path.abspath(__file__), "--child-scipy", path], ONE_THREAD)
-            rows.append((case, jx, sp))
+            me = os.path.abspath(__file__)
+            jx = _run([me, "--child-jax", *map(str, case), path], ONE_THREAD)
+            sp = _run([me, "--child-scipy", path], ONE_THREAD)
+            rows.append((case, "BandedModes (default)", jx, sp))
+            if 2 * case[0] >= 1000:
+                dn = _run([me, "--child-jax", *map(str, case), path, "dense"], ONE_THREAD)
+                rows.append((case, "SubspaceModes (dense)", dn, sp))
     out = [
         "## Model updating from modes (FE beam)",
         "",
         "EI per zone updated from the lowest modes at a sensor subset (exact data of a beam "
         "with two damaged zones). jaxvib `update_model` (Gauss-Newton, exact JAX "
-        "sensitivities; shift-invert subspace iteration for the lowest modes, dense matrices) "
+        "sensitivities; shift-invert subspace iteration for the lowest modes on "
+        "block-tridiagonal matrices, `BandedModes`; at 1000 DOFs also the dense "
+        "`SubspaceModes` in the same run) "
         "vs scipy `least_squares` (TRF, 2-point finite differences, sparse shift-invert "
         "`eigsh(K, k, M, sigma=0)` per residual). One BLAS thread in both processes (XLA's own "
         "matmuls use its 2-thread pool). Each in its own process; peak = max resident set "
@@ -192,18 +206,21 @@ def main(quick: bool = False) -> str:
         "time of the timed (compiled) call, all threads. Shared 2-core machine: wall times "
         "carry its load (several engineers running tests at once); CPU time less so.",
         "",
-        "| DOFs | zones | modes | sensors | jaxvib iters | jaxvib s (first) | jaxvib s | "
-        "jaxvib CPU s | jaxvib max rel err | jaxvib peak MB | scipy Jacobians (fev) | scipy s | "
+        "| DOFs | zones | modes | sensors | jaxvib eigensolver | jaxvib iters | "
+        "jaxvib s (first) | jaxvib s | jaxvib CPU s | jaxvib max rel err | jaxvib peak MB "
+        "(before update) | scipy Jacobians (fev) | scipy s | "
         "scipy CPU s | scipy max rel err | scipy peak MB |",
-        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
-        "---: | ---: | ---: |",
+        "| ---: | ---: | ---: | ---: | :--- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | "
+        "---: | ---: | ---: | ---: |",
     ]
-    for (n_el, zones, k, stride), jx, sp in rows:
+    for (n_el, zones, k, stride), label, jx, sp in rows:
         n = 2 * n_el
         out.append(
-            f"| {n} | {zones} | {k} | {len(range(0, n, stride))} | {jx['iterations']} | "
+            f"| {n} | {zones} | {k} | {len(range(0, n, stride))} | {label} | "
+            f"{jx['iterations']} | "
             f"{jx['first']:.2f} | {jx['time']:.2f} | {jx['cpu']:.2f} | {jx['error']:.1e} | "
-            f"{jx['peak_mb']:.0f} | {sp['iterations']} ({sp['nfev']}) | {sp['time']:.2f} | "
+            f"{jx['peak_mb']:.0f} ({jx['before_mb']:.0f}) | {sp['iterations']} ({sp['nfev']}) | "
+            f"{sp['time']:.2f} | "
             f"{sp['cpu']:.2f} | {sp['error']:.1e} | "
             f"{sp['peak_mb']:.0f} |"
         )
@@ -212,8 +229,9 @@ def main(quick: bool = False) -> str:
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--child-jax"]:
-        _child_jax(*map(int, sys.argv[2:6]), sys.argv[6])
+        _child_jax(*map(int, sys.argv[2:6]), *sys.argv[6:8])
     elif sys.argv[1:2] == ["--child-scipy"]:
         _child_scipy(sys.argv[2])
     else:
-        print(main(quick="--quick" in sys.argv))
+        only = [int(a.split("=")[1]) for a in sys.argv[1:] if a.startswith("--dofs=")]
+        print(main(quick="--quick" in sys.argv, only_dofs=only[0] if only else None))

@@ -171,12 +171,17 @@ class OutputError(AbstractIdentifier):
       free, needs sensors at every DOF), `"structural"` (symmetric C, K with `known_mass`
       and the record's B), or a parametrised model (an object with `.model(theta) ->
       StructuralModel`, nominal `.theta` and optionally `.names`): physical parameters,
-      which make fewer sensors than DOFs identifiable.
+      which make fewer sensors than DOFs identifiable. Only its `free` parameters are
+      unknowns (the fixed ones stay at their nominal values; `uncertainty.names`/`theta`
+      list the free ones); those it marks `positive` are stepped in log coordinates, so
+      they stay positive; parameters the data do not determine come back NaN, named by
+      `explain` (result `rank_deficient`).
     - `known_mass`: the n x n mass matrix for `structure="structural"`.
     - `dofs`: the model DOFs (0-based) of the record's response channels (default:
       channel i is DOF i). Fewer channels than DOFs need a parametrised structure.
     - `initial`: the start: a model (`StructuralModel`, `StateSpaceModel`; for a
-      parametrised structure a parameter vector), or an identifier whose estimate on the
+      parametrised structure a parametrised model or a vector of all or of the free
+      parameters), or an identifier whose estimate on the
       same data is the start (e.g. `StateSpace()`). Default: `StateSpace()` /
       `ConfigurationSpace(known_mass=...)` least squares when x, v, a are all measured,
       the nominal `theta` of a parametrised structure, else a subspace start.

@@ -200,7 +200,10 @@ def _banded_primal(Kb, Mb, n, k, opts):
     padD = pad.reshape(nb, b)
     # Padding DOFs: K = 1 (decoupled, positive), M = 0: infinite eigenvalues.
     eye_pad = jnp.eye(b)[None] * padD[:, :, None]
-    trK, trM = jnp.sum(jnp.diagonal(KD, axis1=1, axis2=2)), jnp.sum(jnp.diagonal(MD, axis1=1, axis2=2))
+    trK, trM = (
+        jnp.sum(jnp.diagonal(KD, axis1=1, axis2=2)),
+        jnp.sum(jnp.diagonal(MD, axis1=1, axis2=2)),
+    )
     s = _SQRT_EPS * trK / trM if opts.shift is None else jnp.asarray(opts.shift, KD.dtype)
     fac = _cholesky(KD + s * MD + eye_pad, KE + s * ME)
 
@@ -236,8 +239,10 @@ def _banded_modes_jvp(n, k, opts, primals, tangents):
     def apply(dA):
         if all(isinstance(t, SymbolicZero) for t in dA):
             return None
-        dD, dE = (jnp.zeros(p.shape, p.dtype) if isinstance(t, SymbolicZero) else t
-                  for t, p in zip(dA, Kb, strict=True))
+        dD, dE = (
+            jnp.zeros(p.shape, p.dtype) if isinstance(t, SymbolicZero) else t
+            for t, p in zip(dA, Kb, strict=True)
+        )
         return _matmul((dD, dE), Pk).reshape(N, k)
 
     (lk, Pk_full), (dlam, dPhi) = _subspace_tangents(

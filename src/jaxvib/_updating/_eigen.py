@@ -224,7 +224,7 @@ def _subspace_modes_jvp(k, opts, primals, tangents):
     # Symbolic zeros: a fixed mass (stiffness-only updating) or stiffness costs nothing.
     dK, dM = (None if isinstance(t, SymbolicZero) else t for t in tangents)
     lam, Phi, s, inv, _ = _subspace_primal(K, M, k, opts)
-    lk, Pk = lam[:k], Phi[:, :k]
+    Pk = Phi[:, :k]
     dKP = None if dK is None else dK @ Pk
     dMP = None if dM is None else dM @ Pk
     return _subspace_tangents(lam, Phi, s, inv, lambda x: M @ x, dKP, dMP, k, opts)
