@@ -78,9 +78,10 @@ def test_truss_bars_from_three_accelerometers():
 
 def test_fe_beam_all_parameters_from_three_of_six_dofs_and_positivity():
     # fe_beam(3) (6 DOFs: w and rotation of 3 nodes), EI, m and c of every element (9
-    # unknowns) from the three transverse accelerations and a tip force. This setting
-    # diverged to negative parameters before the solver stepped in log coordinates (cost
-    # NaN, reported rank deficient); from a 30 % off start it now converges.
+    # unknowns) from the three transverse accelerations and a tip force. Before the
+    # solver stepped in log coordinates this fit ran into max_steps from 30 % off, and from
+    # 60 % off Gauss-Newton stepped to negative parameters (cost NaN, reported
+    # rank_deficient); now 30 % converges (60 % converges with levenberg_marquardt()).
     truth = jv.fe_beam(3, B=np.eye(6)[:, [4]])
     dofs = (0, 2, 4)
     rec = _record(truth.model(), dofs, 0.01, 300, key=0)

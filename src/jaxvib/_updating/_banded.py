@@ -187,10 +187,6 @@ def _solve(fac, Y):
     return jnp.concatenate([X, x_last[None]])
 
 
-def _to_blocks(X, nb, b):
-    return X.reshape(nb, b, -1)
-
-
 def _banded_primal(Kb, Mb, n, k, opts):
     b = opts.b
     nb, N = opts.blocks(n)
