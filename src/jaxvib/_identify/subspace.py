@@ -9,7 +9,7 @@ where every DOF is sensed, to $M^{-1}K$, $M^{-1}C$, $D_1$ (Eq. 13).
 """
 
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import ClassVar
 
 import equinox as eqx
@@ -27,6 +27,11 @@ from .._uncertainty import Uncertainty, propagate, scaled_inverse
 from .base import AbstractIdentifier
 
 _QUANTITIES = ("x", "v", "a")
+# Default horizon (block rows): HORIZON_PER_ORDER x the order, capped so that the block
+# Hankel data matrix has COLUMNS_PER_ROW times more columns than rows (see
+# `Subspace._horizon`; measured in benchmarks/bench_subspace.py's horizon sweep).
+HORIZON_PER_ORDER = 2.5
+COLUMNS_PER_ROW = 6
 # Derivative order of each measured quantity: its output row of mode j is psi_j lambda_j^k.
 _DERIVATIVE = {"x": 0, "v": 1, "a": 2}
 
@@ -120,11 +125,30 @@ def _block_rows(w, start: int, rows: int, cols: int):
 
 
 def _po_moesp(u, y, horizon: int, order: int):
-    """A, C (and the singular values) of the given order by PO-MOESP."""
-    L32 = _projected_block(u, y, horizon)
+    """A, C (and the singular values) of the given order by PO-MOESP, through the QR of the
+    stacked block Hankel matrices (full float64 accuracy; differentiable)."""
+    L32 = _projected_block_qr(u, y, horizon)
     U, s_k = _leading_svd(L32, order)
     A, C = _realise_ac(U, s_k, order, y.shape[1])
     return A, C, _linalg.svdvals(L32)
+
+
+# Noise-free data: s[order] / s[0] below this goes back to the QR path (`Subspace.fit`).
+_EXACT_GAP = 1e-7
+
+
+def _po_moesp_gram(u, y, horizon: int, order: int):
+    """A, C and the singular values of L32 like `_po_moesp`, from the Gram matrix of the
+    block Hankel data (`_projected_block`) and the eigen-decomposition of L32 L32^T (its
+    eigenvalues are the squared singular values, the eigenvectors the left singular
+    vectors). Both square the conditioning: fine under noise, where the statistical error
+    dominates by orders of magnitude, but values below ~1e-8 of the largest are round-off
+    (noise-free data go through `_po_moesp`)."""
+    L32 = _projected_block(u, y, horizon)
+    e, V = _linalg.eigh(L32 @ L32.T)
+    s = jnp.sqrt(jnp.clip(e[::-1], 0.0))
+    A, C = _realise_ac(V[:, ::-1], s, order, y.shape[1])
+    return A, C, s
 
 
 def _realise_ac(U, s, order: int, p: int):
@@ -168,7 +192,98 @@ def _observability_svd(u, y, horizon: int):
     return U, s
 
 
+def _exact_refit(us, ys, A, C, s, horizon: int, order: int):
+    """Noise-free data: the realisation again through the QR path (`_po_moesp`), with the
+    support ratio s[order-1] / s[0] of that path."""
+    del A, C, s
+    A, C, s = _po_moesp(us, ys, horizon, order)
+    return A, C, s[order - 1] / s[0]
+
+
+def _keep_gram(us, ys, A, C, s, horizon: int, order: int):
+    del us, ys, horizon
+    return A, C, s[order - 1] / s[0]
+
+
+def _hankel_gram(w, rows: int, cols: int, order_index=None):
+    r"""Gram matrix $W^T W$ of the transposed block Hankel matrix $W$ whose row j holds
+    $w_j, \dots, w_{j + rows - 1}$ (j < cols), without forming W: block (a, b) is
+    $\sum_{j < cols} w_{j+a} w_{j+b}^T$. The first block row comes from the lag products
+    of the whole record (one FFT correlation, O(m log m) per channel pair) minus the
+    samples past `cols`; every other block differs from the first row's by a sum of
+    rank-one end corrections (an exclusive cumulative sum down each block diagonal). Cost
+    O(q^2 m log m + rows^2 q^2) for q channels instead of O(m rows^2 q^2) for the product
+    (or the QR) of W itself. `order_index` (static) lists the rows/columns to return, in
+    that order (position a * q + c: block row a, channel c; default all in order)."""
+    m, q = w.shape
+    nfft = 1 << int(math.ceil(math.log2(m + rows)))
+    Wf = jnp.fft.rfft(w, n=nfft, axis=0)
+    # full[d, c, e] = sum_{j <= m-1-d} w[j, c] w[j+d, e]
+    full = jnp.fft.irfft(jnp.conj(Wf)[:, :, None] * Wf[:, None, :], n=nfft, axis=0)[:rows]
+    t = jnp.arange(rows)
+    d = jnp.arange(rows)
+    later = jnp.minimum(t[:, None] + d[None, :], m - 1)
+    head = w[t][:, None, :, None] * w[later][:, :, None, :]  # (t, d, q, q)
+    tail_idx = jnp.minimum(cols + t[:, None] + d[None, :], m - 1)
+    tail = w[cols + t][:, None, :, None] * w[tail_idx][:, :, None, :]
+    # First block row: drop the samples j >= cols (t <= rows - 2 - d of the tail).
+    keep = (t[:, None] + d[None, :] <= rows - 2)[:, :, None, None]
+    G0 = full - jnp.sum(jnp.where(keep, tail, 0.0), axis=0)
+    # Block (a, a + d) = G0[d] + sum_{t < a} (tail[t, d] - head[t, d]); pairs with
+    # a + d > rows - 1 are never read.
+    steps = jnp.where(keep, tail - head, 0.0)
+    cum = jnp.cumsum(steps, axis=0) - steps
+    diag = G0[None] + cum  # (a, d, q, q)
+    if order_index is None:
+        order_index = np.arange(rows * q)
+    return diag.reshape(-1)[_gram_gather(rows, q, tuple(order_index))]
+
+
+@lru_cache(maxsize=32)
+def _gram_gather(rows: int, q: int, order_index: tuple[int, ...]):
+    # Flat index into diag (a, d, q, q) of entry (I, J) of the Gram matrix, rows and columns
+    # taken in `order_index` (position a * q + c = block row a, channel c): block (a, b) is
+    # diag[a, b - a] for a <= b and its transpose diag[b, a - b].T below the diagonal.
+    idx = np.asarray(order_index)
+    a, c = idx // q, idx % q
+    A, B = a[:, None], a[None, :]
+    Ci, Cj = c[:, None], c[None, :]
+    upper = A <= B
+    lo, lag = np.minimum(A, B), np.abs(A - B)
+    c1, c2 = np.where(upper, Ci, Cj), np.where(upper, Cj, Ci)
+    return (((lo * rows + lag) * q + c1) * q + c2).astype(np.int32)
+
+
 def _projected_block(u, y, horizon: int):
+    """The block L32 of the LQ factorisation of the stacked block Hankel matrices
+    [U_f; U_p; Y_p; Y_f]. The lower triangle L is the transposed Cholesky factor of their
+    Gram matrix (`_hankel_gram` of [u, y] with 2i block rows, rows and columns permuted
+    into that order; L L^T = H^T H is what the QR of H gives too, up to column signs that
+    leave L32's left singular vectors and singular values unchanged). Noise-free data make
+    the Gram matrix singular (Y_p, Y_f lie in the span of the inputs and the state), so a
+    ridge of 1e-13 of its mean diagonal keeps the factorisation defined; that perturbs the
+    projection by the same relative amount."""
+    m, r = u.shape
+    p = y.shape[1]
+    i = horizon
+    q = r + p
+    cols = m - 2 * i + 1
+    blk = np.arange(2 * i)[:, None] * q
+    uf = (blk[i:] + np.arange(r)[None, :]).ravel()
+    up = (blk[:i] + np.arange(r)[None, :]).ravel()
+    yp = (blk[:i] + r + np.arange(p)[None, :]).ravel()
+    yf = (blk[i:] + r + np.arange(p)[None, :]).ravel()
+    perm = np.concatenate([uf, up, yp, yf])
+    G = _hankel_gram(jnp.concatenate([u, y], axis=1), 2 * i, cols, perm)
+    ridge = 1e-13 * jnp.trace(G) / G.shape[0]
+    L = _linalg.cholesky(G + ridge * jnp.eye(G.shape[0]))
+    a, b = i * r, i * (r + p)
+    return L[a + b :, a : a + b]
+
+
+def _projected_block_qr(u, y, horizon: int):
+    """L32 by a Householder QR of the stacked block Hankel matrices (the reference that
+    `_projected_block` reproduces; kept for tests)."""
     m, r = u.shape
     p = y.shape[1]
     i = horizon
@@ -429,11 +544,19 @@ class Subspace(AbstractIdentifier):
             )
         return tuple(q for q in _QUANTITIES if q in self.outputs)
 
-    def _horizon(self, order: int, p: int) -> int:
+    def _horizon(self, order: int, p: int, m: int | None = None, r: int = 1) -> int:
+        """Block rows i: `horizon` if given; else the least that holds the order,
+        2 ceil(N / p) + 2, raised towards `HORIZON_PER_ORDER` x N and capped where the
+        Hankel data matrix stops having `COLUMNS_PER_ROW` times more columns than rows
+        (m - 2i + 1 >= 6 x 2i(r + p)). Without `m`: the least."""
         if self.horizon is not None:
             return self.horizon
-        k = math.ceil(order / p)
-        return max(k + 1, 2 * k + 2)
+        least = 2 * math.ceil(order / p) + 2
+        if m is None:
+            return least
+        target = math.ceil(HORIZON_PER_ORDER * order)
+        cap = (m + 1) // (2 * COLUMNS_PER_ROW * (r + p) + 2)
+        return max(least, min(target, cap))
 
     def _check(self, data) -> TimeRecord:
         if not isinstance(data, TimeRecord):
@@ -470,7 +593,7 @@ class Subspace(AbstractIdentifier):
         p = y.shape[1]
         n = rec.n
         order = 2 * n if self.order is None else self.order
-        i = self._horizon(order, p)
+        i = self._horizon(order, p, m, r)
         if i * p < order + p:
             raise ValueError(
                 f"`horizon` = {i} block rows of {p} outputs cannot hold order {order}: "
@@ -498,7 +621,21 @@ class Subspace(AbstractIdentifier):
         # the QR and the SVD rank decision independent of units.
         us, ys, su, sy = _unit_rms(u, y)
 
-        A, Cs, s = _po_moesp(us, ys, i, order)
+        # The fast path (Gram matrix, O(m i q^2 log m)); noise-free data, where it would lose
+        # half the digits in weakly excited directions, are redone by QR at the least
+        # horizon that holds the order (exact data need no more; computed only then).
+        A, Cs, s = _po_moesp_gram(us, ys, i, order)
+        i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
+        A, Cs, support = _linalg.lazy_cond(
+            s[order] < _EXACT_GAP * s[0],
+            partial(_exact_refit, horizon=i_exact, order=order),
+            partial(_keep_gram, horizon=i_exact, order=order),
+            us,
+            ys,
+            A,
+            Cs,
+            s,
+        )
         Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
         ls = _lstsq.solve(Z, Yv)
         theta = ls.P[:, 0]
@@ -555,7 +692,7 @@ class Subspace(AbstractIdentifier):
         n_samples = jnp.asarray(m)
         finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(y))
         ok_poles = jnp.all(jnp.isfinite(lam))
-        supported = s[order - 1] > 1e-12 * s[0]
+        supported = support > 1e-12
         result = RESULTS.where(
             finite,
             RESULTS.where(

@@ -197,7 +197,7 @@ def stabilisation_diagram(
     quantities = ident._outputs(rec)
     y = jnp.concatenate([getattr(rec, q) for q in quantities], axis=1)
     p = y.shape[1]
-    i = ident._horizon(max(orders), p)
+    i = ident._horizon(max(orders), p, rec.m, rec.f.shape[1])
     if i * p < max(orders) + p:
         raise ValueError(
             f"`horizon` = {i} block rows of {p} outputs cannot hold order {max(orders)}: use "
