@@ -5,10 +5,13 @@ nfoursid, SIPPY N4SID / MOESP and pyOMA2 SSI, and on a real earthquake record.
 modal damping 2-7 % plus a grounded dashpot at DOF 1: non-proportional), one white random
 force held over each sample (ZOH) at the tip, accelerations at all 8 DOFs, 4800 samples
 at dt = 0.5 s, a new force record per seed, output noise 0, 1 and 5 % of each channel's
-RMS (white, independent per seed). Every tool is given the true order 16 and its own
-horizon / block-row setting, **tuned** per noise level: the setting of the tool's grid
-(`GRIDS`, printed in the output) with the smallest median worst frequency error on the
-first `TUNE` seeds; then all seeds are run with it.
+RMS (white, independent per seed). Every tool is given the true order 16. jaxvib runs at
+its default, data-adaptive horizon (untuned; `horizon_sweep` prints the errors against the
+horizon that the default rule was chosen from); every peer's horizon / block-row setting is
+**tuned** per noise level: the setting of the tool's grid (`GRIDS`, printed in the output)
+with the smallest median worst frequency error on the first `TUNE` seeds; then all seeds
+are run with it. `--peers=NAME,NAME` runs only those peers (`--no-painter`: skip the
+Painter Street part).
 
 Per record: for each of the 8 true modes the identified pole (Im > 0) nearest in
 |lambda|; the worst relative error of |lambda| over the 8 modes, the worst **absolute**
@@ -67,9 +70,10 @@ TUNE = 2
 PEER_SCRIPT = HERE / "_subspace_peers.py"
 PEER_PACKAGES = ("mdof>=0.0.23", "nfoursid>=1.0", "sippy_unipi>=1.0", "pyOMA_2>=1.4")
 
-# Settings tried per tool (the true order 16 is always given).
+# Settings tried per tool (the true order 16 is always given). jaxvib runs at its default
+# (data-adaptive) horizon, untuned: 40 block rows for these records.
 GRIDS = {
-    "jaxvib Subspace": [{"horizon": h} for h in (6, 10, 15, 20, 30, 40)],
+    "jaxvib Subspace": [{}],
     "mdof SRIM": [{"horizon": h} for h in (10, 20, 40)],
     "mdof OKID-ERA": [{"markov": m, "horizon": m // 2} for m in (60, 120)],
     "nfoursid": [{"block_rows": h} for h in (5, 10, 20)],
@@ -78,6 +82,8 @@ GRIDS = {
     "pyOMA2 SSI-IOcov": [{"br": h} for h in (10, 20, 40, 60)],
 }
 PEERS = [k for k in GRIDS if not k.startswith("jaxvib")]
+# Horizons of the sweep behind Subspace's default horizon (`horizon_sweep`).
+SWEEP = (6, 10, 15, 20, 30, 40, 60)
 
 
 def chain8():
@@ -197,7 +203,12 @@ def _fmt(x):
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
 
 
-def comparison(seeds: int, py, venv_note: str, levels=LEVELS) -> tuple[str, dict]:
+def comparison(
+    seeds: int, py, venv_note: str, levels=LEVELS, peers=None
+) -> tuple[str, dict]:
+    """The table (Markdown) and the per-level results; `peers` (default all of `PEERS`)
+    restricts the peers run."""
+    peer_names = PEERS if peers is None else [n for n in PEERS if n in peers]
     model = chain8()
     w0, z0 = _truth(model)
     clean = records(model, seeds)
@@ -222,8 +233,9 @@ def comparison(seeds: int, py, venv_note: str, levels=LEVELS) -> tuple[str, dict
                 best = (med, setting, fit, compile_s)
         _, setting, fit, compile_s = best
         lams, wall, cpu = _time_jaxvib(fit, recs)
+        default_h = jv.Subspace(order=ORDER)._horizon(ORDER, 8, M_SAMPLES, 1)
         res["jaxvib Subspace"] = dict(
-            setting=setting,
+            setting=setting or {"horizon": f"default ({default_h})"},
             err=[errors(lam, w0, z0) for lam in lams],
             wall=wall,
             cpu=cpu,
@@ -234,14 +246,14 @@ def comparison(seeds: int, py, venv_note: str, levels=LEVELS) -> tuple[str, dict
         u = np.stack([np.asarray(r.f) for r in recs])
         y = np.stack([np.asarray(r.a) for r in recs])
         if py is None:
-            for name in PEERS:
+            for name in peer_names:
                 res[name] = dict(setting=None, err=[], wall=[], cpu=[], error=venv_note)
         else:
-            configs = [dict(tool=n, setting=s) for n in PEERS for s in GRIDS[n]]
+            configs = [dict(tool=n, setting=s) for n in peer_names for s in GRIDS[n]]
             out, fail = run_peers(py, u[:TUNE], y[:TUNE], DT, ORDER, configs)
             errs = json.loads(str(out["errors"])) if out else {}
             chosen = []
-            for name in PEERS:
+            for name in peer_names:
                 cands = [(c, cfg) for c, cfg in enumerate(configs) if cfg["tool"] == name]
                 scored = []
                 for c, cfg in cands:
@@ -306,6 +318,34 @@ def comparison(seeds: int, py, venv_note: str, levels=LEVELS) -> tuple[str, dict
     return "\n".join(head + rows), summary
 
 
+def horizon_sweep(seeds: int, levels=(0.01, 0.05), horizons=SWEEP) -> str:
+    """Median worst errors and CPU time of jaxvib Subspace against its horizon (the data
+    behind the default horizon), on the first `seeds` records of the comparison."""
+    model = chain8()
+    w0, z0 = _truth(model)
+    clean = records(model, seeds)
+    default = jv.Subspace(order=ORDER)._horizon(ORDER, 8, M_SAMPLES, 1)
+    rows = [
+        "| noise | horizon | median worst rel. freq. error | median worst abs. damping error "
+        "| ms CPU per record |",
+        "|---|---|---|---|---|",
+    ]
+    for level in levels:
+        noise = jv.GaussianNoise(relative=level, on=("a",))
+        recs = [noise(r, key=jax.random.key(1000 + s)) for s, r in enumerate(clean)]
+        for h in horizons:
+            fit = _jaxvib_fit({"horizon": h})
+            jax.block_until_ready(fit(recs[0]))
+            lams, _, cpu = _time_jaxvib(fit, recs)
+            e = np.asarray([errors(lam, w0, z0) for lam in lams], dtype=float)
+            mark = " (default)" if h == default else ""
+            rows.append(
+                f"| {level:.0%} | {h}{mark} | {_fmt(np.median(e[:, 0]))} | "
+                f"{_fmt(np.median(e[:, 1]))} | {np.median(cpu) * 1e3:.0f} |"
+            )
+    return "\n".join(rows)
+
+
 def verdict(summary) -> str:
     """The issue's goal, case by case: at least the best peer's accuracy (frequency and
     damping medians) at 1/5 of the most accurate peer's CPU time."""
@@ -313,6 +353,9 @@ def verdict(summary) -> str:
     for level, res in summary.items():
         jx = res["jaxvib Subspace"].get("median")
         peers = {k: v["median"] for k, v in res.items() if "median" in v and k in PEERS}
+        if not peers:
+            lines.append(f"- {level:.0%}: no peer result.")
+            continue
         if jx is None or not peers:
             lines.append(f"- {level:.0%}: no comparison (jaxvib or every peer failed).")
             continue
@@ -502,11 +545,14 @@ def painter_street(py, quick: bool) -> str:
     return "\n".join(lines)
 
 
-def main(quick: bool = False) -> str:
+def main(quick: bool = False, peers=None, painter: bool = True) -> str:
+    """The Markdown section; `peers` (names of `PEERS`, default all) restricts the peers,
+    `painter=False` skips the Painter Street part."""
     seeds = 4 if quick else 20
     py, venv_note = peer_python()
     load0 = os.getloadavg()
-    table, summary = comparison(seeds, py, venv_note)
+    sweep = horizon_sweep(2 if quick else 6)
+    table, summary = comparison(seeds, py, venv_note, peers=peers)
     load1 = os.getloadavg()
     out = [
         "## Subspace identification (issue 13): jaxvib Subspace vs mdof, nfoursid, SIPPY, pyOMA2",
@@ -527,12 +573,22 @@ def main(quick: bool = False) -> str:
         "",
         verdict(summary),
         "",
-        "### Painter Street Overpass, Ferndale 2015 (real record, no ground truth)",
+        f"Horizon sweep behind the default horizon ({2 if quick else 6} seeds, the first "
+        "records above; jaxvib only):",
         "",
-        painter_street(py, quick),
+        sweep,
     ]
+    if painter:
+        out += [
+            "",
+            "### Painter Street Overpass, Ferndale 2015 (real record, no ground truth)",
+            "",
+            painter_street(py, quick),
+        ]
     return "\n".join(out)
 
 
 if __name__ == "__main__":
-    print(main(quick="--quick" in sys.argv))
+    # --peers=mdof SRIM,pyOMA2 SSI-IOcov runs only those peers; --no-painter skips it.
+    chosen = next((a.split("=", 1)[1].split(",") for a in sys.argv if a.startswith("--peers=")), None)
+    print(main(quick="--quick" in sys.argv, peers=chosen, painter="--no-painter" not in sys.argv))

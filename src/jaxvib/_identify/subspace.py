@@ -205,6 +205,22 @@ def _keep_gram(us, ys, A, C, s, horizon: int, order: int):
     return A, C, s[order - 1] / s[0]
 
 
+def _fast_length(n: int) -> int:
+    """The least 2^a 3^b 5^c >= n (an FFT length without large prime factors)."""
+    best = 1 << int(math.ceil(math.log2(n)))
+    p5 = 1
+    while p5 < best:
+        p3 = p5
+        while p3 < best:
+            k = p3
+            while k < n:
+                k *= 2
+            best = min(best, k)
+            p3 *= 3
+        p5 *= 5
+    return best
+
+
 def _hankel_gram(w, rows: int, cols: int, order_index=None):
     r"""Gram matrix $W^T W$ of the transposed block Hankel matrix $W$ whose row j holds
     $w_j, \dots, w_{j + rows - 1}$ (j < cols), without forming W: block (a, b) is
@@ -216,7 +232,7 @@ def _hankel_gram(w, rows: int, cols: int, order_index=None):
     (or the QR) of W itself. `order_index` (static) lists the rows/columns to return, in
     that order (position a * q + c: block row a, channel c; default all in order)."""
     m, q = w.shape
-    nfft = 1 << int(math.ceil(math.log2(m + rows)))
+    nfft = _fast_length(m + rows)
     Wf = jnp.fft.rfft(w, n=nfft, axis=0)
     # full[d, c, e] = sum_{j <= m-1-d} w[j, c] w[j+d, e]
     full = jnp.fft.irfft(jnp.conj(Wf)[:, :, None] * Wf[:, None, :], n=nfft, axis=0)[:rows]
@@ -232,7 +248,8 @@ def _hankel_gram(w, rows: int, cols: int, order_index=None):
     # Block (a, a + d) = G0[d] + sum_{t < a} (tail[t, d] - head[t, d]); pairs with
     # a + d > rows - 1 are never read.
     steps = jnp.where(keep, tail - head, 0.0)
-    cum = jnp.cumsum(steps, axis=0) - steps
+    # Exclusive cumulative sum over t (a scan: XLA's CPU cumsum is quadratic in length).
+    _, cum = jax.lax.scan(lambda c, x: (c + x, c), jnp.zeros_like(steps[0]), steps)
     diag = G0[None] + cum  # (a, d, q, q)
     if order_index is None:
         order_index = np.arange(rows * q)
@@ -398,18 +415,30 @@ class Subspace(AbstractIdentifier):
     physical second-order form when every DOF is sensed.
 
     **Method.** The future outputs are projected on the past inputs and outputs with the
-    future inputs removed (PO-MOESP, Verhaegen 1994: one QR of the stacked block Hankel
-    matrices $[U_f; U_p; Y_p; Y_f]$, then an SVD of the small block $L_{32}$); $C$ and $A$
-    follow from the extended observability matrix (first block row; shift invariance by
-    least squares), then $B$, $D$ and the initial state from one linear least-squares fit of
-    the simulated output to the whole record. Why this member of the family: the past
-    inputs and outputs are instrumental variables, so the estimate is consistent under
-    output noise of any colour (N4SID's oblique projection needs the same QR; plain MOESP
-    and OKID-ERA are biased by coloured noise, OKID also needs a long ARX fit first), and
-    the final output-error fit of $(B, D, g_0)$ makes the input matrices the least-squares
-    ones for the identified poles. Cost: one Householder QR of an
-    $(m - 2i + 1) \times 2i(r + p)$ matrix, an SVD of $ip \times i(r + p)$, and a regression
-    with $(N + Nr + pr)$ unknowns; no iteration.
+    future inputs removed (PO-MOESP, Verhaegen 1994: the lower triangle $L$ of the LQ
+    factorisation of the stacked block Hankel matrices $[U_f; U_p; Y_p; Y_f]$, then the
+    left singular vectors of its block $L_{32}$); $C$ and $A$ follow from the extended
+    observability matrix (first block row; shift invariance by least squares), then $B$,
+    $D$ and the initial state from one linear least-squares fit of the simulated output to
+    the whole record. Why this member of the family: the past inputs and outputs are
+    instrumental variables, so the estimate is consistent under output noise of any colour
+    (N4SID's oblique projection needs the same factorisation; plain MOESP and OKID-ERA are
+    biased by coloured noise, OKID also needs a long ARX fit first), and the final
+    output-error fit of $(B, D, g_0)$ makes the input matrices the least-squares ones for
+    the identified poles.
+
+    **Cost.** $L$ is the Cholesky factor of the Gram matrix of the Hankel data, and that
+    Gram matrix is built without forming the data matrix: lag products of the whole record
+    by FFT plus end corrections, $O(q^2 m \log m + i^2 q^2)$ for $q = r + p$ channels
+    (instead of the $O(m i^2 q^2)$ QR of an $(m - 2i + 1) \times 2i q$ matrix); then a
+    Cholesky of $2iq \times 2iq$, a symmetric eigen-decomposition of $L_{32} L_{32}^T$
+    ($ip \times ip$) and the regression with $(N + Nr + pr)$ unknowns; no iteration. This
+    squares the conditioning, which costs nothing under noise (the statistical error is
+    larger by orders of magnitude) but would lose about half the digits of weakly excited
+    modes on noise-free data: when $s_{N+1} / s_1 < 10^{-7}$ (noise-free to about that
+    level) the realisation is recomputed by Householder QR of the Hankel data at the least
+    horizon that holds the order (2 ceil(N / p) + 2, or the given `horizon`), which is exact
+    to rounding there (only those records pay for it, also under `vmap`).
 
     **Continuous time.** Zero-order hold assumed (inputs constant between samples, as a
     DAC or `ZeroOrderHold()` gives; then the realisation is exact):
@@ -432,8 +461,16 @@ class Subspace(AbstractIdentifier):
     - `order`: the state dimension N (2 per mode). Default 2 x (number of sensed DOFs),
       the complete model when every DOF is sensed; read `stats["singular_values"]` or a
       stabilisation diagram to choose it otherwise.
-    - `horizon`: block rows i of the Hankel matrices (default: enough rows for the order,
-      at least ceil(N / p) + 1, and 2 ceil(N / p) + 2).
+    - `horizon`: block rows i of the Hankel matrices. Default (data-adaptive):
+      $i = \max(2\lceil N/p \rceil + 2,\ \min(\lceil 2.5 N \rceil,\
+      \lfloor (m + 1) / (12 (r + p) + 2) \rfloor))$: 2.5 block rows per state, capped where
+      the Hankel data matrix would have fewer than 6 columns per row ($m - 2i + 1 \ge
+      6 \cdot 2i(r + p)$), never below the least that holds the order. Longer horizons
+      average more noise: on the 8-DOF benchmark chain (order 16, 8 outputs, 4800 samples,
+      default 40) the median worst frequency and damping errors at 1 and 5 % noise fall
+      1.7-9x from the least horizon (6) to 40 and change little at 60 (damping 10 % lower,
+      frequency up to 10 % higher; benchmarks/bench_subspace.py, horizon sweep); exact
+      data are exact at any horizon.
     - `physical`: `None` (default) gives the physical `StateSpaceModel` when possible and
       the `RealisationModel` otherwise; `True` requires it (error if impossible);
       `False` always gives the `RealisationModel`.
@@ -454,7 +491,9 @@ class Subspace(AbstractIdentifier):
     part + 1j std of the imaginary part, order of `eigenvalues()` of the realisation),
     `frequency_std` and `damping_std` (one per mode, the order of `stats`).
 
-    **stats:** `singular_values` (of L32: the order shows as a gap), `residual_norm`
+    **stats:** `singular_values` (of L32 at the horizon used: the order shows as a gap;
+    from the Gram path, so values below about 1e-8 of the largest are round-off),
+    `residual_norm`
     (relative output error of the identified model simulated from the measured inputs),
     `n_samples`, `order`, `frequencies` (rad/s, one per mode) and `damping_ratios`,
     `mode_shapes` (p x N complex, displacement shapes at the sensors, largest entry 1),
