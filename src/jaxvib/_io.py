@@ -10,7 +10,7 @@ import zlib
 
 import numpy as np
 
-from ._record import TimeRecord
+from ._record import RecordInfo, TimeRecord
 
 _QUANTITIES = ("x", "v", "a", "f")
 _FORCE_AT = re.compile(r"^f(\d+)@(\d+)$")
@@ -56,7 +56,7 @@ def _real(path, name, val) -> np.ndarray:
     return arr.astype(np.float64)
 
 
-def _build(path, fields: dict, require) -> TimeRecord:
+def _build(path, fields: dict, require, info: RecordInfo | None = None) -> TimeRecord:
     missing = [q for q in ("t", *require) if fields.get(q) is None]
     if missing:
         _fail(path, f"missing field(s) {', '.join(missing)} (need t, {', '.join(require)}).")
@@ -93,7 +93,7 @@ def _build(path, fields: dict, require) -> TimeRecord:
             f"t[{j}] = {t[j]!r}).",
         )
     try:
-        return TimeRecord(**{k: fields.get(k) for k in ("t", *_QUANTITIES, "B")})
+        return TimeRecord(**{k: fields.get(k) for k in ("t", *_QUANTITIES, "B")}, info=info)
     except (ValueError, TypeError) as e:
         _fail(path, str(e))
 
@@ -136,10 +136,91 @@ def _load_npz(path, require):
                         f"array `{k}` cannot be read ({type(e).__name__}: {e}); the file is "
                         "truncated or damaged.",
                     )
+    if "inputs" in fields or "outputs" in fields:
+        return _input_output_layout(path, fields)
     unknown = sorted(set(fields) - {"t", "B", *_QUANTITIES})
     if unknown:
-        _fail(path, f"unknown array(s) {', '.join(unknown)}; expected t, x, v, a, f, B.")
-    return fields
+        _fail(
+            path,
+            f"unknown array(s) {', '.join(unknown)}; expected t, x, v, a, f, B (or t, "
+            "inputs, outputs for a record of measured inputs and responses).",
+        )
+    return fields, None
+
+
+_IO_KEYS = ("t", "inputs", "outputs", "input_channels", "output_channels")
+
+
+def _input_output_layout(path, fields):
+    """`inputs` (m, r) -> `f`, `outputs` (m, p) -> `a`, with the channel labels in the
+    record's info (see `load_record`)."""
+    for have, lack in (("inputs", "outputs"), ("outputs", "inputs")):
+        if have in fields and lack not in fields:
+            _fail(
+                path,
+                f"has `{have}` but no `{lack}`: a record of measured inputs and responses "
+                "needs both (m, channels) arrays.",
+            )
+    mixed = sorted(set(fields) & {"x", "v", "a", "f", "B"})
+    if mixed:
+        _fail(
+            path,
+            f"mixes `inputs`/`outputs` with {', '.join(mixed)}; use one layout: t, inputs, "
+            "outputs (measured inputs and acceleration responses) or t, x, v, a, f, B.",
+        )
+    unknown = sorted(set(fields) - set(_IO_KEYS))
+    if unknown:
+        _fail(path, f"unknown array(s) {', '.join(unknown)}; expected {', '.join(_IO_KEYS)}.")
+    if "t" not in fields:
+        _fail(path, "missing field t (the sample times, s).")
+    t = np.asarray(fields["t"])
+    out = {"t": t}
+    labels = {}
+    for key, q in (("inputs", "f"), ("outputs", "a")):
+        arr = _real(path, key, fields[key])
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        if arr.ndim != 2 or arr.shape[1] == 0:
+            _fail(path, f"`{key}` must be a (samples, channels) array, got shape {arr.shape}.")
+        if t.ndim == 1 and arr.shape[0] != t.shape[0]:
+            _fail(
+                path,
+                f"`{key}` has {arr.shape[0]} samples but `t` has {t.shape[0]}: one row per "
+                "time.",
+            )
+        bad = np.argwhere(~np.isfinite(arr))
+        if bad.size:
+            _fail(path, f"`{key}` contains NaN or inf (first at sample {int(bad[0][0]) + 1}).")
+        out[q] = arr
+        name = key[:-1] + "_channels"
+        if name in fields:
+            ch = np.asarray(fields[name]).ravel()
+            if ch.shape[0] != arr.shape[1]:
+                _fail(
+                    path,
+                    f"`{name}` has {ch.shape[0]} label(s) but `{key}` has {arr.shape[1]} "
+                    "channel(s).",
+                )
+            labels[q] = tuple(f"chan {c}" for c in ch.tolist())
+        else:
+            labels[q] = tuple(f"{key} {j + 1}" for j in range(arr.shape[1]))
+    # TimeRecord needs a B (n x r) with inputs: a placeholder here (the inputs drive no DOF
+    # as forces): the identity when r = p (TimeRecord's own default), zeros otherwise.
+    r, p = out["f"].shape[1], out["a"].shape[1]
+    out["B"] = np.eye(p) if r == p else np.zeros((p, r))
+    none = "(none given; values kept as in the file)"
+    info = RecordInfo(
+        units=(("a", "as in the file"), ("f", "as in the file")),
+        file_units=(("a", none), ("f", none)),
+        dofs=labels["a"],
+        forces=labels["f"],
+        unmapped=(
+            "`inputs` read as measured input channels in `f` (e.g. support accelerations: "
+            "not forces; `B` is a placeholder), `outputs` as acceleration responses in `a`.",
+        ),
+        source=f"{os.fspath(path)} (.npz, inputs/outputs layout)",
+    )
+    return out, info
 
 
 def _decode(path) -> str:
@@ -242,10 +323,25 @@ def _load_csv(path, require):
     return fields
 
 
-def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
+_DEFAULT_REQUIRE = ("x", "v", "a", "f")
+
+
+def load_record(path, *, require=_DEFAULT_REQUIRE) -> TimeRecord:
     r"""Read a measured [`jaxvib.TimeRecord`][] from a file, chosen by its extension.
 
     - `.npz`: arrays `t` (m,), `x`, `v`, `a` (m, n), `f` (m, r) and optional `B` (n, r).
+      Or the layout of measured inputs and responses (strong-motion records, e.g. the
+      Painter Street Overpass file in shared/data): `t`, `inputs` (m, r), `outputs`
+      (m, p), optional `input_channels` (r,) and `output_channels` (p,) labels. The inputs
+      are read into `f` as measured input channels, the outputs into `a` as acceleration
+      responses (p channels), and the default `require` becomes `("a", "f")`. On an
+      earthquake record the inputs are support (base) accelerations, not forces: `B` is
+      only a placeholder (the identity when r = p, zeros otherwise; `TimeRecord` needs
+      one), and an identifier that accepts any measured input (`Subspace`)
+      then gives the model from the measured support motion to the response (the modes
+      of the structure with its supports moving as measured, relative to that excitation);
+      identifiers that need force locations do not apply. No units are converted (the
+      layout states none; `record.info` says so and holds the channel labels).
     - `.csv`: a header row, then one row per sample. Columns `t`, `x1..xn`, `v1..vn`,
       `a1..an` (1-based DOF numbers) and `f1..fr`; B is the identity (r = n), or name the
       driven DOF of each force as `f1@8, f2@3, ...` (unit forces, B = columns of I).
@@ -270,7 +366,7 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
     **Arguments:** `path`; `require`: quantities that must be present.
 
     Raises `RecordFileError` (a `ValueError`) naming the file and the problem: missing
-    fields, NaN or inf, complex or text data, unequal lengths, non-increasing times, and
+    fields (or `inputs` without `outputs`, or the two layouts mixed), NaN or inf, complex or text data, unequal lengths, non-increasing times, and
     damaged files (truncated or empty archives, directories, binary data). CSV text may
     start with a UTF-8 byte-order mark; comments may be UTF-8 or Latin-1.
     """
@@ -279,8 +375,11 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
         _fail(path, "no such file.")
     if os.path.isdir(path):
         _fail(path, "is a directory, not a record file.")
+    info = None
     if ext == ".npz":
-        fields = _load_npz(path, require)
+        fields, info = _load_npz(path, require)
+        if info is not None and tuple(require) == _DEFAULT_REQUIRE:
+            require = ("a", "f")  # the inputs/outputs layout has exactly these
     elif ext == ".csv":
         fields = _load_csv(path, require)
     else:
@@ -290,7 +389,7 @@ def load_record(path, *, require=("x", "v", "a", "f")) -> TimeRecord:
         if rec is None:
             _fail(path, f"unknown extension {ext!r}; use one of {', '.join(_EXTENSIONS)}.")
         return rec
-    return _build(path, fields, require)
+    return _build(path, fields, require, info)
 
 
 def save_record(path, record: TimeRecord) -> None:
