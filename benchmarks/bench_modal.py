@@ -26,8 +26,10 @@ import time
 import numpy as np
 
 DT, M_SAMPLES, ORDER = 0.25, 1200, 16
-MDOF_HORIZONS = (50, 100, 150, 300)
-SCIPY_TRIALS = 2
+# 300 was tied with 150 at 1 % in earlier runs (5.4e-2 both) at several times the cost.
+MDOF_HORIZONS = (50, 100, 150)
+MDOF_TUNE = 3  # 1 % trials the horizon is tuned on
+SCIPY_TRIALS = 1
 
 
 def _match(est_w, est_z, true_w, true_z):
@@ -103,7 +105,7 @@ def _baseline(path):
     true_w, true_z = d["true_w"], d["true_z"]
     keys = sorted(k for k in d.files if k.startswith("X_"))
     # Tune mdof's Hankel size on the first 1 % trials (worst-frequency error, median).
-    tune = [k for k in keys if k.startswith("X_010_")][:5]
+    tune = [k for k in keys if k.startswith("X_010_")][:MDOF_TUNE]
     score = {}
     for h in MDOF_HORIZONS:
         errs = []
@@ -116,18 +118,15 @@ def _baseline(path):
     for key in keys:
         X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
         if int(key.split("_")[2]) < SCIPY_TRIALS:
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             a, w, nfev = _scipy_fit(t, X, a0, w0)
-            ts = time.perf_counter() - t0  # one run: LM fits take seconds
+            ts = time.process_time() - t0  # one run: LM fits take seconds
             out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
-        _mdof_era(X, horizon)  # warm-up (imports, caches)
-        tm = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            a, w = _mdof_era(X, horizon)
-            tm.append(time.perf_counter() - t0)
-        tm = min(tm)
-        out["mdof"].append([key, a.tolist(), w.tolist(), tm])
+        # One timed run per record (warmed up by the tuning above), process CPU seconds;
+        # the median over the 20 records of a level is the figure.
+        t0 = time.process_time()
+        a, w = _mdof_era(X, horizon)
+        out["mdof"].append([key, a.tolist(), w.tolist(), time.process_time() - t0])
     print(json.dumps(out))
 
 
@@ -193,25 +192,20 @@ def main(quick: bool = False) -> str:
             xs, a0s, w0s = (jnp.repeat(v, 4, 0) for v in (xs, a0s, w0s))
         nb = xs.shape[0]
 
-        def best(fn, *args):
-            fn(*args)
-            out = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                fn(*args)
-                out.append(time.perf_counter() - t0)
-            return min(out)
+        def cpu(fn, *args):
+            # Process CPU seconds of one warm run (the machine is shared: wall clock
+            # measures the other jobs too).
+            t0 = time.process_time()
+            jax.block_until_ready(fn(*args))
+            return time.process_time() - t0
 
-        def sequential(xs, a0s, w0s):
-            for i in range(xs.shape[0]):
-                jax.block_until_ready(fit_one(xs[i], a0s[i], w0s[i]))
-
-        def batched(xs, a0s, w0s):
-            jax.block_until_ready(fit_batch(xs, a0s, w0s))
-
-        res["t_one"] = best(sequential, xs, a0s, w0s) / nb
-        res["t_batch"] = best(batched, xs, a0s, w0s) / nb
-        res["t_era"] = best(lambda x: jax.block_until_ready(era_one(x)), xs[0])
+        # One run per trial (warm: compiled above), median over trials.
+        res["t_one"] = float(
+            np.median([cpu(fit_one, xs[i], a0s[i], w0s[i]) for i in range(xs.shape[0])])
+        )
+        cpu(fit_batch, xs, a0s, w0s)  # compile for this batch size
+        res["t_batch"] = cpu(fit_batch, xs, a0s, w0s) / nb
+        res["t_era"] = float(np.median([cpu(era_one, xs[i]) for i in range(min(nb, 5))]))
         rows[lvl] = res
         for i in range(Xs.shape[0]):
             tag = f"{int(lvl * 1000):03d}_{i:02d}"
@@ -253,11 +247,13 @@ def main(quick: bool = False) -> str:
     ]
     timing = [
         "",
-        "Time per fit (s, warm; numpy baselines single-threaded) and ratios (baseline / jaxvib):",
+        "Time per fit (process CPU seconds, warm, median over trials; numpy baselines "
+        "single-threaded) and ratios (baseline / jaxvib):",
         "",
         "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib ERA + GN | mdof ERA / (ERA + GN) | jaxvib GN iterations (median, max) | scipy LM nfev |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    goal = []
     for lvl in noises:
         r = rows[lvl]
         sc = per_level(base["scipy"], lvl)
@@ -282,6 +278,17 @@ def main(quick: bool = False) -> str:
         t_sc = float(np.mean([e[3] for e in sc]))
         t_md = float(np.median([e[3] for e in md]))
         nfev = int(np.median([e[4] for e in sc]))
+        gf, gz = (float(np.median([e[j] for e in r["fit"]])) for j in (0, 1))
+        mf, mz = (float(np.median([e[j] for e in md_err])) for j in (0, 1))
+        goal.append(
+            f"- {lvl:.0%}: `fit_damped_modes` frequency {gf:.1e} vs mdof ERA {mf:.1e} "
+            f"({'met' if gf <= mf else 'NOT met'}), damping {gz:.1e} vs {mz:.1e} "
+            f"({'met' if gz <= mz else 'NOT met'}); time: the fit alone "
+            f"{r['t_one'] / t_md:.2f}x mdof ERA's, jaxvib ERA start + fit "
+            f"{(r['t_era'] + r['t_one']) / t_md:.2f}x (goal <= 0.2x: "
+            f"{'met' if r['t_one'] / t_md <= 0.2 else 'NOT met'} for the fit alone, "
+            f"{'met' if (r['t_era'] + r['t_one']) / t_md <= 0.2 else 'NOT met'} with the start)."
+        )
         timing.append(
             f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
             f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | "
@@ -301,7 +308,14 @@ def main(quick: bool = False) -> str:
         "stop); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
         "mdof's ERA alone.",
     ]
-    return "\n".join(lines + timing + notes) + "\n"
+    goal = [
+        "",
+        "Goal (issue 13: the modal fit at least as accurate as mdof's ERA at a fifth of its "
+        "time; medians, CPU seconds):",
+        "",
+        *goal,
+    ]
+    return "\n".join(lines + timing + goal + notes) + "\n"
 
 
 if __name__ == "__main__":
