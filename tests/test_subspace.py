@@ -186,3 +186,29 @@ def test_standard_errors_cover_a_small_monte_carlo():
     # Noise-free data: standard errors at round-off level.
     exact = jv.identify(random_force_record(tip_chain(), m=800), ident)
     assert float(np.max(exact.uncertainty.frequency_std / exact.stats["frequencies"])) < 1e-9
+
+
+def test_gram_projection_matches_qr_and_default_horizon():
+    from jaxvib._identify import subspace as S
+
+    model = jv.systems.spring_mass_chain(2, m=1.0, k=100.0, c=0.5, B=np.eye(2)[:, 1:])
+    rec = jv.GaussianNoise(relative=0.01, on=("a",))(
+        random_force_record(model, m=400), key=jax.random.key(3)
+    )
+    us, ys, _, _ = S._unit_rms(rec.f, rec.a)
+    w = jnp.concatenate([us, ys], axis=1)
+    i, cols = 7, 400 - 14 + 1
+    X = S._block_rows(w, 0, 2 * i, cols)
+    G = S._hankel_gram(w, 2 * i, cols)
+    assert float(jnp.max(jnp.abs(G - X.T @ X)) / jnp.max(jnp.abs(X.T @ X))) < 1e-13
+    # The Cholesky path gives L32's singular values as the Householder QR does.
+    s_gram = np.linalg.svd(np.asarray(S._projected_block(us, ys, i)), compute_uv=False)
+    s_qr = np.linalg.svd(np.asarray(S._projected_block_qr(us, ys, i)), compute_uv=False)
+    np.testing.assert_allclose(s_gram[:8], s_qr[:8], rtol=1e-9)
+    # Default horizon: 2.5 x order, capped at 6 columns per row of the Hankel data, never
+    # below the least that holds the order.
+    sub = jv.Subspace()
+    assert sub._horizon(16, 8, 4800, 1) == 40
+    assert sub._horizon(16, 8, 1500, 1) == 13
+    assert sub._horizon(16, 8, 300, 1) == 6
+    assert jv.Subspace(horizon=9)._horizon(16, 8, 4800, 1) == 9
