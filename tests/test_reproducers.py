@@ -812,3 +812,72 @@ def test_undriven_decoupled_dof_with_absolute_noise_is_not_successful(symmetric)
     ok = jv.identify(jv.GaussianNoise(absolute=1e-6)(rec3, key=jax.random.key(0)), ident)
     assert ok.result == jv.RESULTS.successful
     assert np.max(np.abs(np.asarray(ok.model.M) - M)) < 1e-3 * np.max(M)
+
+
+# The same decoupled undriven DOF with its mass known (or in state space): its equation is
+# no longer homogeneous (known inertia, or its acceleration, on the right-hand side), so
+# the fitted row is not zero but noise fitted to noise (K[3,3] -0.03, true 1.5) while every
+# regressor direction is determined by the other equations. The per-equation residual
+# (about 1: nothing of DOF 3's equation is explained) makes it poorly_determined on every
+# least-squares path; the driven controls stay successful and accurate.
+def _undriven_third_dof(coupled: bool, seed: int = 0):
+    import jax
+    import jax.numpy as jnp
+
+    M = np.diag([1.0, 2, 1.5])
+    K = np.array([[3.0, -1, 0], [-1, 2, -1 if coupled else 0], [0, -1 if coupled else 0, 1.5]])
+    m = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, :2])
+    exc = jv.Multisine(jnp.array([[1.0, 0.5, 0.2], [0.3, 1.0, 0.4]]), jnp.array([0.3, 0.9, 1.7]))
+    rec = jv.simulate(m, exc, jnp.linspace(0, 60, 601))
+    return m, jv.GaussianNoise(absolute=1e-6)(rec, key=jax.random.key(seed))
+
+
+_UNDRIVEN_IDENTIFIERS = {
+    "symmetric_known_mass": lambda M: jv.ConfigurationSpace(symmetric=True, known_mass=M),
+    "symmetric_known_mass_estimated": lambda M: jv.ConfigurationSpace(
+        symmetric=True, known_mass=M, noise=jv.EstimatedNoise()
+    ),
+    "known_mass": lambda M: jv.ConfigurationSpace(known_mass=M),
+    "state_space": lambda M: jv.StateSpace(),
+}
+
+
+@pytest.mark.parametrize("which", list(_UNDRIVEN_IDENTIFIERS))
+def test_undriven_decoupled_dof_with_known_mass_is_not_successful(which):
+    m, noisy = _undriven_third_dof(coupled=False)
+    ident = _UNDRIVEN_IDENTIFIERS[which](m.M)
+    sol = jv.identify(noisy, ident, throw=False)
+    assert sol.result == jv.RESULTS.poorly_determined
+    eq = np.asarray(sol.stats["equation_residual"])
+    assert eq.shape == (3,)
+    assert eq[2] > 0.95 and np.all(eq[:2] < 1e-3), eq  # nothing / everything explained
+    with pytest.raises(
+        jv.IdentificationError,
+        match=r"does not explain the equation of motion of DOF 3 .*Put a force .*drop it",
+    ):
+        jv.identify(noisy, ident)
+    # Switched off, the wrong row comes back as the old silent answer would.
+    if which == "symmetric_known_mass":
+        off = jv.ConfigurationSpace(
+            symmetric=True,
+            known_mass=m.M,
+            checks=jv.FitChecks(max_equation_residual=float("inf")),
+        )
+        bad = jv.identify(noisy, off, throw=False)
+        assert bad.result == jv.RESULTS.successful
+        assert abs(float(bad.model.K[2, 2]) - 1.5) > 0.5
+
+
+@pytest.mark.parametrize("which", ["symmetric_known_mass", "known_mass", "state_space"])
+def test_undriven_but_coupled_dof_with_known_mass_stays_successful(which):
+    # DOF 3 coupled to DOF 2: it moves, its equation is explained, the fit is right.
+    m, noisy = _undriven_third_dof(coupled=True)
+    sol = jv.identify(noisy, _UNDRIVEN_IDENTIFIERS[which](m.M))
+    assert sol.result == jv.RESULTS.successful
+    assert np.max(np.asarray(sol.stats["equation_residual"])) < 1e-3
+    if which == "state_space":
+        ss = jv.StateSpaceModel.from_structural(m)
+        err = np.linalg.norm(sol.model.MinvK - ss.MinvK) / np.linalg.norm(ss.MinvK)
+    else:
+        err = np.linalg.norm(sol.model.K - m.K) / np.linalg.norm(m.K)
+    assert err < 1e-3, err

@@ -158,7 +158,12 @@ def force_rank(F: Float[Array, "m r"], w=None, rcond: float | None = None) -> In
     if w is not None:
         F = F * jnp.sqrt(w)[:, None]
     norms = norm(F, axis=0)
-    s = _linalg.svdvals(F / jnp.where(norms > 0, norms, 1.0)[None, :])
+    Fs = F / jnp.where(norms > 0, norms, 1.0)[None, :]
+    if Fs.shape[0] > Fs.shape[1]:
+        # The singular values of the triangle of a QR (the R-SVD): LAPACK's SVD of the
+        # m x r matrix itself holds m x r work arrays (long records: gigabytes).
+        Fs = _linalg.qr_r(Fs)
+    s = _linalg.svdvals(Fs)
     return jnp.sum(s > rcond * s[0])
 
 
@@ -284,6 +289,43 @@ class NoisySolution(eqx.Module):
     # (`solve_noisy_blocked`, which holds no m x c residual).
     total_weight: Float[Array, ""] | None = None
     autocorrelation: Float[Array, ""] | None = None
+    # Per equation (each of the rows one sample contributes times each output column, in
+    # the order of `U.reshape(samples, k)`): the residual of the reported estimate relative
+    # to the equation's right-hand side (`equation_residual`).
+    equation_residual: Float[Array, " k"] | None = None
+
+
+def _equation_sums(Zs, Uw, Ps, samples: int):
+    """Per-equation sums over one block of rows (`samples` samples, each contributing
+    rows // samples consecutive rows): the residual energy of the scaled solution `Ps`
+    and the energy of U (both in the order of `U.reshape(samples, k)`), and the energy of
+    each column of Zs in each of a sample's rows (rows // samples x p)."""
+    per = Zs.shape[0] // samples
+    Zr = Zs.reshape(samples, per, Zs.shape[1])
+    r = (Uw - Zs @ Ps).reshape(samples, -1)
+    e = Uw.reshape(samples, -1)
+    return jnp.sum(r**2, axis=0), jnp.sum(e**2, axis=0), jnp.einsum("ijp,ijp->jp", Zr, Zr)
+
+
+def equation_residual(resid, energy, G, c: int, w_eq):
+    r"""How much of each equation the fit leaves unexplained, from `_equation_sums` (`G`
+    the per-row column energies, `c` the number of output columns, `w_eq` one equation's
+    total weight W, i.e. its number of samples):
+    $\sqrt{(r_j / (W - p_j)) / (\|u_j\|^2 / W)}$, the residual energy $r_j$ of equation j
+    per degree of freedom against the energy of its right-hand side $u_j$ per sample
+    ($p_j$: the number of unknowns that appear in equation j). About 0 for a good fit and
+    about 1 for an equation of noise that the regressors do not explain (a DOF that no
+    force reaches and no coupling moves, whose sensors record noise only), whatever the
+    number of samples; above 1 where the right-hand side is small against the terms that
+    cancel in it (a force that barely sets the scale of a nearly homogeneous equation).
+    0 for an equation whose right-hand side is identically zero (a homogeneous equation:
+    its scale comes from elsewhere, e.g. symmetric couplings, or it is not determined,
+    which the identified-mass check reports)."""
+    p_j = jnp.repeat(jnp.sum(G > 0, axis=1), c)
+    dof = jnp.maximum(w_eq - p_j, 1.0)
+    ok = energy > 0
+    ratio = (resid / dof) / jnp.where(ok, energy / jnp.maximum(w_eq, 1.0), 1.0)
+    return jnp.where(ok, jnp.sqrt(jnp.clip(ratio, 0.0)), 0.0)
 
 
 def solve_noisy(
@@ -295,6 +337,7 @@ def solve_noisy(
     compensate: bool,
     estimate: bool,
     rcond: float | None = None,
+    samples: int | None = None,
 ) -> NoisySolution:
     r"""Least squares of $ZP = U$ given the expected noise energy `noise` of the augmented
     columns $[Z\ U]$ (a (p + c) x (p + c) matrix $N = E[\tilde E^T W \tilde E]$ over the
@@ -311,6 +354,10 @@ def solve_noisy(
     compensated matrix is $V S (I - \lambda H) S V^T$ with
     $H = S^{-1} V^T N_{zz,s} V S^{-1} = X \Lambda X^T$, so definiteness is read off
     $\lambda\Lambda_{max} < 1$ and nothing is inverted but S and $(I - \lambda\Lambda)$.
+
+    `samples`: the number of samples the m rows come from (each contributing m // samples
+    consecutive rows, e.g. the n rows of a symmetric design; default m): the unit of the
+    per-equation residual `equation_residual`.
     """
     rcond = DEFAULT_RCOND if rcond is None else rcond
     sw = jnp.sqrt(w)[:, None]
@@ -348,8 +395,14 @@ def solve_noisy(
         rcond=rcond,
     )
     Ps_c = out.pop("_Ps_c")
+    samples = m if samples is None else samples
+    r_e, u_e, G = _equation_sums(Zs, Uw, out["lstsq"].P * scale[:, None], samples)
+    eq = equation_residual(r_e, u_e, G, c, jnp.sum(w) * samples / m)
     return NoisySolution(
-        **out, compensated_residual=Uw - Zs @ Ps_c, total_weight=jnp.sum(w)
+        **out,
+        compensated_residual=Uw - Zs @ Ps_c,
+        total_weight=jnp.sum(w),
+        equation_residual=eq,
     )
 
 
@@ -371,7 +424,8 @@ def solve_noisy_blocked(
     `lags` > 0 a third pass streams the compensated residual (the `make` rows of one
     sample, e.g. the n rows of a symmetric design, side by side, as in `solve_noisy`'s
     reshape) and accumulates its autocorrelation over lags 1..`lags`, carrying the last
-    `lags` rows from block to block. Memory O(block x p + p^2), independent of m;
+    `lags` rows from block to block (the same pass sums the per-equation residual
+    `equation_residual`). Memory O(block x p + p^2), independent of m;
     `compensated_residual` is None and `autocorrelation` holds the largest |normalized
     autocorrelation|."""
     rcond = DEFAULT_RCOND if rcond is None else rcond
@@ -390,31 +444,48 @@ def solve_noisy_blocked(
         compensate=compensate, estimate=estimate, rcond=rcond,
     )
     Ps_c = out.pop("_Ps_c")
+    scale = jnp.where(norms > 0, norms, 1.0)
+    Ps = out["lstsq"].P * scale[:, None]
+    nblk = xs[1].shape[1]
+    k = (jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))[0].shape[0]
+         // nblk) * c
+    n_lags = min(lags, w.shape[0] - 1) if lags > 0 else 0
+
+    def scan_step(acc, x):
+        # The per-equation sums of the reported estimate and, with lags, the residual
+        # autocorrelation of the compensated one (the last n_lags rows carried over).
+        (r_e, u_e, G), (tail, e, S) = acc
+        Z, U, _ = rows(x)
+        Zs = Z / scale[None, :]
+        sums = _equation_sums(Zs, U, Ps, nblk)
+        eq = (r_e + sums[0], u_e + sums[1], G + sums[2])
+        if n_lags == 0:
+            return (eq, (tail, e, S)), None
+        r = (U - Zs @ Ps_c).reshape(nblk, k)
+        ext = jnp.concatenate([tail, r])
+        S = S + jnp.stack(
+            [jnp.sum(r * ext[n_lags - j : n_lags - j + nblk], axis=0) for j in range(1, n_lags + 1)]
+        )
+        return (eq, (ext[nblk:], e + jnp.sum(r**2, axis=0), S)), None
+
+    per = k // c
+    init = (
+        (jnp.zeros(k), jnp.zeros(k), jnp.zeros((per, p))),
+        (jnp.zeros((n_lags, k)), jnp.zeros(k), jnp.zeros((n_lags, k))),
+    )
+    ((r_e, u_e, G), (_, e, S)), _ = jax.lax.scan(scan_step, init, xs)
+    eq = equation_residual(r_e, u_e, G, c, wsum / per)
     ac = None
     if lags > 0:
-        scale = jnp.where(norms > 0, norms, 1.0)
-        nblk = xs[1].shape[1]
-        k = (jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))[0].shape[0]
-             // nblk) * c
-        n_lags = min(lags, w.shape[0] - 1)
-
-        def ac_step(acc, x):
-            tail, e, S = acc
-            Z, U, _ = rows(x)
-            r = (U - (Z / scale[None, :]) @ Ps_c).reshape(nblk, k)
-            ext = jnp.concatenate([tail, r])
-            S = S + jnp.stack(
-                [jnp.sum(r * ext[n_lags - j : n_lags - j + nblk], axis=0) for j in range(1, n_lags + 1)]
-            )
-            return (ext[nblk:], e + jnp.sum(r**2, axis=0), S), None
-
-        init = (jnp.zeros((n_lags, k)), jnp.zeros(k), jnp.zeros((n_lags, k)))
-        (_, e, S), _ = jax.lax.scan(ac_step, init, xs)
         big = e > 1e-6 * jnp.max(e)
         rho = jnp.abs(S) / jnp.where(big, e, 1.0)[None, :]
         ac = jnp.max(jnp.where(big[None, :], rho, 0.0)) if n_lags > 0 else jnp.zeros(())
     return NoisySolution(
-        **out, compensated_residual=None, total_weight=wsum, autocorrelation=ac
+        **out,
+        compensated_residual=None,
+        total_weight=wsum,
+        autocorrelation=ac,
+        equation_residual=eq,
     )
 
 

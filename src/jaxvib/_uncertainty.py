@@ -119,33 +119,40 @@ def build(structure: Structure, theta, fisher, names, noise_std) -> Uncertainty:
 
     def derived(th):
         lam, w, z = modal_quantities(structure, th)
-        return structure.estimates(th), lam.real, lam.imag, w, z
+        return structure.estimates(th), lam, w, z
 
-    vals = derived(theta)
-    jacs = jax.jacfwd(derived)(theta)
-
-    def prop(G):
-        G2 = G.reshape(-1, P)
-        var = jnp.einsum("ip,pq,iq->i", G2, cov_t, G2)
-        return jnp.sqrt(jnp.clip(var, 0.0)).reshape(G.shape[:-1])
-
-    mats, lr, li, w, z = vals
-    Gm, Glr, Gli, Gw, Gz = jacs
     return Uncertainty(
         names=tuple(names),
         theta=theta,
         fisher=fisher,
         covariance=cov,
         std=jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)),
-        matrices=mats,
-        matrix_std={k: prop(Gm[k]) for k in mats},
-        eigenvalues=lr + 1j * li,
-        eigenvalue_std=prop(Glr) + 1j * prop(Gli),
-        frequencies=w,
-        frequency_std=prop(Gw),
-        damping_ratios=z,
-        damping_std=prop(Gz),
+        **modal_fields(derived, theta, cov_t),
         noise_std=noise_std,
+    )
+
+
+def modal_fields(derived, theta, covariance) -> dict:
+    r"""The derived fields of an `Uncertainty` (`matrices`,
+    `eigenvalues`, `frequencies`, `damping_ratios` and their standard errors) by
+    first-order propagation (`propagate`) of the covariance of `theta`;
+    `derived(theta) -> (matrices, eigenvalues, frequencies, damping ratios)`, the
+    eigenvalues complex (their real and imaginary parts are propagated separately)."""
+
+    def real(th):
+        mats, lam, w, z = derived(th)
+        return mats, lam.real, lam.imag, w, z
+
+    (mats, lr, li, w, z), (sm, slr, sli, sw, sz) = _propagate(real, theta, covariance)
+    return dict(
+        matrices=mats,
+        matrix_std=sm,
+        eigenvalues=lr + 1j * li,
+        eigenvalue_std=slr + 1j * sli,
+        frequencies=w,
+        frequency_std=sw,
+        damping_ratios=z,
+        damping_std=sz,
     )
 
 
@@ -306,6 +313,13 @@ def _noise_std(noise, y, sensors):
 def propagate(fun, theta, covariance):
     r"""First-order standard errors of `fun(theta)` (a pytree of real arrays):
     $\sqrt{\mathrm{diag}(J \Sigma J^T)}$ with $J$ from `jax.jacfwd`."""
+    return _propagate(fun, theta, covariance)[1]
+
+
+def _propagate(fun, theta, covariance):
+    """`(fun(theta), its first-order standard errors)`: the one implementation of the
+    delta method that `propagate`, `modal_fields` (Cramér-Rao, output error, the
+    least-squares identifiers) share."""
     out = fun(theta)
     jac = jax.jacfwd(fun)(theta)
 
@@ -314,4 +328,4 @@ def propagate(fun, theta, covariance):
         var = jnp.einsum("ip,pq,iq->i", J2, covariance, J2)
         return jnp.sqrt(jnp.clip(var, 0.0)).reshape(jnp.shape(o))
 
-    return jax.tree_util.tree_map(one, out, jac)
+    return out, jax.tree_util.tree_map(one, out, jac)

@@ -101,14 +101,38 @@ def _noise_floor(st, p: int) -> str:
     return text + ")."
 
 
+def _unexplained(st, dofs) -> str:
+    eq = np.asarray(st["equation_residual"])
+    vals = ", ".join(f"{float(eq[d]):.3g}" for d in dofs)
+    one = len(dofs) == 1
+    its, it = ("its", "it") if one else ("their", "them")
+    return (
+        f"The fit does not explain the equation of motion of {fmt_dofs(dofs)} (residual "
+        f"{vals} relative to {its} right-hand side, above FitChecks.max_equation_residual; "
+        "about 1 means noise that no regressor explains): no force reaches "
+        f"{it} and no coupling moves {it}, or {its} sensors record only noise, so {its} "
+        f"unknowns are fitted to noise. Put a force (or a working sensor) at "
+        f"{'that DOF' if one else 'those DOFs'}, or drop {it} from the model."
+    )
+
+
 def explain_regression(
-    solution, rows, Z, labels, who: str, *, needs_forces: int | None = None, noise_dead=()
+    solution,
+    rows,
+    Z,
+    labels,
+    who: str,
+    *,
+    needs_forces: int | None = None,
+    noise_dead=(),
+    unexplained=(),
 ) -> str:
     """The message of `identify(..., throw=True)` for the least-squares identifiers.
 
     `needs_forces`: the number of independent DOF force patterns the method needs (n for
     configuration space without known mass), or None. `noise_dead`: DOFs (0-based) whose
-    measured response is at the given noise level.
+    measured response is at the given noise level. `unexplained`: DOFs (0-based) whose
+    equation the fit does not explain (`FitChecks.max_equation_residual`).
     """
     code = failure(solution.result)
     st = {k: np.asarray(v) for k, v in solution.stats.items()}
@@ -142,6 +166,12 @@ def explain_regression(
         and "statistical_rank" in st
         and int(st["rank"]) >= p
     )
+    if code == RESULTS.poorly_determined and unexplained:
+        msg.append(_unexplained(st, unexplained))
+        if int(st["statistical_rank"]) >= p:
+            # Every direction of the regressor is determined; only these DOFs' equations
+            # are noise: the null-space diagnosis below does not apply.
+            return " ".join(msg)
     if noisy:
         msg.append(_noise_floor(st, p))
         # The directions at the noise floor play the part of the null space below.

@@ -30,6 +30,7 @@ STATS_KEYS = (
     "relative_std",
     "statistical_rank",
     "noise_level",
+    "equation_residual",
 )
 
 
@@ -86,6 +87,22 @@ class FitChecks(eqx.Module):
       `EstimatedNoise`), a relative residual $\|U - ZP\|/\|U\|$ above this (the model
       explains less than 19 % of the data's energy, e.g. unrelated channels) is
       `RESULTS.inconsistent_fit`.
+    - `max_equation_residual` (default 0.9): the same check per equation (per DOF: the
+      equation of motion of each DOF, or each DOF's row of the state equation).
+      `stats["equation_residual"][j]` is the residual of equation j per degree of freedom
+      relative to its right-hand side per sample (the DOF's force, minus the known inertia
+      with `known_mass`; its acceleration in state space): about 0 for a good fit, about 1
+      for an equation of noise the regressors do not explain, whatever the record length;
+      0 for an equation whose right-hand side is identically zero (homogeneous: no force
+      at that DOF and no known mass; the identified-mass check covers it). Above this
+      (default: the fit explains less than 19 % of that equation) the DOF's unknowns are
+      not determined: `RESULTS.poorly_determined`, and the explanation names the DOF. This
+      catches a DOF that no force reaches and no coupling moves, whose sensors record only
+      noise: with `known_mass` and symmetric matrices the other equations fix every
+      direction of the regressor, so the checks above pass while that DOF's row is fitted
+      to noise (a stiffness of -0.03 instead of 1.5). A force far below the terms that
+      cancel in a nearly homogeneous equation also lands here (above 1): it barely sets
+      that row's scale.
     - `max_autocorrelation` (default 0.5) and `lags` (default 10): residual whiteness on
       time records: the largest |normalized autocorrelation| of the (compensated) residual over lags
       1..`lags` (every output column); above `max_autocorrelation` the residual has
@@ -99,6 +116,7 @@ class FitChecks(eqx.Module):
     max_noise_to_signal: float = 2.0
     max_residual_ratio: float = 3.0
     max_relative_residual: float = 0.9
+    max_equation_residual: float = 0.9
     max_autocorrelation: float = 0.5
     lags: int = eqx.field(static=True, default=10)
     whiteness_floor: float = 1e-6
@@ -109,6 +127,7 @@ class FitChecks(eqx.Module):
             "max_noise_to_signal",
             "max_residual_ratio",
             "max_relative_residual",
+            "max_equation_residual",
             "max_autocorrelation",
             "whiteness_floor",
         ):
@@ -225,11 +244,20 @@ def autocorrelation(resid: jax.Array, n_samples_axis: int, lags: int) -> jax.Arr
     r = resid.reshape(n_samples_axis, -1)
     e = jnp.sum(r**2, axis=0)
     big = e > 1e-6 * jnp.max(e)
-    out = jnp.zeros(())
-    for k in range(1, min(lags, n_samples_axis - 1) + 1):
-        rho = jnp.sum(r[k:] * r[:-k], axis=0) / jnp.where(big, e, 1.0)
-        out = jnp.maximum(out, jnp.max(jnp.where(big, jnp.abs(rho), 0.0)))
-    return out
+    n_lags = min(lags, n_samples_axis - 1)
+    if n_lags < 1:
+        return jnp.zeros(())
+    # One lag at a time against a zero-padded copy (sum_i r_i r_{i+k}): slices r[k:],
+    # r[:-k] for every lag would all be live at once (lags x the residual: 2.5 GB for a
+    # 2,000,000 x 8 record).
+    padded = jnp.concatenate([r, jnp.zeros((n_lags, r.shape[1]), r.dtype)])
+
+    def lag(k, out):
+        shifted = jax.lax.dynamic_slice_in_dim(padded, k, n_samples_axis, axis=0)
+        rho = jnp.sum(r * shifted, axis=0) / jnp.where(big, e, 1.0)
+        return jnp.maximum(out, jnp.max(jnp.where(big, jnp.abs(rho), 0.0)))
+
+    return jax.lax.fori_loop(1, n_lags + 1, lag, jnp.zeros(()))
 
 
 class NoisyFit(eqx.Module):
@@ -263,7 +291,14 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
     if blocked is None:
         Z, U, w, _ = regression(rows)
         sol = _lstsq.solve_noisy(
-            Z, U, w, N, compensate=noise is not None, estimate=not known, rcond=identifier.rcond
+            Z,
+            U,
+            w,
+            N,
+            compensate=noise is not None,
+            estimate=not known,
+            rcond=identifier.rcond,
+            samples=rows.m,
         )
     else:
         sol = blocked(rows, N, compensate=noise is not None, estimate=not known, lags=lags)
@@ -284,6 +319,12 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
     n_keep = jnp.sum(keep)
     poorly = (rse > checks.max_relative_std) | (eta_max > checks.max_noise_to_signal)
     stat_rank = jnp.where(poorly, jnp.minimum(n_keep - poor_dirs, n_keep - 1), n_keep)
+    # Per equation (DOF): an equation the fit does not explain is noise the regressors do
+    # not see (a DOF that no force reaches and no coupling moves): its unknowns are not
+    # determined, however well the other equations fix the regressor's directions.
+    eq_rel = sol.equation_residual
+    unexplained = jnp.any(eq_rel > checks.max_equation_residual)
+    poorly = poorly | unexplained
     rel = lst.residual_norm
     resid_energy = jnp.trace(sol.residual_gram)
     ratio = jnp.sqrt(
@@ -325,6 +366,7 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
         "relative_std": rse,
         "statistical_rank": stat_rank,
         "noise_level": level,
+        "equation_residual": eq_rel,
     }
     scale = jnp.where(lst.column_norms > 0, lst.column_norms, 1.0)
     c = sol.residual_gram.shape[0]
@@ -345,7 +387,7 @@ def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
     P, columns stacked): standard errors of the matrices (`to_matrices(P)`) and, by
     first-order propagation with `jax.jacfwd`, of the eigenvalues, modal frequencies and
     damping ratios of `to_model(P)`."""
-    from .._uncertainty import Uncertainty
+    from .._uncertainty import Uncertainty, modal_fields
 
     shape = P.shape
     # Standard errors are reported, not differentiated (second derivatives of eigenvalues
@@ -357,19 +399,10 @@ def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
         return t.reshape(shape[1], shape[0]).T
 
     def derived(th):
-        mats = to_matrices(unvec(th))
         lam = to_model(unvec(th)).eigenvalues()
         up = lam[1::2]  # conjugates adjacent, negative imaginary part first
         w = jnp.abs(up)
-        return mats, lam.real, lam.imag, w, -up.real / w
-
-    mats, lr, li, w, z = derived(theta)
-    Gm, Glr, Gli, Gw, Gz = jax.jacfwd(derived)(theta)
-
-    def prop(G):
-        G2 = G.reshape(-1, theta.shape[0])
-        var = jnp.einsum("ip,pq,iq->i", G2, cov, G2)
-        return jnp.sqrt(jnp.clip(var, 0.0)).reshape(G.shape[:-1])
+        return to_matrices(unvec(th)), lam, w, -up.real / w
 
     return Uncertainty(
         names=tuple(names),
@@ -377,14 +410,7 @@ def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
         fisher=None,
         covariance=cov,
         std=jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)),
-        matrices=mats,
-        matrix_std={k: prop(Gm[k]) for k in mats},
-        eigenvalues=lr + 1j * li,
-        eigenvalue_std=prop(Glr) + 1j * prop(Gli),
-        frequencies=w,
-        frequency_std=prop(Gw),
-        damping_ratios=z,
-        damping_std=prop(Gz),
+        **modal_fields(derived, theta, cov),
         noise_std=noise_std,
         biased=biased,
     )
@@ -408,3 +434,12 @@ def dofs_at_noise_level(data, rows: Rows, noise, factor: float = 2.0) -> list[in
             out = low if out is None else out & low
         start += k
     return [] if out is None else [int(i) for i in np.flatnonzero(out)][:n]
+
+
+def unexplained_dofs(solution, checks: FitChecks) -> list[int]:
+    """DOFs (0-based) whose equation the fit does not explain: `stats["equation_residual"]`
+    above `checks.max_equation_residual` (concrete; for the explanation). Every least-squares
+    identifier here has one equation per DOF (a column of U, or a row of each sample's
+    symmetric design)."""
+    eq = np.asarray(solution.stats.get("equation_residual", np.zeros(0)))
+    return [int(i) for i in np.flatnonzero(eq > float(checks.max_equation_residual))]

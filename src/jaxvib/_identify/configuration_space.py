@@ -266,6 +266,7 @@ class ConfigurationSpace(AbstractIdentifier):
             "ConfigurationSpace",
             needs_forces=None if self.known_mass is not None else rows.n,
             noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
+            unexplained=_noise.unexplained_dofs(solution, self.checks),
         )
         return text + massless
 

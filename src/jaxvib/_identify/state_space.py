@@ -136,4 +136,5 @@ class StateSpace(AbstractIdentifier):
             labels,
             "StateSpace",
             noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
+            unexplained=_noise.unexplained_dofs(solution, self.checks),
         )
