@@ -379,14 +379,6 @@ class OutputError(AbstractIdentifier):
         def scaled(z, sig):
             return residuals(z * scale, sig)
 
-        solver = _default_solver() if self.solver is None else self.solver
-        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
-
-        def run(z, sig):
-            return optx.least_squares(
-                scaled, solver, z, args=sig, max_steps=self.max_steps, throw=False
-            )
-
         def channel_rms(params):
             r = residuals(params, jnp.ones_like(sig_signal))
             ssr, start = 0.0, 0
@@ -396,42 +388,17 @@ class OutputError(AbstractIdentifier):
                 start += size
             return jnp.sqrt(ssr / n_used)
 
-        if self.noise is not None:
-            sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
-            sol = run(z0, sig)
-            steps = sol.stats["num_steps"]
-            result = RESULTS.promote(sol.result)
-            zfinal = sol.value
+        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
+        lin_final = None
+        if self.solver is None:
+            zfinal, sig, steps, result, lin_final, jacobians = self._default_passes(
+                S, sensors, d, scale, z0, sig_signal, n_used, Q
+            )
         else:
-            sol1 = run(z0, sig_signal)
-            rms1 = channel_rms(sol1.value * scale)
-            # Weights 1/sigma_c from each channel's residual RMS (the ML noise estimate),
-            # normalised to the first pass's overall level: the estimate depends only on
-            # the relative weights, and the convergence test (on residual and parameter
-            # steps) then sees residuals of the same size as in the first pass, also at
-            # round-off level (exact data). Ratios are floored at 1e-3 of the typical one.
-            ratio = rms1 / sig_signal
-            typical = jnp.exp(jnp.mean(jnp.log(jnp.maximum(ratio, 1e-300))))
-            sig = sig_signal * jnp.maximum(ratio / jnp.maximum(typical, 1e-300), 1e-3)
-            # A second pass only where the weights change by more than 25 % (noise not
-            # proportional to each channel's RMS): re-weighting by less changes the
-            # estimate's variance only at second order.
-            rel = sig / sig_signal
-            need = jnp.max(jnp.abs(jnp.log(rel / jnp.exp(jnp.mean(jnp.log(rel)))))) > np.log(1.25)
-            first = RESULTS.promote(sol1.result)
-
-            def second():
-                s2 = run(sol1.value, sig)
-                return s2.value, RESULTS.promote(s2.result), s2.stats["num_steps"]
-
-            def skip():
-                return sol1.value, first, jnp.zeros_like(sol1.stats["num_steps"])
-
-            value, res2, steps2 = jax.lax.cond(need, second, skip)
-            sig = jnp.where(need, sig, sig_signal)
-            steps = sol1.stats["num_steps"] + steps2
-            result = RESULTS.where(first == RESULTS.successful, res2, first)
-            zfinal = value
+            zfinal, sig, steps, result = self._optimistix_passes(
+                scaled, z0, sig_signal, channel_rms, scale
+            )
+            jacobians = steps + 1  # optimistix: one per step, + the Fisher information
         params = zfinal * scale
         theta = params[:P]
         rms = channel_rms(params)
@@ -447,13 +414,21 @@ class OutputError(AbstractIdentifier):
         )
         # The uncertainty is not differentiated (grad flows through the estimate only):
         # its delta-method Jacobians would need second derivatives of eigenvectors.
-        J = jax.jacfwd(residuals)(jax.lax.stop_gradient(params), jax.lax.stop_gradient(noise_std))
-        fisher = J.T @ J
+        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
+        if lin_final is None:
+            lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
+        lin_final = jax.lax.stop_gradient(lin_final)
+        ns = jax.lax.stop_gradient(noise_std)
+        fisher = jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2]) / scale[:, None] / scale[None, :]
         _, Fs = scaled_inverse(fisher)
         w = _linalg.eigh(Fs)[0]
         cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
         rank = jnp.sum(w > 1e-14 * w[-1])
-        result = RESULTS.where(rank < Q, RESULTS.rank_deficient, result)
+        # Rank is judged at a converged estimate only: after a failed fit the sensitivities
+        # at wherever the iteration stopped say nothing about the data.
+        result = RESULTS.where(
+            (rank < Q) & (result == RESULTS.successful), RESULTS.rank_deficient, result
+        )
         result = RESULTS.where(total < Q, RESULTS.not_enough_samples, result)
         result = RESULTS.where(
             d.finite & jnp.all(jnp.isfinite(params)), result, RESULTS.nonfinite_data
@@ -471,6 +446,7 @@ class OutputError(AbstractIdentifier):
             "rank": rank,
             "unknowns": jnp.asarray(Q),
             "n_samples": total,
+            "jacobians": jacobians,
         }
         if est_g0:
             G = params[P:].reshape(K, 2 * n)
@@ -482,6 +458,61 @@ class OutputError(AbstractIdentifier):
             model=S.model(theta), result=result, stats=stats, initial_conditions=ic,
             uncertainty=unc,
         )
+
+    def _default_passes(self, S, sensors, d, scale, z0, sig_signal, n_used, Q):
+        """Gauss-Newton (Levenberg-Marquardt damped when a step fails to lower the cost)
+        on per-channel normal equations: one Jacobian per accepted step, none for the
+        re-weighting or the final Fisher information (the last linearisation is reused)."""
+        prob = _Problem(S, sensors, d, scale, self.initial_state == "estimate", self.max_steps)
+        lin0 = jax.lax.stop_gradient(prob.linearise(z0))
+        y2 = sum(jnp.sum(yk**2, axis=0) for yk in d.Y)
+        if self.noise is not None:
+            sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
+            w = 1 / sig**2
+            z, (lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
+        else:
+            w1 = 1 / sig_signal**2
+            z1, (lin1, steps1, nlin1, ok1) = _solve_pass(prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2))
+            # The residual-weighted pass starts from the first pass's optimum and its
+            # linearisation: its first step is a re-weighted step (no new Jacobian), and
+            # where the weights are unchanged it stops at once.
+            rms1 = jnp.sqrt(lin1[0] / n_used)
+            sig, need = _reweight(rms1, sig_signal)
+            sig = jnp.where(need, sig, sig_signal)
+            w = 1 / sig**2
+            z, (lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
+            steps, ok, nlin = steps1 + steps2, ok1 & ok2, nlin1 + nlin2
+        result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
+        return z, sig, steps, result, lin, 1 + nlin  # + the start's linearisation
+
+    def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, scale):
+        """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
+
+        def run(z, sig):
+            return optx.least_squares(
+                scaled, self.solver, z, args=sig, max_steps=self.max_steps, throw=False
+            )
+
+        if self.noise is not None:
+            sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
+            sol = run(z0, sig)
+            return sol.value, sig, sol.stats["num_steps"], RESULTS.promote(sol.result)
+        sol1 = run(z0, sig_signal)
+        sig, need = _reweight(channel_rms(sol1.value * scale), sig_signal)
+        first = RESULTS.promote(sol1.result)
+
+        def second():
+            s2 = run(sol1.value, sig)
+            return s2.value, RESULTS.promote(s2.result), s2.stats["num_steps"]
+
+        def skip():
+            return sol1.value, first, jnp.zeros_like(sol1.stats["num_steps"])
+
+        value, res2, steps2 = jax.lax.cond(need, second, skip)
+        sig = jnp.where(need, sig, sig_signal)
+        steps = sol1.stats["num_steps"] + steps2
+        result = RESULTS.where(first == RESULTS.successful, res2, first)
+        return value, sig, steps, result
 
     def explain(self, data, solution) -> str:
         st = {k: np.asarray(v) for k, v in solution.stats.items()}
@@ -510,6 +541,154 @@ class OutputError(AbstractIdentifier):
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
 
+
+
+def _reweight(rms1, sig_signal):
+    """Channel noise levels from the first pass's residual RMS, and whether they differ
+    enough from the signal-RMS weights to need a second pass."""
+    # Weights 1/sigma_c from each channel's residual RMS (the ML noise estimate),
+    # normalised to the first pass's overall level: the estimate depends only on the
+    # relative weights, and the convergence tests then see residuals of the same size as
+    # in the first pass, also at round-off level (exact data). Ratios are floored at 1e-3
+    # of the typical one.
+    ratio = rms1 / sig_signal
+    typical = jnp.exp(jnp.mean(jnp.log(jnp.maximum(ratio, 1e-300))))
+    sig = sig_signal * jnp.maximum(ratio / jnp.maximum(typical, 1e-300), 1e-3)
+    # A second pass only where the weights change by more than 25 % (noise not
+    # proportional to each channel's RMS): re-weighting by less changes the estimate's
+    # variance only at second order.
+    rel = sig / sig_signal
+    need = jnp.max(jnp.abs(jnp.log(rel / jnp.exp(jnp.mean(jnp.log(rel)))))) > np.log(1.25)
+    return sig, need
+
+
+# --- the default solver: Gauss-Newton on per-channel normal equations --------------------
+class _Problem(eqx.Module):
+    """Everything the default Gauss-Newton iteration needs (private): the model structure,
+    sensors, data, and the scaling z = params / scale of the unknowns."""
+
+    S: Any
+    sensors: Any
+    d: _Data
+    scale: jax.Array
+    est_g0: bool = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+
+    def errors(self, z):
+        """Unweighted model-minus-data errors (sum of m_k, p), zero where skipped."""
+        S, n, P = self.S, self.S.n, self.S.size
+        params = z * self.scale
+        out = []
+        for k in range(len(self.d.Y)):
+            g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if self.est_g0 else jnp.zeros(2 * n)
+            yk = predict(S, self.sensors, params[:P], g0, self.d.u[k], self.d.dt[k])
+            out.append(jnp.where(self.d.mask[k], yk - self.d.Y[k], 0.0))
+        return jnp.concatenate(out, axis=0)
+
+    def linearise(self, z):
+        """Per-channel sums of squares (p,), gradients J_c^T e_c (p, Q) and Gram matrices
+        J_c^T J_c (p, Q, Q) at z: any channel weighting is a weighted sum of these."""
+        E = self.errors(z)
+        J = jax.jacfwd(self.errors)(z)  # (m, p, Q)
+        return (
+            jnp.sum(E**2, axis=0),
+            jnp.einsum("mp,mpq->pq", E, J),
+            jnp.einsum("mpq,mps->pqs", J, J),
+        )
+
+
+# Gauss-Newton stops when its step is negligible against the estimate's own standard
+# errors: delta^T F delta <= _FISHER_TOL * Q, with F = J^T W J / s^2 the Fisher information
+# at the current weights and s^2 the residual variance (per parameter, the step is about
+# 1 % of a standard error, and the predicted cost decrease 1e-4 Q / 2 noise units). On
+# exact data s^2 -> 0 and this rule never fires early; the step and residual tolerances
+# below end those fits.
+_FISHER_TOL = 1e-4
+_STEP_TOL = 1e-10  # relative + absolute, on the O(1) scaled unknowns
+_EXACT_TOL = 1e-11  # residual RMS below this fraction of the signal RMS: exact data
+_LAMBDA_MAX = 1e10  # Levenberg-Marquardt damping at which a pass gives up
+
+
+def _step(N, g, lam):
+    """-(N + lam diag(N) + 1e-14 diag(N))^-1 g with column scaling (unit diagonal)."""
+    dN = jnp.sqrt(jnp.diagonal(N))
+    dN = jnp.where(dN > 0, dN, 1.0)
+    Ns = N / dN[:, None] / dN[None, :]
+    eye = jnp.eye(N.shape[0], dtype=N.dtype)
+    return -_linalg.solve(Ns + (lam + 1e-14) * eye, g / dN) / dN
+
+
+def _gauss_newton(inputs):
+    """One pass at fixed channel weights w from z0 (linearised there as lin0): Gauss-Newton
+    steps, each accepted only if it lowers the cost; otherwise Levenberg-Marquardt damping
+    (increased tenfold per rejection, relaxed after an accepted step) from the same
+    linearisation. Returns (z, (lin at z, steps, linearisations, converged))."""
+    prob, z0, lin0, w, signal = inputs
+    total = sum(jnp.sum(mk) for mk in prob.d.mask)
+    Q = z0.shape[0]
+    dof = jnp.maximum(total - Q, 1.0)
+
+    def cost_of(ssr):
+        return 0.5 * jnp.dot(w, ssr)
+
+    def check(z, lin):
+        ssr, G, N = lin
+        g, Nw = w @ G, jnp.einsum("c,cqs->qs", w, N)
+        dgn = _step(Nw, g, 0.0)
+        cost = cost_of(ssr)
+        s2 = 2 * cost / dof
+        quad = jnp.dot(dgn, Nw @ dgn)
+        small = jnp.all(jnp.abs(dgn) <= _STEP_TOL * (1 + jnp.abs(z)))
+        fisher = quad <= _FISHER_TOL * Q * s2
+        exact = cost <= _EXACT_TOL**2 * signal
+        return small | fisher | exact, g, Nw, cost
+
+    def cond(state):
+        z, lin, lam, steps, nlin, done, ok = state
+        return ~done & (steps < prob.max_steps)
+
+    def body(state):
+        z, lin, lam, steps, nlin, done, ok = state
+        conv, g, Nw, cost = check(z, lin)
+        delta = _step(Nw, g, lam)
+        trial = cost_of(jnp.sum(prob.errors(z + delta) ** 2, axis=0))
+        accept = ~conv & jnp.isfinite(trial) & (trial < cost)
+        znew = jnp.where(accept, z + delta, z)
+        lin = jax.lax.cond(accept, lambda zz: prob.linearise(zz), lambda _: lin, znew)
+        lam = jnp.where(accept, jnp.where(lam > 1e-5, lam / 10, 0.0), jnp.maximum(10 * lam, 1e-4))
+        lam = jnp.where(conv, 0.0, lam)
+        stuck = ~conv & ~accept & (lam > _LAMBDA_MAX)
+        return (
+            znew, lin, lam, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
+            conv | stuck, conv,
+        )
+
+    zero = jnp.zeros((), jnp.int32)
+    state = (z0, lin0, jnp.zeros(()), zero, zero, jnp.array(False), jnp.array(False))
+    z, lin, _, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
+    # max_steps reached: converged only if the last linearisation passes the test.
+    ok = ok | (~done & check(z, lin)[0])
+    return z, (lin, steps, nlin, ok)
+
+
+def _stationarity(root, _, inputs):
+    # The fixed point's condition (gradient of the weighted cost), for the implicit
+    # function theorem: the estimate is differentiated through it, not through the steps.
+    prob, _z0, _lin0, w, _signal = inputs
+    return jax.grad(lambda z: 0.5 * jnp.dot(w, jnp.sum(prob.errors(z) ** 2, axis=0)))(root)
+
+
+def _solve_pass(prob, z0, lin0, w, signal):
+    """`_gauss_newton`, differentiable in the data and weights by the implicit function
+    theorem (as optimistix's own solvers)."""
+    z, aux = optx.internal.implicit_jvp(
+        _gauss_newton,
+        _stationarity,
+        (prob, z0, lin0, w, signal),
+        frozenset(),
+        lx.AutoLinearSolver(well_posed=None),
+    )
+    return z, jax.lax.stop_gradient(aux)
 
 def _block_scale(S, theta0):
     # One scale per matrix block (entries of one matrix share units), so exact zeros in the
