@@ -482,9 +482,10 @@ def _check_parameters(models, criterion):
                 "jaxvib.parametrised_truss()), whose physical parameters are bounded."
             )
         t0 = np.asarray(mdl.theta, dtype=float)
-        if np.any(t0 == 0):
+        free = np.asarray(getattr(mdl, "free", None) or [True] * t0.size, dtype=bool)
+        if np.any((t0 == 0) & free):  # only the free parameters are bounded
             names = getattr(mdl, "names", None) or [f"theta[{i + 1}]" for i in range(t0.size)]
-            zero = [names[i] for i in np.flatnonzero(t0 == 0)]
+            zero = [names[i] for i in np.flatnonzero((t0 == 0) & free)]
             raise ValueError(
                 f"'parameters' are bounded relative to their nominal values, but {zero} are "
                 "zero; leave them out of the parametrisation or bound 'M', 'C', 'K' instead."
