@@ -195,18 +195,16 @@ def test_monte_carlo_output_error_confirms_the_designed_excitation():
     w0, z0 = jnp.abs(lam0), -lam0.real / jnp.abs(lam0)
     trials = 32
     keys = jax.random.split(jax.random.key(11), trials)
-    mc, mc_se, bound = {}, {}, {}
-    for name, u in candidates.items():
-        u = jnp.asarray(u)
-        u = u * rms1.scale(u)[None, :]
-        bound[name] = float(jv.excitation_criterion(model, u, TS, noise=SIGMA))
+
+    # One program for the three excitations (compiled once: the force is an argument).
+    @jax.jit
+    def run(u):
         clean = jv.simulate(
             model, jv.Sampled(TS, u, interpolation="zoh"), TS, simulator=jv.ZeroOrderHold()
         )
 
-        @jax.jit
         @jax.vmap
-        def run(key, clean=clean, u=u):
+        def trial(key):
             a = clean.a + jnp.asarray(SIGMA)[None, :] * jax.random.normal(key, clean.a.shape)
             rec = jv.TimeRecord(TS, a=a, f=u, B=model.B)
             sol = jv.identify(rec, jv.OutputError(noise=SIGMA), throw=False)
@@ -214,7 +212,14 @@ def test_monte_carlo_output_error_confirms_the_designed_excitation():
             w, z = jnp.abs(lam), -lam.real / jnp.abs(lam)
             return sol.result._value, jnp.sum((w / w0 - 1) ** 2) + jnp.sum((z / z0 - 1) ** 2)
 
-        codes, sq = run(keys)
+        return trial(keys)
+
+    mc, mc_se, bound = {}, {}, {}
+    for name, u in candidates.items():
+        u = jnp.asarray(u)
+        u = u * rms1.scale(u)[None, :]
+        bound[name] = float(jv.excitation_criterion(model, u, TS, noise=SIGMA))
+        codes, sq = run(u)
         assert np.all(np.asarray(codes) == jv.RESULTS.successful._value), name
         sq = np.asarray(sq)
         mc[name], mc_se[name] = sq.mean(), sq.std(ddof=1) / np.sqrt(trials)
