@@ -124,7 +124,9 @@ def test_grad_through_identification_matches_finite_differences(name):
         sol = jv.identify(d, identifier, throw=False)
         return sum(jnp.sum(v) for v in identifier.estimates(sol).values())
 
-    g = jax.grad(loss)(1.0)
+    # Under jit: one compiled program for the forward and backward pass (jax.grad alone
+    # compiles them separately: OutputError's grad took 37 s of CPU that way, 26 s jitted).
+    g = jax.jit(jax.grad(loss))(1.0)
     h = 1e-5
     fd = (loss(1.0 + h) - loss(1.0 - h)) / (2 * h)
     assert np.isfinite(g) and abs(g - fd) <= 1e-5 * max(1.0, abs(fd))

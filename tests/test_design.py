@@ -167,7 +167,7 @@ def test_bad_arguments():
         jv.MultisineFamily([-1.0, 2.0])
 
 
-@pytest.mark.slow  # 3 x 32 OutputError fits: ~230 s on the loaded 2-core machine
+@pytest.mark.slow  # 3 x 32 OutputError fits, one program: 49 s CPU (77 s with one per force)
 def test_monte_carlo_output_error_confirms_the_designed_excitation():
     """OutputError on noisy records: the designed multisine's mean squared relative errors
     of the natural frequencies and damping ratios are below those of a random force and of
