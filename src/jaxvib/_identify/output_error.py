@@ -595,7 +595,8 @@ def _reweight(rms1, sig_signal):
 # --- the default solver: Gauss-Newton on per-channel normal equations --------------------
 class _Problem(eqx.Module):
     """Everything the default Gauss-Newton iteration needs (private): the model structure,
-    sensors, data, and the scaling z = params / scale of the unknowns."""
+    sensors, data, and the scaling z = params / scale of the unknowns (the structure's
+    solver coordinates: `Structure.from_unknowns`, log theta for positive parameters)."""
 
     S: Any
     sensors: Any
