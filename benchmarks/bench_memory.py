@@ -47,6 +47,7 @@ if path.startswith("chebyshev"):
 ident = {
     "configuration-space": jv.ConfigurationSpace(),
     "configuration-space --symmetric": jv.ConfigurationSpace(symmetric=True),
+    "known_mass": jv.ConfigurationSpace(known_mass=M),
     "known_mass, symmetric": jv.ConfigurationSpace(symmetric=True, known_mass=M),
     "state-space": jv.StateSpace(),
     "chebyshev (max_degree 100)": jv.Chebyshev(max_degree=100),
@@ -71,6 +72,7 @@ print(json.dumps({"path": path, "m": m, "seconds": t, "peak_gb": peak, "err": er
 PATHS = (
     "configuration-space",
     "configuration-space --symmetric",
+    "known_mass",
     "known_mass, symmetric",
     "state-space",
     "chebyshev (max_degree 100)",
@@ -94,9 +96,9 @@ def _one(path, m):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def main(quick: bool = False) -> str:
+def main(quick: bool = False, paths=PATHS) -> str:
     m = 200_000 if quick else 2_000_000
-    rows = [_one(p, m) for p in PATHS]
+    rows = [_one(p, m) for p in paths]  # one process at a time (the machine is shared)
     lines = [
         f"### Peak memory on a {m:,} x 8 record (each path in its own process)",
         "",
@@ -121,4 +123,6 @@ def main(quick: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    print(main(quick="--quick" in sys.argv))
+    # `python bench_memory.py [--quick] [PATH ...]`: every path, or the named ones.
+    names = [a for a in sys.argv[1:] if a != "--quick"]
+    print(main(quick="--quick" in sys.argv, paths=tuple(names) or PATHS))
