@@ -145,10 +145,34 @@ def _po_moesp_gram(u, y, horizon: int, order: int):
     dominates by orders of magnitude, but values below ~1e-8 of the largest are round-off
     (noise-free data go through `_po_moesp`)."""
     L32 = _projected_block(u, y, horizon)
-    e, V = _linalg.eigh(L32 @ L32.T)
-    s = jnp.sqrt(jnp.clip(e[::-1], 0.0))
-    A, C = _realise_ac(V[:, ::-1], s, order, y.shape[1])
+    V, e = _leading_eigh(L32 @ L32.T, order)
+    pos = e > 0
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, e, 1.0)), 0.0)  # finite derivative at 0
+    A, C = _realise_ac(V, s, order, y.shape[1])
     return A, C, s
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _leading_eigh(M, k: int):
+    """The k leading eigenvectors of the symmetric M and all its eigenvalues, descending,
+    with a derivative that needs only e_i != e_j for j among the k leading ones (as
+    `_leading_svd`: the clustered eigenvalues of the noise subspace would make JAX's eigh
+    rule NaN although those vectors are never used)."""
+    e, V = _linalg.eigh(M)
+    return V[:, ::-1][:, :k], e[::-1]
+
+
+@_leading_eigh.defjvp
+def _leading_eigh_jvp(k, primals, tangents):
+    (M,), (dM,) = primals, tangents
+    e, V = _linalg.eigh(M)
+    e, V = e[::-1], V[:, ::-1]
+    dP = V.T @ dM @ V
+    ek = e[:k]
+    same = jnp.arange(e.shape[0])[:, None] == jnp.arange(k)[None, :]
+    den = ek[None, :] - e[:, None]
+    omega = jnp.where(same, 0.0, dP[:, :k] / jnp.where(same, 1.0, den))
+    return (V[:, :k], e), (V @ omega, jnp.diag(dP))
 
 
 def _realise_ac(U, s, order: int, p: int):
