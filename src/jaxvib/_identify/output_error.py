@@ -17,7 +17,14 @@ from .._model import StateSpaceModel, StructuralModel
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
 from .._uncertainty import build, scaled_inverse, state_names
-from ._output_model import QUANTITIES, is_parametrised, make_sensors, make_structure, predict
+from ._output_model import (
+    QUANTITIES,
+    discretise,
+    is_parametrised,
+    make_sensors,
+    make_structure,
+    predict,
+)
 from .base import AbstractIdentifier
 
 
@@ -469,18 +476,20 @@ class OutputError(AbstractIdentifier):
         if self.noise is not None:
             sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
             w = 1 / sig**2
-            z, (lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
+            z, (_, lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
         else:
             w1 = 1 / sig_signal**2
-            z1, (lin1, steps1, nlin1, ok1) = _solve_pass(prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2))
-            # The residual-weighted pass starts from the first pass's optimum and its
-            # linearisation: its first step is a re-weighted step (no new Jacobian), and
-            # where the weights are unchanged it stops at once.
-            rms1 = jnp.sqrt(lin1[0] / n_used)
+            root1, (z1, lin1, steps1, nlin1, ok1) = _solve_pass(
+                prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2)
+            )
+            # The residual-weighted pass starts from the first pass's last linearisation:
+            # its first step is a re-weighted step (no new Jacobian), and where the weights
+            # are unchanged it stops at once.
+            rms1 = jnp.sqrt(jnp.sum(prob.errors(root1) ** 2, axis=0) / n_used)
             sig, need = _reweight(rms1, sig_signal)
             sig = jnp.where(need, sig, sig_signal)
             w = 1 / sig**2
-            z, (lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
+            z, (_, lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
             steps, ok, nlin = steps1 + steps2, ok1 & ok2, nlin1 + nlin2
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
         return z, sig, steps, result, lin, 1 + nlin  # + the start's linearisation
@@ -587,7 +596,48 @@ class _Problem(eqx.Module):
 
     def linearise(self, z):
         """Per-channel sums of squares (p,), gradients J_c^T e_c (p, Q) and Gram matrices
-        J_c^T J_c (p, Q, Q) at z: any channel weighting is a weighted sum of these."""
+        J_c^T J_c (p, Q, Q) at z: any channel weighting is a weighted sum of these.
+
+        The Jacobian is never stored as one (samples x channels) x Q matrix: the state
+        tangents follow their own linear recursion T_{j+1} = Phi T_j + dPhi g_j + dGamma u_j
+        (forward-mode sensitivities, exact to round-off), evaluated blockwise so that the
+        sequential part is about 2 sqrt(m) small steps and the rest is matrix products;
+        the channel tangents come out channel-major for the Gram matrices."""
+        S, n, P = self.S, self.S.n, self.S.size
+        p = self.sensors.p
+        Q = z.shape[0]
+        params = z * self.scale
+        st = self.scale[:P]
+        ssr = jnp.zeros(p)
+        G_all = jnp.zeros((p, Q))
+        N_all = jnp.zeros((p, Q, Q))
+        for k in range(len(self.d.Y)):
+            dt = self.d.dt[k]
+            sysf = lambda zt, dt=dt: _system(S, self.sensors, zt * st, dt)
+            Phi, Gam, Cm, Dm = sysf(z[:P])
+            dPhi, dGam, dCm, dDm = jax.jacfwd(sysf)(z[:P])  # trailing axis: the P parameters
+            if self.est_g0:
+                rows = np.concatenate([np.arange(P), P + 2 * n * k + np.arange(2 * n)])
+                g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)]
+                T0 = jnp.concatenate(
+                    [jnp.zeros((P, 2 * n)), jnp.diag(self.scale[P + 2 * n * k : P + 2 * n * (k + 1)])]
+                )
+            else:
+                rows = np.arange(P)
+                g0 = jnp.zeros(2 * n)
+                T0 = jnp.zeros((P, 2 * n))
+            ssr_k, Gk, Nk = _sensitivity_grams(
+                Phi, Gam, Cm, Dm, dPhi, dGam, dCm, dDm, T0, g0, self.d.u[k], self.d.Y[k],
+                self.d.mask[k],
+            )
+            ix = np.ix_(rows, rows)
+            ssr = ssr + ssr_k
+            G_all = G_all.at[:, rows].add(Gk)
+            N_all = N_all.at[(slice(None),) + ix].add(Nk)
+        return ssr, G_all, N_all
+
+    def linearise_reference(self, z):
+        """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle)."""
         E = self.errors(z)
         J = jax.jacfwd(self.errors)(z)  # (m, p, Q)
         return (
@@ -597,78 +647,187 @@ class _Problem(eqx.Module):
         )
 
 
-# Gauss-Newton stops when its step is negligible against the estimate's own standard
-# errors: delta^T F delta <= _FISHER_TOL * Q, with F = J^T W J / s^2 the Fisher information
-# at the current weights and s^2 the residual variance (per parameter, the step is about
-# 1 % of a standard error, and the predicted cost decrease 1e-4 Q / 2 noise units). On
-# exact data s^2 -> 0 and this rule never fires early; the step and residual tolerances
-# below end those fits.
-_FISHER_TOL = 1e-4
+def _system(S, sensors, theta, dt):
+    """(Phi, Gamma, C, D) of the sampled model: g_{j+1} = Phi g_j + Gamma u_j and
+    y_j = C g_j + D u_j for the measured channels (as `predict`)."""
+    MinvK, MinvC, D1 = S.matrices(theta)
+    n, r = D1.shape
+    Phi, Gam = discretise(MinvK, MinvC, D1, dt)
+    idx = np.asarray(sensors.dofs)
+    eye, zn, zr = jnp.eye(n)[idx], jnp.zeros((idx.size, n)), jnp.zeros((idx.size, r))
+    Cs, Ds = [], []
+    for q in sensors.quantities:
+        if q == "x":
+            Cs.append(jnp.concatenate([eye, zn], axis=1))
+            Ds.append(zr)
+        elif q == "v":
+            Cs.append(jnp.concatenate([zn, eye], axis=1))
+            Ds.append(zr)
+        else:
+            Cs.append(jnp.concatenate([-MinvK[idx], -MinvC[idx]], axis=1))
+            Ds.append(D1[idx])
+    return Phi, Gam, jnp.concatenate(Cs), jnp.concatenate(Ds)
+
+
+def _sensitivity_grams(Phi, Gam, Cm, Dm, dPhi, dGam, dCm, dDm, T0, g0, u, Y, mask):
+    """One record's (sum of squares, J_c^T e_c, J_c^T J_c) per channel c.
+
+    Rows of the tangents: the P model parameters (zero initial tangent, forced by dPhi g_j +
+    dGamma u_j) then the record's initial-state unknowns (initial tangent T0's rows,
+    unforced). Samples are processed in L blocks of length nb read "column-wise" (sample j
+    = b L + i at position (i, b)); all sums over samples are order-free."""
+    m, s = u.shape[0], Phi.shape[0]
+    P = dPhi.shape[-1]
+    Qk = T0.shape[0]
+    L = max(1, int(np.ceil(np.sqrt(m))))
+    nb = -(-m // L)
+    pad = nb * L - m
+
+    def step(g, uj):
+        return Phi @ g + Gam @ uj, g
+
+    _, G = jax.lax.scan(step, g0, u)  # states before each update (as `predict`)
+    E = jnp.where(mask, G @ Cm.T + u @ Dm.T - Y, 0.0)
+
+    def reorder(a):  # (m, ...) -> (L * nb, ...) in (i, b) order, zero-padded
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+        return jnp.swapaxes(a.reshape((nb, L) + a.shape[1:]), 0, 1).reshape((nb * L,) + a.shape[1:])
+
+    r = u.shape[1]
+    blocked = lambda a: reorder(a).reshape((L, nb) + a.shape[1:])
+    GU = blocked(jnp.concatenate([G, u], axis=1))  # (L, nb, s + r)
+    Mr = blocked(mask.astype(G.dtype))  # (L, nb, p)
+    # (s + r, P x s): row c holds d(Phi | Gamma)[:, c] for every parameter.
+    W = jnp.transpose(jnp.concatenate([dPhi, dGam], axis=1), (1, 2, 0)).reshape(s + r, P * s)
+    dCD = jnp.concatenate([dCm, dDm], axis=1)  # (p, s + r, P)
+    zeros_g0 = jnp.zeros((nb, Qk - P, s))
+
+    def forcing(gu):  # (nb, s + r) -> the tangents' forcing (nb, Qk, s)
+        return jnp.concatenate([(gu @ W).reshape(-1, P, s), zeros_g0], axis=1)
+
+    # 1. Within each block from a zero tangent: the tangent at the block's end.
+    def local(Tl, gu):
+        return Tl @ Phi.T + forcing(gu), None
+
+    end, _ = jax.lax.scan(local, jnp.zeros((nb, Qk, s)), GU)
+    # 2. The tangent at each block's start: S_{b+1} = Phi^L S_b + (block b's local end).
+    PhiL = jnp.linalg.matrix_power(Phi, L)
+
+    def blocks(Sb, endb):
+        return Sb @ PhiL.T + endb, Sb
+
+    _, Sst = jax.lax.scan(blocks, T0, end)  # (nb, Qk, s)
+
+    # 3. Every block again from its true start: the channel tangents, channel-major.
+    def full(T, xs):
+        gu, mk = xs
+        dy = jnp.einsum("pa,bqa->pbq", Cm, T)
+        dth = jnp.einsum("bc,pcq->pbq", gu, dCD)
+        dy = dy + jnp.concatenate([dth, jnp.zeros(dth.shape[:2] + (Qk - P,))], axis=2)
+        return T @ Phi.T + forcing(gu), dy * mk.T[:, :, None]
+
+    _, dY = jax.lax.scan(full, Sst, (GU, Mr))  # (L, p, nb, Qk)
+    dY = jnp.swapaxes(dY, 0, 1).reshape(Cm.shape[0], L * nb, Qk)  # (p, samples, Qk)
+    Er = reorder(E)
+    return (
+        jnp.sum(E**2, axis=0),
+        jnp.einsum("pmq,mp->pq", dY, Er),
+        jnp.einsum("pmq,pms->pqs", dY, dY),
+    )
+
+
+# Gauss-Newton stops when its step is small against the estimate's own standard errors:
+# delta^T F delta <= _FISHER_TOL * Q, with F = J^T W J / s^2 the Fisher information at the
+# current weights and s^2 the residual variance (a step of at most ~0.3 standard errors per
+# parameter, rms). That last step is taken without a new Jacobian: what remains is
+# Gauss-Newton's contraction factor times the step (about 1e-3 in the 8-DOF benchmark at
+# 1 % noise, where successive values of delta^T F delta / Q were 33, 0.04, 3e-8: a
+# remainder of ~1e-4 standard errors). On exact data s^2 -> 0 and this rule never fires
+# early (there the predicted decrease is the whole cost); the step and residual
+# tolerances below end those fits.
+_FISHER_TOL = 0.1
 _STEP_TOL = 1e-10  # relative + absolute, on the O(1) scaled unknowns
 _EXACT_TOL = 1e-11  # residual RMS below this fraction of the signal RMS: exact data
-_LAMBDA_MAX = 1e10  # Levenberg-Marquardt damping at which a pass gives up
 
 
-def _step(N, g, lam):
-    """-(N + lam diag(N) + 1e-14 diag(N))^-1 g with column scaling (unit diagonal)."""
+_ALPHAS = (1.0, 0.5, 0.25, 0.125)  # fractions of the Gauss-Newton step tried
+_LAMBDAS = tuple(10.0**k for k in range(-6, 3))  # Levenberg-Marquardt dampings tried
+
+
+def _steps(N, g):
+    """The Gauss-Newton step -N^-1 g (column-scaled: unit diagonal, 1e-14 ridge) and the
+    candidate steps of one iteration: fractions of it and Levenberg-Marquardt steps
+    -(N + lam diag N)^-1 g, all from one symmetric eigendecomposition."""
     dN = jnp.sqrt(jnp.diagonal(N))
     dN = jnp.where(dN > 0, dN, 1.0)
-    Ns = N / dN[:, None] / dN[None, :]
-    eye = jnp.eye(N.shape[0], dtype=N.dtype)
-    return -_linalg.solve(Ns + (lam + 1e-14) * eye, g / dN) / dN
+    ev, V = _linalg.eigh(N / dN[:, None] / dN[None, :])
+    ev = jnp.maximum(ev, 0.0)
+    b = V.T @ (g / dN)
+    lams = jnp.asarray((0.0,) + _LAMBDAS)[:, None]
+    steps = -((b[None, :] / (ev[None, :] + lams + 1e-14)) @ V.T) / dN[None, :]
+    gn = steps[0]
+    cands = jnp.concatenate([jnp.asarray(_ALPHAS)[:, None] * gn[None, :], steps[1:]])
+    return gn, cands
 
 
 def _gauss_newton(inputs):
-    """One pass at fixed channel weights w from z0 (linearised there as lin0): Gauss-Newton
-    steps, each accepted only if it lowers the cost; otherwise Levenberg-Marquardt damping
-    (increased tenfold per rejection, relaxed after an accepted step) from the same
-    linearisation. Returns (z, (lin at z, steps, linearisations, converged))."""
+    """One pass at fixed channel weights w from z0 (linearised there as lin0).
+
+    Each iteration, from one linearisation, tries the Gauss-Newton step, fractions of it
+    (a line search) and Levenberg-Marquardt steps of increasing damping, and takes the one
+    with the lowest cost if it lowers the cost: a residual evaluation is ~1/200 of a
+    linearisation here, so a poor Gauss-Newton step (far from the optimum, along nearly
+    flat directions) costs little, and the cost never increases (no divergence). The pass
+    fails when no candidate lowers the cost before the convergence tests pass, or after
+    `max_steps`. Returns (estimate, (last linearised z, its linearisation, steps,
+    linearisations, converged)); the estimate is that z plus its final Gauss-Newton step."""
     prob, z0, lin0, w, signal = inputs
     total = sum(jnp.sum(mk) for mk in prob.d.mask)
     Q = z0.shape[0]
     dof = jnp.maximum(total - Q, 1.0)
 
-    def cost_of(ssr):
-        return 0.5 * jnp.dot(w, ssr)
+    def cost_at(z):
+        return 0.5 * jnp.dot(w, jnp.sum(prob.errors(z) ** 2, axis=0))
 
     def check(z, lin):
         ssr, G, N = lin
         g, Nw = w @ G, jnp.einsum("c,cqs->qs", w, N)
-        dgn = _step(Nw, g, 0.0)
-        cost = cost_of(ssr)
+        dgn, cands = _steps(Nw, g)
+        cost = 0.5 * jnp.dot(w, ssr)
         s2 = 2 * cost / dof
         quad = jnp.dot(dgn, Nw @ dgn)
         small = jnp.all(jnp.abs(dgn) <= _STEP_TOL * (1 + jnp.abs(z)))
         fisher = quad <= _FISHER_TOL * Q * s2
         exact = cost <= _EXACT_TOL**2 * signal
-        return small | fisher | exact, g, Nw, cost
+        return small | fisher | exact, dgn, cands, cost
 
     def cond(state):
-        z, lin, lam, steps, nlin, done, ok = state
+        z, lin, steps, nlin, done, ok = state
         return ~done & (steps < prob.max_steps)
 
     def body(state):
-        z, lin, lam, steps, nlin, done, ok = state
-        conv, g, Nw, cost = check(z, lin)
-        delta = _step(Nw, g, lam)
-        trial = cost_of(jnp.sum(prob.errors(z + delta) ** 2, axis=0))
-        accept = ~conv & jnp.isfinite(trial) & (trial < cost)
-        znew = jnp.where(accept, z + delta, z)
+        z, lin, steps, nlin, done, ok = state
+        conv, _, cands, cost = check(z, lin)
+        trial = jax.vmap(cost_at)(z[None, :] + cands)
+        trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
+        best = jnp.argmin(trial)
+        accept = ~conv & (trial[best] < cost)
+        znew = jnp.where(accept, z + cands[best], z)
         lin = jax.lax.cond(accept, lambda zz: prob.linearise(zz), lambda _: lin, znew)
-        lam = jnp.where(accept, jnp.where(lam > 1e-5, lam / 10, 0.0), jnp.maximum(10 * lam, 1e-4))
-        lam = jnp.where(conv, 0.0, lam)
-        stuck = ~conv & ~accept & (lam > _LAMBDA_MAX)
         return (
-            znew, lin, lam, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
-            conv | stuck, conv,
+            znew, lin, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
+            conv | ~accept, conv,
         )
 
     zero = jnp.zeros((), jnp.int32)
-    state = (z0, lin0, jnp.zeros(()), zero, zero, jnp.array(False), jnp.array(False))
-    z, lin, _, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
+    state = (z0, lin0, zero, zero, jnp.array(False), jnp.array(False))
+    z, lin, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
     # max_steps reached: converged only if the last linearisation passes the test.
-    ok = ok | (~done & check(z, lin)[0])
-    return z, (lin, steps, nlin, ok)
+    conv, dgn, _, _ = check(z, lin)
+    ok = ok | (~done & conv)
+    # The converged state's own Gauss-Newton step (negligible by the tests) is taken.
+    root = z + jnp.where(ok, dgn, 0.0)
+    return root, (z, lin, steps, nlin, ok)
 
 
 def _stationarity(root, _, inputs):
