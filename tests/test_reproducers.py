@@ -506,17 +506,19 @@ def _dense_and_blocked(monkeypatch):
     return run
 
 
-@pytest.mark.slow
 def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     # The blocked symmetric path gives the same result code and statistics as the direct
-    # one (noise floor, consistency, streamed whiteness), so the code does not depend on
-    # the record length. Note: the reproducer-1 situation (one force on 3 DOFs, 1e-8
-    # relative noise) is identifiable with symmetric matrices (the symmetric design has
-    # full rank on exact data), so it must stay successful and accurate; with the noise
-    # floor tightened it is poorly_determined on both paths. Non-success cases: a DOF that
-    # is decoupled and undriven with its 1e-8 absolute sensor noise stated
-    # (noise_dominated), a symmetric model of a circulatory system, and shuffled v
-    # (whiteness).
+    # one (noise floor, consistency, streamed whiteness, per-equation residual), so the
+    # code does not depend on the record length. Note: the reproducer-1 situation (one
+    # force on 3 DOFs, 1e-8 relative noise) is identifiable with symmetric matrices (the
+    # symmetric design has full rank on exact data), so it must stay successful and
+    # accurate; with the noise floor tightened it is poorly_determined on both paths.
+    # Non-success cases: a DOF that is decoupled and undriven, with its mass known and its
+    # 1e-8 absolute sensor noise stated (noise_dominated; its equation is noise, residual
+    # about 1 on both paths), a symmetric model of a circulatory system, and shuffled v
+    # (whiteness). Every record has one force channel and the same length, so the whole
+    # test compiles the fit four times (direct and blocked, with and without a noise
+    # model).
     import jax
     import jax.numpy as jnp
 
@@ -526,25 +528,26 @@ def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     freqs = jnp.array([0.3, 0.9, 1.7])
     ph = jnp.asarray(np.random.default_rng(0).uniform(0, 2 * np.pi, (3, 3)))
     noise = jv.GaussianNoise(absolute=1e-8)
+    b1 = np.eye(3)[:, :1]
     Kd = np.array([[3.0, -1, 0], [-1, 2, 0], [0, 0, 1.5]])
-    m_d = jv.StructuralModel(M, 0.02 * Kd, Kd, B=np.eye(3)[:, :2])
+    m_d = jv.StructuralModel(M, 0.02 * Kd, Kd, B=b1)
     unexcited = noise(
-        jv.simulate(m_d, jv.Multisine(jnp.ones((2, 3)), freqs, ph[:2]), ts), key=jax.random.key(0)
+        jv.simulate(m_d, jv.Multisine(jnp.ones((1, 3)), freqs, ph[:1]), ts), key=jax.random.key(0)
     )
     Kc = K + np.array([[0, 0.3, 0], [-0.3, 0, 0], [0, 0, 0]])
-    m_c = jv.StructuralModel(M, 0.05 * K, Kc, B=np.eye(3), symmetric=False)
-    circulatory = jv.simulate(m_c, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
-    m_3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
-    r3 = jv.simulate(m_3, jv.Multisine(jnp.ones((3, 3)), freqs, ph), ts)
+    m_c = jv.StructuralModel(M, 0.05 * K, Kc, B=b1, symmetric=False)
+    circulatory = jv.simulate(m_c, jv.Multisine(jnp.ones((1, 3)), freqs, ph[:1]), ts)
+    m_1 = jv.StructuralModel(M, 0.02 * K, K, B=b1)
+    r1 = jv.simulate(m_1, jv.Multisine(jnp.ones((1, 3)), freqs, ph[:1]), ts)
     perm = np.random.default_rng(3).permutation(ts.shape[0])
-    shuffled = jv.TimeRecord(t=r3.t, x=r3.x, v=r3.v[perm], a=r3.a, f=r3.f, B=r3.B)
-    m_1 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3)[:, :1])
+    shuffled = jv.TimeRecord(t=r1.t, x=r1.x, v=r1.v[perm], a=r1.a, f=r1.f, B=r1.B)
     one_force = jv.GaussianNoise(relative=1e-8)(
         jv.simulate(m_1, jv.Multisine(jnp.ones((1, 3)), freqs), ts), key=jax.random.key(0)
     )
     strict = jv.FitChecks(max_relative_std=1e-10)
+    known = jv.ConfigurationSpace(symmetric=True, known_mass=M, noise=noise)
     cases = [
-        (unexcited, jv.ConfigurationSpace(symmetric=True, noise=noise), "noise_dominated"),
+        (unexcited, known, "noise_dominated"),
         (circulatory, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
         (shuffled, jv.ConfigurationSpace(symmetric=True), "inconsistent_fit"),
         (one_force, jv.ConfigurationSpace(symmetric=True, checks=strict), "poorly_determined"),
@@ -555,10 +558,20 @@ def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
         dense, blocked = run(rec, ident)
         assert dense.result == getattr(jv.RESULTS, want), want
         assert blocked.result == dense.result, want
-        for k in ("relative_residual", "relative_std", "noise_to_signal", "autocorrelation"):
-            np.testing.assert_allclose(blocked.stats[k], dense.stats[k], rtol=1e-6, err_msg=k)
+        for k in (
+            "relative_residual",
+            "relative_std",
+            "noise_to_signal",
+            "autocorrelation",
+            "equation_residual",
+        ):
+            np.testing.assert_allclose(
+                blocked.stats[k], dense.stats[k], rtol=1e-6, atol=1e-12, err_msg=k
+            )
         assert int(blocked.stats["statistical_rank"]) == int(dense.stats["statistical_rank"])
         if want in ("noise_dominated",):
+            eq = np.asarray(blocked.stats["equation_residual"])
+            assert eq[2] > 0.95 and np.all(eq[:2] < 1e-3), eq  # DOF 3's equation: noise
             continue  # the estimate there is noise (K[3,3] of the undriven DOF)
         np.testing.assert_allclose(blocked.model.K, dense.model.K, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(
