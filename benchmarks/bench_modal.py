@@ -117,7 +117,7 @@ def _baseline(path):
     out = {"scipy": [], "mdof": [], "horizon": horizon, "score": score}
     for key in keys:
         X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
-        if int(key.split("_")[2]) < SCIPY_TRIALS:
+        if int(key.split("_")[2]) < SCIPY_TRIALS and np.all(np.isfinite(a0)):
             t0 = time.process_time()
             a, w, nfev = _scipy_fit(t, X, a0, w0)
             ts = time.process_time() - t0  # one run: LM fits take seconds
@@ -152,7 +152,8 @@ def main(quick: bool = False) -> str:
 
     @eqx.filter_jit
     def era_one(x):
-        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0).value
+        # throw=False: a failed realisation (non-finite poles) is counted, not raised.
+        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0, throw=False).value
 
     @eqx.filter_jit
     def fit_one(x, a0, w0):
@@ -178,7 +179,9 @@ def main(quick: bool = False) -> str:
             W0.append(np.asarray(start.omega))
         Xs, A0, W0 = np.stack(Xs), np.stack(A0), np.stack(W0)
         res = {"era": [], "fit": [], "ok": 0, "iters": []}
-        for X, a0, w0 in zip(Xs, A0, W0, strict=True):
+        good = np.all(np.isfinite(A0), axis=1) & np.all(np.isfinite(W0), axis=1)
+        res["era_failed"] = int(np.sum(~good))
+        for X, a0, w0 in zip(Xs[good], A0[good], W0[good], strict=True):
             res["era"].append(_match(w0, a0 / np.hypot(a0, w0), true_w, true_z))
             sol = fit_one(jnp.asarray(X), jnp.asarray(a0), jnp.asarray(w0))
             v = sol.value
@@ -187,7 +190,7 @@ def main(quick: bool = False) -> str:
             res["iters"].append(int(sol.stats["iterations"]))
         # Timings (warm). One at a time: all trials in sequence, per fit; batched: one vmap
         # over the same trials, per fit (min of `reps` runs each, against machine noise).
-        xs, a0s, w0s = jnp.asarray(Xs), jnp.asarray(A0), jnp.asarray(W0)
+        xs, a0s, w0s = jnp.asarray(Xs[good]), jnp.asarray(A0[good]), jnp.asarray(W0[good])
         if xs.shape[0] == 1:  # 0% noise: batch 4 copies of the one record
             xs, a0s, w0s = (jnp.repeat(v, 4, 0) for v in (xs, a0s, w0s))
         nb = xs.shape[0]
@@ -273,7 +276,9 @@ def main(quick: bool = False) -> str:
         lines.append(
             f"| {lvl:.0%} | {med(r['fit'], 0)} | {med(sc_err, 0)} | {med(r['fit'], 1)} | {med(sc_err, 1)} | "
             f"{med(r['era'], 0)} | {med(md_err, 0)} | {med(r['era'], 1)} | {med(md_err, 1)} | "
-            f"{r['ok']}/{len(r['fit'])} |"
+            f"{r['ok']}/{len(r['fit'])}"
+            + (f" (jaxvib ERA start failed on {r['era_failed']})" if r["era_failed"] else "")
+            + " |"
         )
         t_sc = float(np.mean([e[3] for e in sc]))
         t_md = float(np.median([e[3] for e in md]))
@@ -306,7 +311,9 @@ def main(quick: bool = False) -> str:
         "scipy is the mean over the same trials. jaxvib GN is `fit_damped_modes`' default "
         "iteration (Kaufman variable-projection Jacobian, truncated-SVD step, noise-floor "
         "stop); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
-        "mdof's ERA alone.",
+        "mdof's ERA alone. A jaxvib ERA start with non-finite poles (`era(..., throw=False)` "
+        "failing) is counted in the last column and its trial left out of the jaxvib "
+        "medians; mdof's medians are over all trials.",
     ]
     goal = [
         "",
