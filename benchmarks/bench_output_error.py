@@ -30,6 +30,7 @@ seconds, and the ratio between tools measured in one run, are the figures to rea
 """
 
 import os
+import sys
 import time
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -40,6 +41,8 @@ import numpy as np  # noqa: E402
 import scipy.linalg as sla  # noqa: E402
 
 import jaxvib as jv  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # bench_subspace (peers)
 
 DT = 0.5
 M_SAMPLES = 4800
@@ -104,6 +107,40 @@ def _okid_era(rec, horizon):
     return _discrete_to_continuous(A)
 
 
+def _okid_era_row(recs, level, w0, z0, tune):
+    """mdof OKID-ERA in the peer venv (bench_subspace's: `JAXVIB_PEER_VENV`, numpy BLAS on
+    one thread), its Markov-parameter count tuned (60, 120; horizon = half) on the first
+    `tune` seeds by median worst frequency error, then run on every seed. Modes are
+    matched to the true ones by nearest frequency (bench_subspace.errors)."""
+    import bench_subspace as bs
+
+    py, note = bs.peer_python()
+    if py is None:
+        return f"| {level:.0%} | mdof OKID-ERA | skipped: {note} | | | | | |"
+    u = np.stack([np.asarray(r.f) for r in recs])
+    y = np.stack([np.asarray(r.a) for r in recs])
+    grid = [{"tool": "mdof OKID-ERA", "setting": st} for st in bs.GRIDS["mdof OKID-ERA"]]
+    out, fail = bs.run_peers(py, u[:tune], y[:tune], DT, ORDER, grid)
+    if out is None:
+        return f"| {level:.0%} | mdof OKID-ERA | failed: {fail} | | | | | |"
+
+    def score(lam_rows):
+        return [bs.errors(lam, w0, z0)[:2] for lam in lam_rows]
+
+    med = [_median_row(score(out[f"lam_{c}"]))[0] for c in range(len(grid))]
+    best = grid[int(np.argmin(med))]
+    out, fail = bs.run_peers(py, u, y, DT, ORDER, [best])
+    if out is None:
+        return f"| {level:.0%} | mdof OKID-ERA | failed: {fail} | | | | | |"
+    pm = _median_row(score(out["lam_0"]))
+    st = best["setting"]
+    return (
+        f"| {level:.0%} | mdof OKID-ERA (order {ORDER}, {st['markov']} Markov parameters, "
+        f"horizon {st['horizon']}; peer venv) | {_fmt(pm[0])} | {_fmt(pm[1])} | n/a | n/a | "
+        f"{np.nanmedian(out['wall_0']):.3g} / {np.nanmedian(out['cpu_0']):.3g} | {len(recs)} |"
+    )
+
+
 def _median_row(rows):
     a = np.asarray(rows, dtype=float)
     return [float(np.median(a[:, k])) for k in range(a.shape[1])]
@@ -126,6 +163,7 @@ def comparison(
         "median M^-1K rel. error | median M^-1C rel. error | wall / CPU s per fit | fits |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    notes = []
     for level in levels:
         noise = jv.GaussianNoise(relative=level, on=("a",))
         crb = jv.cramer_rao(model, clean.f, clean.t, noise=noise)
@@ -141,13 +179,19 @@ def comparison(
         recs = [noise(clean, key=jax.random.key(100 + s)) for s in range(seeds)]
         jax.block_until_ready(fit(recs[0]).model.MinvK)  # compile
         oe, oe_t, oe_c, ok = [], [], [], 0
+        failed, its, jacs = [], [], []
         for rec in recs:
             t0, c0 = time.perf_counter(), time.process_time()
             sol = fit(rec)
             jax.block_until_ready(sol.model.MinvK)
             oe_t.append(time.perf_counter() - t0)
             oe_c.append(time.process_time() - c0)
-            ok += int(sol.result._value == jv.RESULTS.successful._value)
+            code = int(sol.result._value)
+            ok += int(code == jv.RESULTS.successful._value)
+            if code != jv.RESULTS.successful._value:
+                failed.append(f"seed {len(oe)}: {jv.RESULTS._index_to_message[code][:40]}")
+            its.append(int(sol.stats["iterations"]))
+            jacs.append(int(sol.stats["jacobians"]))
             w, z = _modal(sol.model.eigenvalues())
             ew, ez = _errors(w, z, w0, z0)
             eK = float(np.linalg.norm(sol.model.MinvK - ref.MinvK) / np.linalg.norm(ref.MinvK))
@@ -155,7 +199,7 @@ def comparison(
             oe.append([ew, ez, eK, eC])
         peers = {}
         tools = [("mdof SRIM", _srim, (40,) if quick else (20, 40, 80))]
-        if era:  # OKID-ERA took over 5 minutes per fit on the shared 2-core machine
+        if era:  # in-process OKID-ERA with mdof's defaults took over 5 minutes per fit
             tools.append(("mdof OKID-ERA", _okid_era, (40,)))
         for name, fn, grid in tools:
             # "Tuned": the horizon with the smallest median worst frequency error on the
@@ -191,6 +235,14 @@ def comparison(
             f"{np.median(oe_t):.3g} / {np.median(oe_c):.3g} | "
             f"{ok}/{seeds} successful |"
         )
+        notes.append(
+            f"{level:.0%}: OutputError iterations per fit median {np.median(its):.0f} "
+            f"(range {min(its)}-{max(its)}), sensitivity evaluations median "
+            f"{np.median(jacs):.0f} (range {min(jacs)}-{max(jacs)}); CPU s per fit range "
+            f"{min(oe_c):.2f}-{max(oe_c):.2f}"
+            + (f"; not successful: {', '.join(failed)}" if failed else "")
+            + "."
+        )
         lines.append(
             f"| {level:.0%} | OutputError / bound | {med[0] / crb_row[0]:.2f}x | "
             f"{med[1] / crb_row[1]:.2f}x | {med[2] / crb_row[2]:.2f}x | "
@@ -201,7 +253,8 @@ def comparison(
                 f"| {level:.0%} | {name} (order {ORDER}, horizon {h}) | {_fmt(pm[0])} | "
                 f"{_fmt(pm[1])} | n/a | n/a | {pt[0]:.3g} / {pt[1]:.3g} | {seeds} |"
             )
-    return "\n".join(lines)
+        lines.append(_okid_era_row(recs, level, w0, z0, tune))
+    return "\n".join(lines + [""] + notes)
 
 
 def calibration(trials: int, m: int = 600, chunk: int = 50) -> str:
@@ -313,7 +366,26 @@ def profile(level: float = 0.01) -> str:
         _srim(rec, 40)
         srim_t.append(time.process_time() - c0)
     it = int(sol.stats["iterations"])
+    # One sensitivity evaluation (per-channel normal equations) and one residual evaluation
+    # at the start, as the default iteration does them.
+    from jaxvib._identify import output_error as oe
+
+    ident = jv.OutputError()
+    S, sensors, q = ident._setup([rec])
+    d = ident._data([rec], q, S.r)
+    th0 = S.pack(s0)
+    scale = jnp.concatenate([oe._block_scale(S, th0), oe._state_scale(S, sensors, th0, d)])
+    z0 = jnp.concatenate([th0, jnp.zeros(2 * S.n)]) / scale
+    prob = oe._Problem(S, sensors, d, scale, True, 100)
+    t_lin, _ = timed(jax.jit(prob.linearise), z0)
+    t_ref, _ = timed(jax.jit(prob.linearise_reference), z0)
+    t_err, _ = timed(jax.jit(prob.errors), z0)
     return (
+        f"One sensitivity evaluation (blockwise tangent recursion into per-channel normal "
+        f"equations) {t_lin:.3f} s CPU, the same by a stored forward-mode Jacobian "
+        f"(jax.jacfwd + einsum) {t_ref:.3f} s, one residual evaluation {t_err:.4f} s; "
+        f"the fit used {int(sol.stats['jacobians'])} sensitivity evaluations. "
+    ) + (
         f"Profile of one fit at {level:.0%} noise (process CPU s, best of 3): whole "
         f"OutputError {t_full:.2f} s ({it} Gauss-Newton iterations); its subspace start alone "
         f"{t_start:.2f} s; OutputError from that start (Gauss-Newton + Fisher information + "
@@ -342,8 +414,6 @@ def main(quick: bool = False) -> str:
 
 
 if __name__ == "__main__":
-    import sys
-
     if "--calibration" in sys.argv:
         print(calibration(int(sys.argv[-1])))
     elif "--profile" in sys.argv:

@@ -254,3 +254,56 @@ def test_fewer_sensors_with_the_parametrised_chain_builder():
     sol = jv.identify(rec, jv.OutputError(structure=nominal, dofs=dofs))
     assert sol.uncertainty.names[: len(pm.names)] == pm.names
     assert rel_err(sol.uncertainty.theta, pm.theta) < EIGHT_DIGITS
+
+
+def test_structured_sensitivities_match_forward_mode_jacobian():
+    # The per-channel normal equations from the blockwise tangent recursion against JAX's
+    # forward-mode Jacobian of the residuals: x and a at all DOFs, two records (lengths
+    # 203 and 150: blocks with padding), 10 % dropouts, each structure and initial state.
+    from jaxvib._identify import output_error as oe
+
+    model = _chain(B=np.eye(3)[:, 1:])
+    recs = [
+        jv.measure(_white_record(model, m=m, key=k, x0=x0), quantities=("x", "a", "f"))
+        for m, k, x0 in ((203, 1, jnp.array([0.02, -0.01, 0.0])), (150, 2, None))
+    ]
+    a = np.array(recs[1].a)
+    a[np.random.default_rng(0).random(a.shape) < 0.1] = np.nan
+    recs[1] = jv.TimeRecord(t=recs[1].t, x=recs[1].x, a=a, f=recs[1].f, B=recs[1].B,
+                            missing="allow")
+    for kw in ({}, {"structure": "structural", "known_mass": np.diag(M_DIAG)},
+               {"initial_state": "zero"}):
+        ident = jv.OutputError(**kw)
+        S, sensors, q = ident._setup(recs)
+        d = ident._data(recs, q, S.r)
+        th0 = S.pack(_perturbed(model))
+        est = ident.initial_state == "estimate"
+        g_scale = [jnp.tile(oe._state_scale(S, sensors, th0, d), 2)] if est else []
+        scale = jnp.concatenate([oe._block_scale(S, th0)] + g_scale)
+        z = jnp.concatenate([th0, 0.01 * jnp.ones(scale.size - S.size)]) / scale
+        prob = oe._Problem(S, sensors, d, scale, est, 10)
+        for got, want in zip(prob.linearise(z), prob.linearise_reference(z), strict=True):
+            assert float(jnp.max(jnp.abs(got - want)) / jnp.max(jnp.abs(want))) < 1e-12
+
+
+def test_poor_start_converges_and_a_failed_fit_blames_the_fit():
+    # From 40 % off, undamped Gauss-Newton (the previous default) runs away; the default
+    # iteration (line search + Levenberg-Marquardt on the same normal equations, cost never
+    # increasing) still recovers the model to 1e-8.
+    from jaxvib._identify.output_error import _default_solver
+
+    model = _chain(B=np.eye(3)[:, 2:])
+    rec = jv.measure(_white_record(model, key=2), quantities=("a", "f"))
+    bad = _perturbed(model, 1.4)
+    plain = jv.identify(rec, jv.OutputError(initial=bad, solver=_default_solver()), throw=False)
+    assert _worst(state_space_errors(plain.model, model)) > 1.0
+    sol = jv.identify(rec, jv.OutputError(initial=bad))
+    assert _worst(state_space_errors(sol.model, model)) < EIGHT_DIGITS
+    # Too few steps: the result names the fit, and the explanation does not blame the data.
+    short = jv.OutputError(initial=bad, max_steps=2)
+    sol = jv.identify(rec, short, throw=False)
+    assert sol.result == jv.RESULTS.fit_not_converged
+    text = short.explain(rec, sol)
+    assert "not the data" in text and "rank" not in text.split("iterations")[0]
+    with pytest.raises(jv.IdentificationError, match="did not converge"):
+        jv.identify(rec, short)

@@ -35,8 +35,8 @@ class RESULTS(optx.RESULTS):  # pyright: ignore[reportGeneralTypeIssues]
         "(expansion residual above tolerance): use a smooth excitation or a higher degree."
     )
     fit_not_converged = (
-        "The modal fit did not converge: give a better initial guess, more steps, or "
-        "use Levenberg-Marquardt."
+        "The iterative fit did not converge (a failure of the fit from its start, not of "
+        "the data): give a better initial guess, more steps, or use Levenberg-Marquardt."
     )
     nonfinite_data = "The data contain NaN or inf."
     no_modes = (

@@ -157,8 +157,12 @@ class OutputError(AbstractIdentifier):
     StateSpace), noise on the responses does not bias the estimate: it is consistent
     and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
 
-    The Jacobian comes from JAX (forward mode through the recursion); the steps are
-    optimistix Gauss-Newton by default. Channel weights $1/\sigma_c$: the given `noise`
+    The sensitivities come from JAX-differentiated system matrices propagated by their
+    own exact recursion (forward mode, never finite differences), accumulated straight into
+    per-channel normal equations; the default iteration is Gauss-Newton, safeguarded by a
+    line search and Levenberg-Marquardt damping on the same normal equations (the cost
+    never increases), stopped when the step is below ~0.3 of the estimate's standard errors
+    (Fisher metric); any optimistix least-squares solver can be given instead. Channel weights $1/\sigma_c$: the given `noise`
     standard deviations, or (default) a first pass weighted by each channel's RMS, then a
     second pass weighted by each channel's residual RMS (the ML estimate of the noise).
     Samples that are NaN (missing; see `TimeRecord(missing="allow")`) or have zero weight
@@ -183,8 +187,8 @@ class OutputError(AbstractIdentifier):
       `"zero"` (records start at rest).
     - `noise`: per-channel noise standard deviations (p,) in the channel order x, v, a
       each at every record channel; default estimated from the residuals.
-    - `solver`: an optimistix least-squares solver; default Gauss-Newton,
-      `jaxvib.levenberg_marquardt()` for poor starts.
+    - `solver`: default (None) the safeguarded Gauss-Newton above; or an optimistix
+      least-squares solver, e.g. `jaxvib.levenberg_marquardt()`.
     - `max_steps`: per pass (default 100).
 
     **Returns** (through [`jaxvib.identify`][]): an `Identification` with the model, the
@@ -194,7 +198,10 @@ class OutputError(AbstractIdentifier):
     ratios) and `stats`: `iterations`, `cost`, `residual_rms` and `noise_std` per
     channel, `whiteness` (Ljung-Box p-value per channel of the first record's residuals at
     20 lags; small values mean the model misses dynamics), `condition_number` (of the
-    scaled Fisher information), `rank`, `unknowns`, `n_samples`.
+    scaled Fisher information), `rank`, `unknowns`, `n_samples`, `jacobians` (sensitivity
+    evaluations), `start_rank` (rank at the start). A fit that does not converge, or ends
+    at a degenerate model (rank lost on the way), is `RESULTS.fit_not_converged`;
+    `RESULTS.rank_deficient` is kept for data that do not determine the model.
 
     **Example:**
 
@@ -398,7 +405,7 @@ class OutputError(AbstractIdentifier):
         z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
         lin_final = None
         if self.solver is None:
-            zfinal, sig, steps, result, lin_final, jacobians = self._default_passes(
+            zfinal, sig, steps, result, lin_final, jacobians, lin_start = self._default_passes(
                 S, sensors, d, scale, z0, sig_signal, n_used, Q
             )
         else:
@@ -406,6 +413,7 @@ class OutputError(AbstractIdentifier):
                 scaled, z0, sig_signal, channel_rms, scale
             )
             jacobians = steps + 1  # optimistix: one per step, + the Fisher information
+            lin_start = None
         params = zfinal * scale
         theta = params[:P]
         rms = channel_rms(params)
@@ -427,14 +435,21 @@ class OutputError(AbstractIdentifier):
         lin_final = jax.lax.stop_gradient(lin_final)
         ns = jax.lax.stop_gradient(noise_std)
         fisher = jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2]) / scale[:, None] / scale[None, :]
-        _, Fs = scaled_inverse(fisher)
-        w = _linalg.eigh(Fs)[0]
-        cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
-        rank = jnp.sum(w > 1e-14 * w[-1])
+        cond, rank = _rank(fisher)
+        if lin_start is None:
+            lin_start = prob.linearise(jax.lax.stop_gradient(z0))
+        lin_start = jax.lax.stop_gradient(lin_start)
+        _, start_rank = _rank(jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2]))
         # Rank is judged at a converged estimate only: after a failed fit the sensitivities
-        # at wherever the iteration stopped say nothing about the data.
+        # at wherever the iteration stopped say nothing about the data. A rank lost on the
+        # way (full at the start, deficient at the end) is the fit's fault too: it ended
+        # at a degenerate model (a local minimum), not at a limit of the data.
+        converged = result == RESULTS.successful
         result = RESULTS.where(
-            (rank < Q) & (result == RESULTS.successful), RESULTS.rank_deficient, result
+            converged & (rank < Q) & (start_rank == Q), RESULTS.fit_not_converged, result
+        )
+        result = RESULTS.where(
+            converged & (rank < Q) & (start_rank < Q), RESULTS.rank_deficient, result
         )
         result = RESULTS.where(total < Q, RESULTS.not_enough_samples, result)
         result = RESULTS.where(
@@ -454,6 +469,7 @@ class OutputError(AbstractIdentifier):
             "unknowns": jnp.asarray(Q),
             "n_samples": total,
             "jacobians": jacobians,
+            "start_rank": start_rank,
         }
         if est_g0:
             G = params[P:].reshape(K, 2 * n)
@@ -492,7 +508,7 @@ class OutputError(AbstractIdentifier):
             z, (_, lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
             steps, ok, nlin = steps1 + steps2, ok1 & ok2, nlin1 + nlin2
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
-        return z, sig, steps, result, lin, 1 + nlin  # + the start's linearisation
+        return z, sig, steps, result, lin, 1 + nlin, lin0  # + the start's linearisation
 
     def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, scale):
         """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
@@ -531,6 +547,7 @@ class OutputError(AbstractIdentifier):
         F = None if unc is None else np.asarray(unc.fisher)
         if (
             F is not None
+            and code == RESULTS.rank_deficient._value
             and np.all(np.isfinite(F))
             and "rank" in st
             and int(st["rank"]) < int(st["unknowns"])
@@ -546,10 +563,36 @@ class OutputError(AbstractIdentifier):
                 + ". Add sensors or excitations, or use a structure with fewer parameters "
                 "(known mass, parametrised model)."
             )
-        if "iterations" in st:
+        if code == RESULTS.fit_not_converged._value:
+            lines.append(
+                f"Gauss-Newton / Levenberg-Marquardt stopped after {int(st['iterations'])} "
+                f"iterations (max_steps={self.max_steps} per pass) without meeting its "
+                "convergence test, or no step lowered the cost further"
+                + (
+                    f", at a degenerate model (output sensitivities of rank {int(st['rank'])} "
+                    f"< {int(st['unknowns'])} unknowns there, full rank at the start: a local "
+                    "minimum of the fit)"
+                    if "start_rank" in st and int(st["rank"]) < int(st["start_rank"])
+                    else ""
+                )
+                + ": the estimate is where the iteration stopped, not an optimum, and its "
+                "uncertainty is not meaningful. "
+                "This is the start's fault, not the data's: pass a start closer to the truth "
+                "(`initial=` a model or another identifier's estimate, e.g. "
+                "`Subspace(horizon=...)` with another horizon), or raise `max_steps`."
+            )
+        elif "iterations" in st:
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
 
+
+
+def _rank(fisher):
+    """(condition number, numerical rank) of the column-scaled Fisher information."""
+    _, Fs = scaled_inverse(fisher)
+    w = _linalg.eigh(Fs)[0]
+    cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
+    return cond, jnp.sum(w > 1e-14 * w[-1])
 
 
 def _reweight(rms1, sig_signal):
