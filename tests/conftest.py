@@ -1,14 +1,44 @@
+import atexit
 import os
+import shutil
+import tempfile
 
-# The test processes run without the persistent compilation cache (it is opt-in; the cache
-# tests start subprocesses with their own temporary folders), so they never write to the
-# user's real cache.
+# The test processes never use the user's persistent compilation cache or JAX cache
+# settings: the block below gives the run its own. One CPU device per test process (xdist
+# runs one process per core already); the all-core default is tested in subprocesses
+# (test_runtime, test_study_scale). Set JAXVIB_HOST_DEVICES to run the suite otherwise.
+os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 os.environ.pop("JAXVIB_CACHE", None)
 os.environ.pop("JAXVIB_CACHE_DIR", None)
+os.environ.setdefault("JAXVIB_HOST_DEVICES", "1")
+
+# --- one persistent compilation cache per test run (suite time) ---
+# The run's first process (the xdist controller, or the only process) makes a temporary
+# folder; the xdist workers and the notebook kernels (nbmake) inherit it through the
+# environment, so a program compiled by one process is loaded, not compiled again, by the
+# others. Removed when the first process exits. JAXVIB_TEST_CACHE=0 runs without any
+# persistent cache.
+if os.environ.get("JAXVIB_TEST_CACHE", "1") != "0":
+    if "JAXVIB_TEST_CACHE_DIR" not in os.environ:
+        os.environ["JAXVIB_TEST_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxvib-test-cache-")
+        atexit.register(shutil.rmtree, os.environ["JAXVIB_TEST_CACHE_DIR"], True)
+    os.environ["JAXVIB_CACHE_DIR"] = os.environ["JAXVIB_TEST_CACHE_DIR"]
+else:
+    os.environ["JAXVIB_NO_CACHE"] = "1"
+# --- end of the per-run cache block ---
+
+# --- XLA's LLVM optimisation level 0 in tests (suite time) ---
+# The suite is compile-bound: level 0 cut OutputError's compile from 14.0 to 9.8 s of CPU
+# (same estimate) and a 96-fit OutputError Monte Carlo test from 48.6 to 44.3 s. Inherited
+# by the xdist workers and notebook kernels. JAXVIB_TEST_XLA_OPT=default keeps XLA's level.
+if os.environ.get("JAXVIB_TEST_XLA_OPT", "0") != "default":
+    _opt = "--xla_backend_optimization_level=0"
+    if _opt not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_opt}".strip()
+# --- end of the XLA optimisation block ---
 
 import jax  # noqa: E402
 
 # Strict numerics for every test: float64, and no silent rank promotion.
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
-

@@ -14,11 +14,13 @@ import optimistix as optx
 
 from .. import _linalg
 from .._model import StateSpaceModel, StructuralModel
+from .._parametrised._rank import describe_null_space
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
 from .._uncertainty import build, scaled_inverse, state_names
 from ._output_model import (
     QUANTITIES,
+    check_parametrised_initial,
     discretise,
     is_parametrised,
     make_sensors,
@@ -174,12 +176,17 @@ class OutputError(AbstractIdentifier):
       free, needs sensors at every DOF), `"structural"` (symmetric C, K with `known_mass`
       and the record's B), or a parametrised model (an object with `.model(theta) ->
       StructuralModel`, nominal `.theta` and optionally `.names`): physical parameters,
-      which make fewer sensors than DOFs identifiable.
+      which make fewer sensors than DOFs identifiable. Only its `free` parameters are
+      unknowns (the fixed ones stay at their nominal values; `uncertainty.names`/`theta`
+      list the free ones); those it marks `positive` are stepped in log coordinates, so
+      they stay positive; parameters the data do not determine come back NaN, named by
+      `explain` (result `rank_deficient`).
     - `known_mass`: the n x n mass matrix for `structure="structural"`.
     - `dofs`: the model DOFs (0-based) of the record's response channels (default:
       channel i is DOF i). Fewer channels than DOFs need a parametrised structure.
     - `initial`: the start: a model (`StructuralModel`, `StateSpaceModel`; for a
-      parametrised structure a parameter vector), or an identifier whose estimate on the
+      parametrised structure a parametrised model or a vector of all or of the free
+      parameters), or an identifier whose estimate on the
       same data is the start (e.g. `StateSpace()`). Default: `StateSpace()` /
       `ConfigurationSpace(known_mass=...)` least squares when x, v, a are all measured,
       the nominal `theta` of a parametrised structure, else a subspace start.
@@ -245,6 +252,7 @@ class OutputError(AbstractIdentifier):
                 "`structure` must be 'state-space', 'structural' or a parametrised model "
                 f"(with `.model(theta)` and `.theta`), got {self.structure!r}."
             )
+        check_parametrised_initial(self.structure, self.initial)
 
     # --- the identifier contract ------------------------------------------------------
     def truth(self, model: StructuralModel) -> dict[str, jax.Array]:
@@ -390,8 +398,11 @@ class OutputError(AbstractIdentifier):
                 out.append(jnp.where(d.mask[k], (yk - d.Y[k]) / sig[None, :], 0.0).ravel())
             return jnp.concatenate(out)
 
+        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
+        to_params = prob.to_params  # solver coordinates -> parameters (positivity: Structure)
+
         def scaled(z, sig):
-            return residuals(z * scale, sig)
+            return residuals(to_params(z), sig)
 
         def channel_rms(params):
             r = residuals(params, jnp.ones_like(sig_signal))
@@ -402,19 +413,19 @@ class OutputError(AbstractIdentifier):
                 start += size
             return jnp.sqrt(ssr / n_used)
 
-        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
+        z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
         lin_final = None
         if self.solver is None:
             zfinal, sig, steps, result, lin_final, jacobians, lin_start = self._default_passes(
-                S, sensors, d, scale, z0, sig_signal, n_used, Q
+                prob, d, z0, sig_signal, n_used
             )
         else:
             zfinal, sig, steps, result = self._optimistix_passes(
-                scaled, z0, sig_signal, channel_rms, scale
+                scaled, z0, sig_signal, channel_rms, to_params
             )
             jacobians = steps + 1  # optimistix: one per step, + the Fisher information
             lin_start = None
-        params = zfinal * scale
+        params = to_params(zfinal)
         theta = params[:P]
         rms = channel_rms(params)
         total = jnp.sum(count)
@@ -429,16 +440,27 @@ class OutputError(AbstractIdentifier):
         )
         # The uncertainty is not differentiated (grad flows through the estimate only):
         # its delta-method Jacobians would need second derivatives of eigenvectors.
-        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
         if lin_final is None:
             lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
         lin_final = jax.lax.stop_gradient(lin_final)
         ns = jax.lax.stop_gradient(noise_std)
-        fisher = jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2]) / scale[:, None] / scale[None, :]
-        cond, rank = _rank(fisher)
+        # lin_final is in the solver's coordinates z; the map z -> params is elementwise
+        # (scaling, log coordinates of positive parameters), so its Jacobian is diagonal.
+        dparams = jax.jvp(prob.to_params, (zfinal,), (jnp.ones_like(zfinal),))[1]
+        dparams = jax.lax.stop_gradient(dparams)
+        fisher = (
+            jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2])
+            / dparams[:, None]
+            / dparams[None, :]
+        )
+        _, Fs = scaled_inverse(fisher)
+        w = _linalg.eigh(Fs)[0]
+        cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
+        rank = jnp.sum(w > 1e-14 * w[-1])
         if lin_start is None:
             lin_start = prob.linearise(jax.lax.stop_gradient(z0))
         lin_start = jax.lax.stop_gradient(lin_start)
+        # Rank at the start (column-scaled: the coordinates' diagonal Jacobian drops out).
         _, start_rank = _rank(jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2]))
         # Rank is judged at a converged estimate only: after a failed fit the sensitivities
         # at wherever the iteration stopped say nothing about the data. A rank lost on the
@@ -457,6 +479,7 @@ class OutputError(AbstractIdentifier):
         )
         names = S.names + (state_names(n, K) if est_g0 else ())
         unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
+        theta, unc = S.mark_undetermined(theta, Fs, unc)  # parametrised: NaN, named by explain
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
             "iterations": steps,
@@ -482,11 +505,10 @@ class OutputError(AbstractIdentifier):
             uncertainty=unc,
         )
 
-    def _default_passes(self, S, sensors, d, scale, z0, sig_signal, n_used, Q):
+    def _default_passes(self, prob, d, z0, sig_signal, n_used):
         """Gauss-Newton (Levenberg-Marquardt damped when a step fails to lower the cost)
         on per-channel normal equations: one Jacobian per accepted step, none for the
         re-weighting or the final Fisher information (the last linearisation is reused)."""
-        prob = _Problem(S, sensors, d, scale, self.initial_state == "estimate", self.max_steps)
         lin0 = jax.lax.stop_gradient(prob.linearise(z0))
         y2 = sum(jnp.sum(yk**2, axis=0) for yk in d.Y)
         if self.noise is not None:
@@ -510,7 +532,7 @@ class OutputError(AbstractIdentifier):
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
         return z, sig, steps, result, lin, 1 + nlin, lin0  # + the start's linearisation
 
-    def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, scale):
+    def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, to_params):
         """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
 
         def run(z, sig):
@@ -523,7 +545,7 @@ class OutputError(AbstractIdentifier):
             sol = run(z0, sig)
             return sol.value, sig, sol.stats["num_steps"], RESULTS.promote(sol.result)
         sol1 = run(z0, sig_signal)
-        sig, need = _reweight(channel_rms(sol1.value * scale), sig_signal)
+        sig, need = _reweight(channel_rms(to_params(sol1.value)), sig_signal)
         first = RESULTS.promote(sol1.result)
 
         def second():
@@ -556,13 +578,19 @@ class OutputError(AbstractIdentifier):
             w, V = np.linalg.eigh(F / np.outer(dd, dd))
             v = V[:, 0]
             top = np.argsort(-np.abs(v))[:4]
-            lines.append(
-                f"The output sensitivities have rank {int(st['rank'])} < {int(st['unknowns'])} "
-                "unknowns; the data do not determine the combination of "
-                + ", ".join(unc.names[i] for i in top)
-                + ". Add sensors or excitations, or use a structure with fewer parameters "
-                "(known mass, parametrised model)."
-            )
+            if is_parametrised(self.structure):  # the undetermined parameters by name
+                lines += describe_null_space(unc.names, w, V.T, w <= 1e-14 * w[-1])
+                lines.append(
+                    "Add sensors or excitations that involve them, or fix them with `with_free`."
+                )
+            else:
+                lines.append(
+                    f"The output sensitivities have rank {int(st['rank'])} < "
+                    f"{int(st['unknowns'])} unknowns; the data do not determine the "
+                    "combination of " + ", ".join(unc.names[i] for i in top)
+                    + ". Add sensors or excitations, or use a structure with fewer "
+                    "parameters (known mass, parametrised model)."
+                )
         if code == RESULTS.fit_not_converged._value:
             lines.append(
                 f"Gauss-Newton / Levenberg-Marquardt stopped after {int(st['iterations'])} "
@@ -617,7 +645,8 @@ def _reweight(rms1, sig_signal):
 # --- the default solver: Gauss-Newton on per-channel normal equations --------------------
 class _Problem(eqx.Module):
     """Everything the default Gauss-Newton iteration needs (private): the model structure,
-    sensors, data, and the scaling z = params / scale of the unknowns."""
+    sensors, data, and the scaling z = params / scale of the unknowns (the structure's
+    solver coordinates: `Structure.from_unknowns`, log theta for positive parameters)."""
 
     S: Any
     sensors: Any
@@ -626,10 +655,17 @@ class _Problem(eqx.Module):
     est_g0: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
+    def to_params(self, z):
+        """Solver coordinates -> parameters: the scaling, then the structure's transform
+        (log coordinates of positive physical parameters; identity otherwise)."""
+        p = z * self.scale
+        P = self.S.size
+        return jnp.concatenate([self.S.from_unknowns(p[:P]), p[P:]])
+
     def errors(self, z):
         """Unweighted model-minus-data errors (sum of m_k, p), zero where skipped."""
         S, n, P = self.S, self.S.n, self.S.size
-        params = z * self.scale
+        params = self.to_params(z)
         out = []
         for k in range(len(self.d.Y)):
             g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if self.est_g0 else jnp.zeros(2 * n)
@@ -649,14 +685,15 @@ class _Problem(eqx.Module):
         S, n, P = self.S, self.S.n, self.S.size
         p = self.sensors.p
         Q = z.shape[0]
-        params = z * self.scale
+        params = self.to_params(z)
         st = self.scale[:P]
         ssr = jnp.zeros(p)
         G_all = jnp.zeros((p, Q))
         N_all = jnp.zeros((p, Q, Q))
         for k in range(len(self.d.Y)):
             dt = self.d.dt[k]
-            sysf = lambda zt, dt=dt: _system(S, self.sensors, zt * st, dt)
+            # Through the structure's transform (log coordinates of positive parameters).
+            sysf = lambda zt, dt=dt: _system(S, self.sensors, S.from_unknowns(zt * st), dt)
             Phi, Gam, Cm, Dm = sysf(z[:P])
             dPhi, dGam, dCm, dDm = jax.jacfwd(sysf)(z[:P])  # trailing axis: the P parameters
             if self.est_g0:
@@ -901,8 +938,7 @@ def _block_scale(S, theta0):
     elif S.kind == "structural":
         sizes = [n * (n + 1) // 2] * 2
     else:
-        a = jnp.abs(theta0)
-        return jnp.where(a > 0, a, 1.0)
+        return S.unknown_scale(theta0)
     out, start = [], 0
     for s in sizes:
         blk = theta0[start : start + s]
