@@ -51,9 +51,10 @@ class ConfigurationSpace(AbstractIdentifier):
       on x, v, a estimated from the residual.
     - `checks`: [`jaxvib.FitChecks`][] thresholds of the noise-floor and consistency
       checks (`poorly_determined`, `inconsistent_fit`). Without `known_mass`, an identified
-      mass that is zero or negative at some DOF (diagonal at or below 1e-10 of the largest:
-      no force reaches that DOF, so its equation is homogeneous and noisy data give it the
-      trivial solution) is also `poorly_determined`, and `explain` names the DOFs.
+      mass that is zero or negative at some DOF (its inertial force, the mass diagonal
+      times the RMS of the DOF's acceleration, at or below 1e-7 of the largest: no force
+      reaches that DOF, so its equation is homogeneous and noisy data give it the trivial
+      solution) is also `poorly_determined`, and `explain` names the DOFs.
 
     Every fit reports `stats["relative_residual"]`, `"residual_ratio"` (residual over what
     the given noise explains; NaN without a given noise), `"autocorrelation"` (residual
@@ -238,7 +239,9 @@ class ConfigurationSpace(AbstractIdentifier):
             # homogeneous equation: noisy regressors then give its row the trivial
             # solution, a zero (or negative) mass that every other check accepts.
             # Part of the identifiability check: off with `max_relative_std=inf`.
-            massless = jnp.any(~_massive(model.M)) & jnp.isfinite(self.checks.max_relative_std)
+            massless = jnp.any(~_massive(model.M, rows)) & jnp.isfinite(
+                self.checks.max_relative_std
+            )
             result = RESULTS.where(
                 (result == RESULTS.successful) & massless, RESULTS.poorly_determined, result
             )
@@ -248,11 +251,11 @@ class ConfigurationSpace(AbstractIdentifier):
         rows = as_rows(data)
         massless = ""
         if self.known_mass is None and solution.result == RESULTS.poorly_determined:
-            bad = np.flatnonzero(~np.asarray(_massive(solution.model.M))) + 1
+            bad = np.flatnonzero(~np.asarray(_massive(solution.model.M, rows))) + 1
             if bad.size:
                 massless = (
                     f" The identified mass at DOF(s) {', '.join(map(str, bad))} is zero or "
-                    "negative: no force reaches these DOFs, so their equations of motion are "
+                    "negative (its inertial force below 1e-7 of the largest): no force reaches these DOFs, so their equations of motion are "
                     "homogeneous and noisy data give them the trivial solution. Apply a force "
                     "at (or coupled to) these DOFs, or give `known_mass`."
                 )
@@ -271,7 +274,14 @@ class ConfigurationSpace(AbstractIdentifier):
         return text + massless
 
 
-def _massive(M):
-    """Which DOFs have a positive identified mass (diagonal above 1e-10 of the largest)."""
-    d = jnp.diagonal(M)
-    return d > 1e-10 * jnp.max(jnp.abs(d))
+def _massive(M, rows):
+    """Which DOFs have a positive identified mass, judged by its inertial force: the mass
+    diagonal times the RMS of the DOF's measured acceleration, above 1e-7 of the largest.
+    (In force units, so DOFs of different kinds, e.g. rotations, compare fairly; the
+    trivial row of a homogeneous equation is ~1e-9 of the others in mass and its DOF's
+    acceleration is only noise, far below the threshold; where round-off decides the
+    mass's sign the force test does not depend on it.)"""
+    w = rows.w[:, None]
+    a_rms = jnp.sqrt(jnp.sum(w * rows.a**2, axis=0) / jnp.maximum(jnp.sum(w), 1e-300))
+    force = jnp.diagonal(M) * a_rms
+    return force > 1e-7 * jnp.max(jnp.abs(force))
