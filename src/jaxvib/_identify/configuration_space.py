@@ -58,7 +58,11 @@ class ConfigurationSpace(AbstractIdentifier):
     Every fit reports `stats["relative_residual"]`, `"residual_ratio"` (residual over what
     the given noise explains; NaN without a given noise), `"autocorrelation"` (residual
     whiteness), `"noise_to_signal"` (largest over the regressor's directions),
-    `"statistical_rank"` and `"noise_level"` (estimated relative level; NaN when given),
+    `"statistical_rank"`, `"noise_level"` (estimated relative level; NaN when given),
+    `"equation_residual"` (per DOF: the residual of its equation relative to its
+    right-hand side; about 1, above `FitChecks.max_equation_residual`, is
+    `poorly_determined`: a DOF no force reaches and no coupling moves, e.g. with
+    `known_mass`),
     and `uncertainty` (a [`jaxvib.Uncertainty`][]: covariance of the entries of P,
     standard errors of M, C, K and of the eigenvalues, frequencies and damping ratios;
     `biased` when plain least squares ran on noisy regressors).
