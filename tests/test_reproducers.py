@@ -506,6 +506,7 @@ def _dense_and_blocked(monkeypatch):
     return run
 
 
+@pytest.mark.slow
 def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     # The blocked symmetric path gives the same result code and statistics as the direct
     # one (noise floor, consistency, streamed whiteness, per-equation residual), so the
@@ -516,9 +517,8 @@ def test_blocked_symmetric_path_has_the_noise_checks(monkeypatch):
     # Non-success cases: a DOF that is decoupled and undriven, with its mass known and its
     # 1e-8 absolute sensor noise stated (noise_dominated; its equation is noise, residual
     # about 1 on both paths), a symmetric model of a circulatory system, and shuffled v
-    # (whiteness). Every record has one force channel and the same length, so the whole
-    # test compiles the fit four times (direct and blocked, with and without a noise
-    # model).
+    # (whiteness). Every record has one force channel and the same length (the fit is
+    # compiled four times, direct and blocked, with and without a noise model).
     import jax
     import jax.numpy as jnp
 
