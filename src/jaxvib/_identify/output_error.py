@@ -14,10 +14,19 @@ import optimistix as optx
 
 from .. import _linalg
 from .._model import StateSpaceModel, StructuralModel
+from .._parametrised._rank import describe_null_space
 from .._record import TimeRecord
 from .._solution import RESULTS, Identification
 from .._uncertainty import build, scaled_inverse, state_names
-from ._output_model import QUANTITIES, is_parametrised, make_sensors, make_structure, predict
+from ._output_model import (
+    QUANTITIES,
+    check_parametrised_initial,
+    discretise,
+    is_parametrised,
+    make_sensors,
+    make_structure,
+    predict,
+)
 from .base import AbstractIdentifier
 
 
@@ -150,8 +159,12 @@ class OutputError(AbstractIdentifier):
     StateSpace), noise on the responses does not bias the estimate: it is consistent
     and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
 
-    The Jacobian comes from JAX (forward mode through the recursion); the steps are
-    optimistix Gauss-Newton by default. Channel weights $1/\sigma_c$: the given `noise`
+    The sensitivities come from JAX-differentiated system matrices propagated by their
+    own exact recursion (forward mode, never finite differences), accumulated straight into
+    per-channel normal equations; the default iteration is Gauss-Newton, safeguarded by a
+    line search and Levenberg-Marquardt damping on the same normal equations (the cost
+    never increases), stopped when the step is below ~0.3 of the estimate's standard errors
+    (Fisher metric); any optimistix least-squares solver can be given instead. Channel weights $1/\sigma_c$: the given `noise`
     standard deviations, or (default) a first pass weighted by each channel's RMS, then a
     second pass weighted by each channel's residual RMS (the ML estimate of the noise).
     Samples that are NaN (missing; see `TimeRecord(missing="allow")`) or have zero weight
@@ -163,12 +176,17 @@ class OutputError(AbstractIdentifier):
       free, needs sensors at every DOF), `"structural"` (symmetric C, K with `known_mass`
       and the record's B), or a parametrised model (an object with `.model(theta) ->
       StructuralModel`, nominal `.theta` and optionally `.names`): physical parameters,
-      which make fewer sensors than DOFs identifiable.
+      which make fewer sensors than DOFs identifiable. Only its `free` parameters are
+      unknowns (the fixed ones stay at their nominal values; `uncertainty.names`/`theta`
+      list the free ones); those it marks `positive` are stepped in log coordinates, so
+      they stay positive; parameters the data do not determine come back NaN, named by
+      `explain` (result `rank_deficient`).
     - `known_mass`: the n x n mass matrix for `structure="structural"`.
     - `dofs`: the model DOFs (0-based) of the record's response channels (default:
       channel i is DOF i). Fewer channels than DOFs need a parametrised structure.
     - `initial`: the start: a model (`StructuralModel`, `StateSpaceModel`; for a
-      parametrised structure a parameter vector), or an identifier whose estimate on the
+      parametrised structure a parametrised model or a vector of all or of the free
+      parameters), or an identifier whose estimate on the
       same data is the start (e.g. `StateSpace()`). Default: `StateSpace()` /
       `ConfigurationSpace(known_mass=...)` least squares when x, v, a are all measured,
       the nominal `theta` of a parametrised structure, else a subspace start.
@@ -176,8 +194,8 @@ class OutputError(AbstractIdentifier):
       `"zero"` (records start at rest).
     - `noise`: per-channel noise standard deviations (p,) in the channel order x, v, a
       each at every record channel; default estimated from the residuals.
-    - `solver`: an optimistix least-squares solver; default Gauss-Newton,
-      `jaxvib.levenberg_marquardt()` for poor starts.
+    - `solver`: default (None) the safeguarded Gauss-Newton above; or an optimistix
+      least-squares solver, e.g. `jaxvib.levenberg_marquardt()`.
     - `max_steps`: per pass (default 100).
 
     **Returns** (through [`jaxvib.identify`][]): an `Identification` with the model, the
@@ -187,7 +205,10 @@ class OutputError(AbstractIdentifier):
     ratios) and `stats`: `iterations`, `cost`, `residual_rms` and `noise_std` per
     channel, `whiteness` (Ljung-Box p-value per channel of the first record's residuals at
     20 lags; small values mean the model misses dynamics), `condition_number` (of the
-    scaled Fisher information), `rank`, `unknowns`, `n_samples`.
+    scaled Fisher information), `rank`, `unknowns`, `n_samples`, `jacobians` (sensitivity
+    evaluations), `start_rank` (rank at the start). A fit that does not converge, or ends
+    at a degenerate model (rank lost on the way), is `RESULTS.fit_not_converged`;
+    `RESULTS.rank_deficient` is kept for data that do not determine the model.
 
     **Example:**
 
@@ -231,6 +252,7 @@ class OutputError(AbstractIdentifier):
                 "`structure` must be 'state-space', 'structural' or a parametrised model "
                 f"(with `.model(theta)` and `.theta`), got {self.structure!r}."
             )
+        check_parametrised_initial(self.structure, self.initial)
 
     # --- the identifier contract ------------------------------------------------------
     def truth(self, model: StructuralModel) -> dict[str, jax.Array]:
@@ -376,8 +398,11 @@ class OutputError(AbstractIdentifier):
                 out.append(jnp.where(d.mask[k], (yk - d.Y[k]) / sig[None, :], 0.0).ravel())
             return jnp.concatenate(out)
 
+        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
+        to_params = prob.to_params  # solver coordinates -> parameters (positivity: Structure)
+
         def scaled(z, sig):
-            return residuals(z * scale, sig)
+            return residuals(to_params(z), sig)
 
         def channel_rms(params):
             r = residuals(params, jnp.ones_like(sig_signal))
@@ -388,18 +413,19 @@ class OutputError(AbstractIdentifier):
                 start += size
             return jnp.sqrt(ssr / n_used)
 
-        z0 = jnp.concatenate([theta0, jnp.zeros(Q - P)]) / scale
+        z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
         lin_final = None
         if self.solver is None:
-            zfinal, sig, steps, result, lin_final, jacobians = self._default_passes(
-                S, sensors, d, scale, z0, sig_signal, n_used, Q
+            zfinal, sig, steps, result, lin_final, jacobians, lin_start = self._default_passes(
+                prob, d, z0, sig_signal, n_used
             )
         else:
             zfinal, sig, steps, result = self._optimistix_passes(
-                scaled, z0, sig_signal, channel_rms, scale
+                scaled, z0, sig_signal, channel_rms, to_params
             )
             jacobians = steps + 1  # optimistix: one per step, + the Fisher information
-        params = zfinal * scale
+            lin_start = None
+        params = to_params(zfinal)
         theta = params[:P]
         rms = channel_rms(params)
         total = jnp.sum(count)
@@ -414,20 +440,38 @@ class OutputError(AbstractIdentifier):
         )
         # The uncertainty is not differentiated (grad flows through the estimate only):
         # its delta-method Jacobians would need second derivatives of eigenvectors.
-        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
         if lin_final is None:
             lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
         lin_final = jax.lax.stop_gradient(lin_final)
         ns = jax.lax.stop_gradient(noise_std)
-        fisher = jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2]) / scale[:, None] / scale[None, :]
+        # lin_final is in the solver's coordinates z; the map z -> params is elementwise
+        # (scaling, log coordinates of positive parameters), so its Jacobian is diagonal.
+        dparams = jax.jvp(prob.to_params, (zfinal,), (jnp.ones_like(zfinal),))[1]
+        dparams = jax.lax.stop_gradient(dparams)
+        fisher = (
+            jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2])
+            / dparams[:, None]
+            / dparams[None, :]
+        )
         _, Fs = scaled_inverse(fisher)
         w = _linalg.eigh(Fs)[0]
         cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
         rank = jnp.sum(w > 1e-14 * w[-1])
+        if lin_start is None:
+            lin_start = prob.linearise(jax.lax.stop_gradient(z0))
+        lin_start = jax.lax.stop_gradient(lin_start)
+        # Rank at the start (column-scaled: the coordinates' diagonal Jacobian drops out).
+        _, start_rank = _rank(jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2]))
         # Rank is judged at a converged estimate only: after a failed fit the sensitivities
-        # at wherever the iteration stopped say nothing about the data.
+        # at wherever the iteration stopped say nothing about the data. A rank lost on the
+        # way (full at the start, deficient at the end) is the fit's fault too: it ended
+        # at a degenerate model (a local minimum), not at a limit of the data.
+        converged = result == RESULTS.successful
         result = RESULTS.where(
-            (rank < Q) & (result == RESULTS.successful), RESULTS.rank_deficient, result
+            converged & (rank < Q) & (start_rank == Q), RESULTS.fit_not_converged, result
+        )
+        result = RESULTS.where(
+            converged & (rank < Q) & (start_rank < Q), RESULTS.rank_deficient, result
         )
         result = RESULTS.where(total < Q, RESULTS.not_enough_samples, result)
         result = RESULTS.where(
@@ -435,6 +479,7 @@ class OutputError(AbstractIdentifier):
         )
         names = S.names + (state_names(n, K) if est_g0 else ())
         unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
+        theta, unc = S.mark_undetermined(theta, Fs, unc)  # parametrised: NaN, named by explain
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
             "iterations": steps,
@@ -447,6 +492,7 @@ class OutputError(AbstractIdentifier):
             "unknowns": jnp.asarray(Q),
             "n_samples": total,
             "jacobians": jacobians,
+            "start_rank": start_rank,
         }
         if est_g0:
             G = params[P:].reshape(K, 2 * n)
@@ -459,33 +505,34 @@ class OutputError(AbstractIdentifier):
             uncertainty=unc,
         )
 
-    def _default_passes(self, S, sensors, d, scale, z0, sig_signal, n_used, Q):
+    def _default_passes(self, prob, d, z0, sig_signal, n_used):
         """Gauss-Newton (Levenberg-Marquardt damped when a step fails to lower the cost)
         on per-channel normal equations: one Jacobian per accepted step, none for the
         re-weighting or the final Fisher information (the last linearisation is reused)."""
-        prob = _Problem(S, sensors, d, scale, self.initial_state == "estimate", self.max_steps)
         lin0 = jax.lax.stop_gradient(prob.linearise(z0))
         y2 = sum(jnp.sum(yk**2, axis=0) for yk in d.Y)
         if self.noise is not None:
             sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
             w = 1 / sig**2
-            z, (lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
+            z, (_, lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
         else:
             w1 = 1 / sig_signal**2
-            z1, (lin1, steps1, nlin1, ok1) = _solve_pass(prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2))
-            # The residual-weighted pass starts from the first pass's optimum and its
-            # linearisation: its first step is a re-weighted step (no new Jacobian), and
-            # where the weights are unchanged it stops at once.
-            rms1 = jnp.sqrt(lin1[0] / n_used)
+            root1, (z1, lin1, steps1, nlin1, ok1) = _solve_pass(
+                prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2)
+            )
+            # The residual-weighted pass starts from the first pass's last linearisation:
+            # its first step is a re-weighted step (no new Jacobian), and where the weights
+            # are unchanged it stops at once.
+            rms1 = jnp.sqrt(jnp.sum(prob.errors(root1) ** 2, axis=0) / n_used)
             sig, need = _reweight(rms1, sig_signal)
             sig = jnp.where(need, sig, sig_signal)
             w = 1 / sig**2
-            z, (lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
+            z, (_, lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
             steps, ok, nlin = steps1 + steps2, ok1 & ok2, nlin1 + nlin2
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
-        return z, sig, steps, result, lin, 1 + nlin  # + the start's linearisation
+        return z, sig, steps, result, lin, 1 + nlin, lin0  # + the start's linearisation
 
-    def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, scale):
+    def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, to_params):
         """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
 
         def run(z, sig):
@@ -498,7 +545,7 @@ class OutputError(AbstractIdentifier):
             sol = run(z0, sig)
             return sol.value, sig, sol.stats["num_steps"], RESULTS.promote(sol.result)
         sol1 = run(z0, sig_signal)
-        sig, need = _reweight(channel_rms(sol1.value * scale), sig_signal)
+        sig, need = _reweight(channel_rms(to_params(sol1.value)), sig_signal)
         first = RESULTS.promote(sol1.result)
 
         def second():
@@ -522,6 +569,7 @@ class OutputError(AbstractIdentifier):
         F = None if unc is None else np.asarray(unc.fisher)
         if (
             F is not None
+            and code == RESULTS.rank_deficient._value
             and np.all(np.isfinite(F))
             and "rank" in st
             and int(st["rank"]) < int(st["unknowns"])
@@ -530,17 +578,49 @@ class OutputError(AbstractIdentifier):
             w, V = np.linalg.eigh(F / np.outer(dd, dd))
             v = V[:, 0]
             top = np.argsort(-np.abs(v))[:4]
+            if is_parametrised(self.structure):  # the undetermined parameters by name
+                lines += describe_null_space(unc.names, w, V.T, w <= 1e-14 * w[-1])
+                lines.append(
+                    "Add sensors or excitations that involve them, or fix them with `with_free`."
+                )
+            else:
+                lines.append(
+                    f"The output sensitivities have rank {int(st['rank'])} < "
+                    f"{int(st['unknowns'])} unknowns; the data do not determine the "
+                    "combination of " + ", ".join(unc.names[i] for i in top)
+                    + ". Add sensors or excitations, or use a structure with fewer "
+                    "parameters (known mass, parametrised model)."
+                )
+        if code == RESULTS.fit_not_converged._value:
             lines.append(
-                f"The output sensitivities have rank {int(st['rank'])} < {int(st['unknowns'])} "
-                "unknowns; the data do not determine the combination of "
-                + ", ".join(unc.names[i] for i in top)
-                + ". Add sensors or excitations, or use a structure with fewer parameters "
-                "(known mass, parametrised model)."
+                f"Gauss-Newton / Levenberg-Marquardt stopped after {int(st['iterations'])} "
+                f"iterations (max_steps={self.max_steps} per pass) without meeting its "
+                "convergence test, or no step lowered the cost further"
+                + (
+                    f", at a degenerate model (output sensitivities of rank {int(st['rank'])} "
+                    f"< {int(st['unknowns'])} unknowns there, full rank at the start: a local "
+                    "minimum of the fit)"
+                    if "start_rank" in st and int(st["rank"]) < int(st["start_rank"])
+                    else ""
+                )
+                + ": the estimate is where the iteration stopped, not an optimum, and its "
+                "uncertainty is not meaningful. "
+                "This is the start's fault, not the data's: pass a start closer to the truth "
+                "(`initial=` a model or another identifier's estimate, e.g. "
+                "`Subspace(horizon=...)` with another horizon), or raise `max_steps`."
             )
-        if "iterations" in st:
+        elif "iterations" in st:
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
 
+
+
+def _rank(fisher):
+    """(condition number, numerical rank) of the column-scaled Fisher information."""
+    _, Fs = scaled_inverse(fisher)
+    w = _linalg.eigh(Fs)[0]
+    cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
+    return cond, jnp.sum(w > 1e-14 * w[-1])
 
 
 def _reweight(rms1, sig_signal):
@@ -565,7 +645,8 @@ def _reweight(rms1, sig_signal):
 # --- the default solver: Gauss-Newton on per-channel normal equations --------------------
 class _Problem(eqx.Module):
     """Everything the default Gauss-Newton iteration needs (private): the model structure,
-    sensors, data, and the scaling z = params / scale of the unknowns."""
+    sensors, data, and the scaling z = params / scale of the unknowns (the structure's
+    solver coordinates: `Structure.from_unknowns`, log theta for positive parameters)."""
 
     S: Any
     sensors: Any
@@ -574,10 +655,17 @@ class _Problem(eqx.Module):
     est_g0: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
 
+    def to_params(self, z):
+        """Solver coordinates -> parameters: the scaling, then the structure's transform
+        (log coordinates of positive physical parameters; identity otherwise)."""
+        p = z * self.scale
+        P = self.S.size
+        return jnp.concatenate([self.S.from_unknowns(p[:P]), p[P:]])
+
     def errors(self, z):
         """Unweighted model-minus-data errors (sum of m_k, p), zero where skipped."""
         S, n, P = self.S, self.S.n, self.S.size
-        params = z * self.scale
+        params = self.to_params(z)
         out = []
         for k in range(len(self.d.Y)):
             g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if self.est_g0 else jnp.zeros(2 * n)
@@ -587,7 +675,49 @@ class _Problem(eqx.Module):
 
     def linearise(self, z):
         """Per-channel sums of squares (p,), gradients J_c^T e_c (p, Q) and Gram matrices
-        J_c^T J_c (p, Q, Q) at z: any channel weighting is a weighted sum of these."""
+        J_c^T J_c (p, Q, Q) at z: any channel weighting is a weighted sum of these.
+
+        The Jacobian is never stored as one (samples x channels) x Q matrix: the state
+        tangents follow their own linear recursion T_{j+1} = Phi T_j + dPhi g_j + dGamma u_j
+        (forward-mode sensitivities, exact to round-off), evaluated blockwise so that the
+        sequential part is about 2 sqrt(m) small steps and the rest is matrix products;
+        the channel tangents come out channel-major for the Gram matrices."""
+        S, n, P = self.S, self.S.n, self.S.size
+        p = self.sensors.p
+        Q = z.shape[0]
+        params = self.to_params(z)
+        st = self.scale[:P]
+        ssr = jnp.zeros(p)
+        G_all = jnp.zeros((p, Q))
+        N_all = jnp.zeros((p, Q, Q))
+        for k in range(len(self.d.Y)):
+            dt = self.d.dt[k]
+            # Through the structure's transform (log coordinates of positive parameters).
+            sysf = lambda zt, dt=dt: _system(S, self.sensors, S.from_unknowns(zt * st), dt)
+            Phi, Gam, Cm, Dm = sysf(z[:P])
+            dPhi, dGam, dCm, dDm = jax.jacfwd(sysf)(z[:P])  # trailing axis: the P parameters
+            if self.est_g0:
+                rows = np.concatenate([np.arange(P), P + 2 * n * k + np.arange(2 * n)])
+                g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)]
+                T0 = jnp.concatenate(
+                    [jnp.zeros((P, 2 * n)), jnp.diag(self.scale[P + 2 * n * k : P + 2 * n * (k + 1)])]
+                )
+            else:
+                rows = np.arange(P)
+                g0 = jnp.zeros(2 * n)
+                T0 = jnp.zeros((P, 2 * n))
+            ssr_k, Gk, Nk = _sensitivity_grams(
+                Phi, Gam, Cm, Dm, dPhi, dGam, dCm, dDm, T0, g0, self.d.u[k], self.d.Y[k],
+                self.d.mask[k],
+            )
+            ix = np.ix_(rows, rows)
+            ssr = ssr + ssr_k
+            G_all = G_all.at[:, rows].add(Gk)
+            N_all = N_all.at[(slice(None),) + ix].add(Nk)
+        return ssr, G_all, N_all
+
+    def linearise_reference(self, z):
+        """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle)."""
         E = self.errors(z)
         J = jax.jacfwd(self.errors)(z)  # (m, p, Q)
         return (
@@ -597,78 +727,187 @@ class _Problem(eqx.Module):
         )
 
 
-# Gauss-Newton stops when its step is negligible against the estimate's own standard
-# errors: delta^T F delta <= _FISHER_TOL * Q, with F = J^T W J / s^2 the Fisher information
-# at the current weights and s^2 the residual variance (per parameter, the step is about
-# 1 % of a standard error, and the predicted cost decrease 1e-4 Q / 2 noise units). On
-# exact data s^2 -> 0 and this rule never fires early; the step and residual tolerances
-# below end those fits.
-_FISHER_TOL = 1e-4
+def _system(S, sensors, theta, dt):
+    """(Phi, Gamma, C, D) of the sampled model: g_{j+1} = Phi g_j + Gamma u_j and
+    y_j = C g_j + D u_j for the measured channels (as `predict`)."""
+    MinvK, MinvC, D1 = S.matrices(theta)
+    n, r = D1.shape
+    Phi, Gam = discretise(MinvK, MinvC, D1, dt)
+    idx = np.asarray(sensors.dofs)
+    eye, zn, zr = jnp.eye(n)[idx], jnp.zeros((idx.size, n)), jnp.zeros((idx.size, r))
+    Cs, Ds = [], []
+    for q in sensors.quantities:
+        if q == "x":
+            Cs.append(jnp.concatenate([eye, zn], axis=1))
+            Ds.append(zr)
+        elif q == "v":
+            Cs.append(jnp.concatenate([zn, eye], axis=1))
+            Ds.append(zr)
+        else:
+            Cs.append(jnp.concatenate([-MinvK[idx], -MinvC[idx]], axis=1))
+            Ds.append(D1[idx])
+    return Phi, Gam, jnp.concatenate(Cs), jnp.concatenate(Ds)
+
+
+def _sensitivity_grams(Phi, Gam, Cm, Dm, dPhi, dGam, dCm, dDm, T0, g0, u, Y, mask):
+    """One record's (sum of squares, J_c^T e_c, J_c^T J_c) per channel c.
+
+    Rows of the tangents: the P model parameters (zero initial tangent, forced by dPhi g_j +
+    dGamma u_j) then the record's initial-state unknowns (initial tangent T0's rows,
+    unforced). Samples are processed in L blocks of length nb read "column-wise" (sample j
+    = b L + i at position (i, b)); all sums over samples are order-free."""
+    m, s = u.shape[0], Phi.shape[0]
+    P = dPhi.shape[-1]
+    Qk = T0.shape[0]
+    L = max(1, int(np.ceil(np.sqrt(m))))
+    nb = -(-m // L)
+    pad = nb * L - m
+
+    def step(g, uj):
+        return Phi @ g + Gam @ uj, g
+
+    _, G = jax.lax.scan(step, g0, u)  # states before each update (as `predict`)
+    E = jnp.where(mask, G @ Cm.T + u @ Dm.T - Y, 0.0)
+
+    def reorder(a):  # (m, ...) -> (L * nb, ...) in (i, b) order, zero-padded
+        a = jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)])
+        return jnp.swapaxes(a.reshape((nb, L) + a.shape[1:]), 0, 1).reshape((nb * L,) + a.shape[1:])
+
+    r = u.shape[1]
+    blocked = lambda a: reorder(a).reshape((L, nb) + a.shape[1:])
+    GU = blocked(jnp.concatenate([G, u], axis=1))  # (L, nb, s + r)
+    Mr = blocked(mask.astype(G.dtype))  # (L, nb, p)
+    # (s + r, P x s): row c holds d(Phi | Gamma)[:, c] for every parameter.
+    W = jnp.transpose(jnp.concatenate([dPhi, dGam], axis=1), (1, 2, 0)).reshape(s + r, P * s)
+    dCD = jnp.concatenate([dCm, dDm], axis=1)  # (p, s + r, P)
+    zeros_g0 = jnp.zeros((nb, Qk - P, s))
+
+    def forcing(gu):  # (nb, s + r) -> the tangents' forcing (nb, Qk, s)
+        return jnp.concatenate([(gu @ W).reshape(-1, P, s), zeros_g0], axis=1)
+
+    # 1. Within each block from a zero tangent: the tangent at the block's end.
+    def local(Tl, gu):
+        return Tl @ Phi.T + forcing(gu), None
+
+    end, _ = jax.lax.scan(local, jnp.zeros((nb, Qk, s)), GU)
+    # 2. The tangent at each block's start: S_{b+1} = Phi^L S_b + (block b's local end).
+    PhiL = jnp.linalg.matrix_power(Phi, L)
+
+    def blocks(Sb, endb):
+        return Sb @ PhiL.T + endb, Sb
+
+    _, Sst = jax.lax.scan(blocks, T0, end)  # (nb, Qk, s)
+
+    # 3. Every block again from its true start: the channel tangents, channel-major.
+    def full(T, xs):
+        gu, mk = xs
+        dy = jnp.einsum("pa,bqa->pbq", Cm, T)
+        dth = jnp.einsum("bc,pcq->pbq", gu, dCD)
+        dy = dy + jnp.concatenate([dth, jnp.zeros(dth.shape[:2] + (Qk - P,))], axis=2)
+        return T @ Phi.T + forcing(gu), dy * mk.T[:, :, None]
+
+    _, dY = jax.lax.scan(full, Sst, (GU, Mr))  # (L, p, nb, Qk)
+    dY = jnp.swapaxes(dY, 0, 1).reshape(Cm.shape[0], L * nb, Qk)  # (p, samples, Qk)
+    Er = reorder(E)
+    return (
+        jnp.sum(E**2, axis=0),
+        jnp.einsum("pmq,mp->pq", dY, Er),
+        jnp.einsum("pmq,pms->pqs", dY, dY),
+    )
+
+
+# Gauss-Newton stops when its step is small against the estimate's own standard errors:
+# delta^T F delta <= _FISHER_TOL * Q, with F = J^T W J / s^2 the Fisher information at the
+# current weights and s^2 the residual variance (a step of at most ~0.3 standard errors per
+# parameter, rms). That last step is taken without a new Jacobian: what remains is
+# Gauss-Newton's contraction factor times the step (about 1e-3 in the 8-DOF benchmark at
+# 1 % noise, where successive values of delta^T F delta / Q were 33, 0.04, 3e-8: a
+# remainder of ~1e-4 standard errors). On exact data s^2 -> 0 and this rule never fires
+# early (there the predicted decrease is the whole cost); the step and residual
+# tolerances below end those fits.
+_FISHER_TOL = 0.1
 _STEP_TOL = 1e-10  # relative + absolute, on the O(1) scaled unknowns
 _EXACT_TOL = 1e-11  # residual RMS below this fraction of the signal RMS: exact data
-_LAMBDA_MAX = 1e10  # Levenberg-Marquardt damping at which a pass gives up
 
 
-def _step(N, g, lam):
-    """-(N + lam diag(N) + 1e-14 diag(N))^-1 g with column scaling (unit diagonal)."""
+_ALPHAS = (1.0, 0.5, 0.25, 0.125)  # fractions of the Gauss-Newton step tried
+_LAMBDAS = tuple(10.0**k for k in range(-6, 3))  # Levenberg-Marquardt dampings tried
+
+
+def _steps(N, g):
+    """The Gauss-Newton step -N^-1 g (column-scaled: unit diagonal, 1e-14 ridge) and the
+    candidate steps of one iteration: fractions of it and Levenberg-Marquardt steps
+    -(N + lam diag N)^-1 g, all from one symmetric eigendecomposition."""
     dN = jnp.sqrt(jnp.diagonal(N))
     dN = jnp.where(dN > 0, dN, 1.0)
-    Ns = N / dN[:, None] / dN[None, :]
-    eye = jnp.eye(N.shape[0], dtype=N.dtype)
-    return -_linalg.solve(Ns + (lam + 1e-14) * eye, g / dN) / dN
+    ev, V = _linalg.eigh(N / dN[:, None] / dN[None, :])
+    ev = jnp.maximum(ev, 0.0)
+    b = V.T @ (g / dN)
+    lams = jnp.asarray((0.0,) + _LAMBDAS)[:, None]
+    steps = -((b[None, :] / (ev[None, :] + lams + 1e-14)) @ V.T) / dN[None, :]
+    gn = steps[0]
+    cands = jnp.concatenate([jnp.asarray(_ALPHAS)[:, None] * gn[None, :], steps[1:]])
+    return gn, cands
 
 
 def _gauss_newton(inputs):
-    """One pass at fixed channel weights w from z0 (linearised there as lin0): Gauss-Newton
-    steps, each accepted only if it lowers the cost; otherwise Levenberg-Marquardt damping
-    (increased tenfold per rejection, relaxed after an accepted step) from the same
-    linearisation. Returns (z, (lin at z, steps, linearisations, converged))."""
+    """One pass at fixed channel weights w from z0 (linearised there as lin0).
+
+    Each iteration, from one linearisation, tries the Gauss-Newton step, fractions of it
+    (a line search) and Levenberg-Marquardt steps of increasing damping, and takes the one
+    with the lowest cost if it lowers the cost: a residual evaluation is ~1/200 of a
+    linearisation here, so a poor Gauss-Newton step (far from the optimum, along nearly
+    flat directions) costs little, and the cost never increases (no divergence). The pass
+    fails when no candidate lowers the cost before the convergence tests pass, or after
+    `max_steps`. Returns (estimate, (last linearised z, its linearisation, steps,
+    linearisations, converged)); the estimate is that z plus its final Gauss-Newton step."""
     prob, z0, lin0, w, signal = inputs
     total = sum(jnp.sum(mk) for mk in prob.d.mask)
     Q = z0.shape[0]
     dof = jnp.maximum(total - Q, 1.0)
 
-    def cost_of(ssr):
-        return 0.5 * jnp.dot(w, ssr)
+    def cost_at(z):
+        return 0.5 * jnp.dot(w, jnp.sum(prob.errors(z) ** 2, axis=0))
 
     def check(z, lin):
         ssr, G, N = lin
         g, Nw = w @ G, jnp.einsum("c,cqs->qs", w, N)
-        dgn = _step(Nw, g, 0.0)
-        cost = cost_of(ssr)
+        dgn, cands = _steps(Nw, g)
+        cost = 0.5 * jnp.dot(w, ssr)
         s2 = 2 * cost / dof
         quad = jnp.dot(dgn, Nw @ dgn)
         small = jnp.all(jnp.abs(dgn) <= _STEP_TOL * (1 + jnp.abs(z)))
         fisher = quad <= _FISHER_TOL * Q * s2
         exact = cost <= _EXACT_TOL**2 * signal
-        return small | fisher | exact, g, Nw, cost
+        return small | fisher | exact, dgn, cands, cost
 
     def cond(state):
-        z, lin, lam, steps, nlin, done, ok = state
+        z, lin, steps, nlin, done, ok = state
         return ~done & (steps < prob.max_steps)
 
     def body(state):
-        z, lin, lam, steps, nlin, done, ok = state
-        conv, g, Nw, cost = check(z, lin)
-        delta = _step(Nw, g, lam)
-        trial = cost_of(jnp.sum(prob.errors(z + delta) ** 2, axis=0))
-        accept = ~conv & jnp.isfinite(trial) & (trial < cost)
-        znew = jnp.where(accept, z + delta, z)
+        z, lin, steps, nlin, done, ok = state
+        conv, _, cands, cost = check(z, lin)
+        trial = jax.vmap(cost_at)(z[None, :] + cands)
+        trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
+        best = jnp.argmin(trial)
+        accept = ~conv & (trial[best] < cost)
+        znew = jnp.where(accept, z + cands[best], z)
         lin = jax.lax.cond(accept, lambda zz: prob.linearise(zz), lambda _: lin, znew)
-        lam = jnp.where(accept, jnp.where(lam > 1e-5, lam / 10, 0.0), jnp.maximum(10 * lam, 1e-4))
-        lam = jnp.where(conv, 0.0, lam)
-        stuck = ~conv & ~accept & (lam > _LAMBDA_MAX)
         return (
-            znew, lin, lam, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
-            conv | stuck, conv,
+            znew, lin, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
+            conv | ~accept, conv,
         )
 
     zero = jnp.zeros((), jnp.int32)
-    state = (z0, lin0, jnp.zeros(()), zero, zero, jnp.array(False), jnp.array(False))
-    z, lin, _, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
+    state = (z0, lin0, zero, zero, jnp.array(False), jnp.array(False))
+    z, lin, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
     # max_steps reached: converged only if the last linearisation passes the test.
-    ok = ok | (~done & check(z, lin)[0])
-    return z, (lin, steps, nlin, ok)
+    conv, dgn, _, _ = check(z, lin)
+    ok = ok | (~done & conv)
+    # The converged state's own Gauss-Newton step (negligible by the tests) is taken.
+    root = z + jnp.where(ok, dgn, 0.0)
+    return root, (z, lin, steps, nlin, ok)
 
 
 def _stationarity(root, _, inputs):
@@ -699,8 +938,7 @@ def _block_scale(S, theta0):
     elif S.kind == "structural":
         sizes = [n * (n + 1) // 2] * 2
     else:
-        a = jnp.abs(theta0)
-        return jnp.where(a > 0, a, 1.0)
+        return S.unknown_scale(theta0)
     out, start = [], 0
     for s in sizes:
         blk = theta0[start : start + s]
