@@ -26,8 +26,10 @@ import time
 import numpy as np
 
 DT, M_SAMPLES, ORDER = 0.25, 1200, 16
-MDOF_HORIZONS = (50, 100, 150, 300)
-SCIPY_TRIALS = 2
+# 300 was tied with 150 at 1 % in earlier runs (5.4e-2 both) at several times the cost.
+MDOF_HORIZONS = (50, 100, 150)
+MDOF_TUNE = 3  # 1 % trials the horizon is tuned on
+SCIPY_TRIALS = 1
 
 
 def _match(est_w, est_z, true_w, true_z):
@@ -103,7 +105,7 @@ def _baseline(path):
     true_w, true_z = d["true_w"], d["true_z"]
     keys = sorted(k for k in d.files if k.startswith("X_"))
     # Tune mdof's Hankel size on the first 1 % trials (worst-frequency error, median).
-    tune = [k for k in keys if k.startswith("X_010_")][:5]
+    tune = [k for k in keys if k.startswith("X_010_")][:MDOF_TUNE]
     score = {}
     for h in MDOF_HORIZONS:
         errs = []
@@ -115,19 +117,16 @@ def _baseline(path):
     out = {"scipy": [], "mdof": [], "horizon": horizon, "score": score}
     for key in keys:
         X, a0, w0 = d[key], d["a0_" + key[2:]], d["w0_" + key[2:]]
-        if int(key.split("_")[2]) < SCIPY_TRIALS:
-            t0 = time.perf_counter()
+        if int(key.split("_")[2]) < SCIPY_TRIALS and np.all(np.isfinite(a0)):
+            t0 = time.process_time()
             a, w, nfev = _scipy_fit(t, X, a0, w0)
-            ts = time.perf_counter() - t0  # one run: LM fits take seconds
+            ts = time.process_time() - t0  # one run: LM fits take seconds
             out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
-        _mdof_era(X, horizon)  # warm-up (imports, caches)
-        tm = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            a, w = _mdof_era(X, horizon)
-            tm.append(time.perf_counter() - t0)
-        tm = min(tm)
-        out["mdof"].append([key, a.tolist(), w.tolist(), tm])
+        # One timed run per record (warmed up by the tuning above), process CPU seconds;
+        # the median over the 20 records of a level is the figure.
+        t0 = time.process_time()
+        a, w = _mdof_era(X, horizon)
+        out["mdof"].append([key, a.tolist(), w.tolist(), time.process_time() - t0])
     print(json.dumps(out))
 
 
@@ -153,7 +152,8 @@ def main(quick: bool = False) -> str:
 
     @eqx.filter_jit
     def era_one(x):
-        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0).value
+        # throw=False: a failed realisation (non-finite poles) is counted, not raised.
+        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0, throw=False).value
 
     @eqx.filter_jit
     def fit_one(x, a0, w0):
@@ -179,7 +179,9 @@ def main(quick: bool = False) -> str:
             W0.append(np.asarray(start.omega))
         Xs, A0, W0 = np.stack(Xs), np.stack(A0), np.stack(W0)
         res = {"era": [], "fit": [], "ok": 0, "iters": []}
-        for X, a0, w0 in zip(Xs, A0, W0, strict=True):
+        good = np.all(np.isfinite(A0), axis=1) & np.all(np.isfinite(W0), axis=1)
+        res["era_failed"] = int(np.sum(~good))
+        for X, a0, w0 in zip(Xs[good], A0[good], W0[good], strict=True):
             res["era"].append(_match(w0, a0 / np.hypot(a0, w0), true_w, true_z))
             sol = fit_one(jnp.asarray(X), jnp.asarray(a0), jnp.asarray(w0))
             v = sol.value
@@ -188,30 +190,25 @@ def main(quick: bool = False) -> str:
             res["iters"].append(int(sol.stats["iterations"]))
         # Timings (warm). One at a time: all trials in sequence, per fit; batched: one vmap
         # over the same trials, per fit (min of `reps` runs each, against machine noise).
-        xs, a0s, w0s = jnp.asarray(Xs), jnp.asarray(A0), jnp.asarray(W0)
+        xs, a0s, w0s = jnp.asarray(Xs[good]), jnp.asarray(A0[good]), jnp.asarray(W0[good])
         if xs.shape[0] == 1:  # 0% noise: batch 4 copies of the one record
             xs, a0s, w0s = (jnp.repeat(v, 4, 0) for v in (xs, a0s, w0s))
         nb = xs.shape[0]
 
-        def best(fn, *args):
-            fn(*args)
-            out = []
-            for _ in range(3):
-                t0 = time.perf_counter()
-                fn(*args)
-                out.append(time.perf_counter() - t0)
-            return min(out)
+        def cpu(fn, *args):
+            # Process CPU seconds of one warm run (the machine is shared: wall clock
+            # measures the other jobs too).
+            t0 = time.process_time()
+            jax.block_until_ready(fn(*args))
+            return time.process_time() - t0
 
-        def sequential(xs, a0s, w0s):
-            for i in range(xs.shape[0]):
-                jax.block_until_ready(fit_one(xs[i], a0s[i], w0s[i]))
-
-        def batched(xs, a0s, w0s):
-            jax.block_until_ready(fit_batch(xs, a0s, w0s))
-
-        res["t_one"] = best(sequential, xs, a0s, w0s) / nb
-        res["t_batch"] = best(batched, xs, a0s, w0s) / nb
-        res["t_era"] = best(lambda x: jax.block_until_ready(era_one(x)), xs[0])
+        # One run per trial (warm: compiled above), median over trials.
+        res["t_one"] = float(
+            np.median([cpu(fit_one, xs[i], a0s[i], w0s[i]) for i in range(xs.shape[0])])
+        )
+        cpu(fit_batch, xs, a0s, w0s)  # compile for this batch size
+        res["t_batch"] = cpu(fit_batch, xs, a0s, w0s) / nb
+        res["t_era"] = float(np.median([cpu(era_one, xs[i]) for i in range(min(nb, 5))]))
         rows[lvl] = res
         for i in range(Xs.shape[0]):
             tag = f"{int(lvl * 1000):03d}_{i:02d}"
@@ -253,11 +250,13 @@ def main(quick: bool = False) -> str:
     ]
     timing = [
         "",
-        "Time per fit (s, warm; numpy baselines single-threaded) and ratios (baseline / jaxvib):",
+        "Time per fit (process CPU seconds, warm, median over trials; numpy baselines "
+        "single-threaded) and ratios (baseline / jaxvib):",
         "",
         "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib ERA + GN | mdof ERA / (ERA + GN) | jaxvib GN iterations (median, max) | scipy LM nfev |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
+    goal = []
     for lvl in noises:
         r = rows[lvl]
         sc = per_level(base["scipy"], lvl)
@@ -277,11 +276,24 @@ def main(quick: bool = False) -> str:
         lines.append(
             f"| {lvl:.0%} | {med(r['fit'], 0)} | {med(sc_err, 0)} | {med(r['fit'], 1)} | {med(sc_err, 1)} | "
             f"{med(r['era'], 0)} | {med(md_err, 0)} | {med(r['era'], 1)} | {med(md_err, 1)} | "
-            f"{r['ok']}/{len(r['fit'])} |"
+            f"{r['ok']}/{len(r['fit'])}"
+            + (f" (jaxvib ERA start failed on {r['era_failed']})" if r["era_failed"] else "")
+            + " |"
         )
         t_sc = float(np.mean([e[3] for e in sc]))
         t_md = float(np.median([e[3] for e in md]))
         nfev = int(np.median([e[4] for e in sc]))
+        gf, gz = (float(np.median([e[j] for e in r["fit"]])) for j in (0, 1))
+        mf, mz = (float(np.median([e[j] for e in md_err])) for j in (0, 1))
+        goal.append(
+            f"- {lvl:.0%}: `fit_damped_modes` frequency {gf:.1e} vs mdof ERA {mf:.1e} "
+            f"({'met' if gf <= mf else 'NOT met'}), damping {gz:.1e} vs {mz:.1e} "
+            f"({'met' if gz <= mz else 'NOT met'}); time: the fit alone "
+            f"{r['t_one'] / t_md:.2f}x mdof ERA's, jaxvib ERA start + fit "
+            f"{(r['t_era'] + r['t_one']) / t_md:.2f}x (goal <= 0.2x: "
+            f"{'met' if r['t_one'] / t_md <= 0.2 else 'NOT met'} for the fit alone, "
+            f"{'met' if (r['t_era'] + r['t_one']) / t_md <= 0.2 else 'NOT met'} with the start)."
+        )
         timing.append(
             f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
             f"{t_sc / r['t_batch']:.1f} | {r['t_era']:.3g} | {t_md:.3g} | {t_md / r['t_era']:.1f} | "
@@ -299,9 +311,18 @@ def main(quick: bool = False) -> str:
         "scipy is the mean over the same trials. jaxvib GN is `fit_damped_modes`' default "
         "iteration (Kaufman variable-projection Jacobian, truncated-SVD step, noise-floor "
         "stop); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
-        "mdof's ERA alone.",
+        "mdof's ERA alone. A jaxvib ERA start with non-finite poles (`era(..., throw=False)` "
+        "failing) is counted in the last column and its trial left out of the jaxvib "
+        "medians; mdof's medians are over all trials.",
     ]
-    return "\n".join(lines + timing + notes) + "\n"
+    goal = [
+        "",
+        "Goal (issue 13: the modal fit at least as accurate as mdof's ERA at a fifth of its "
+        "time; medians, CPU seconds):",
+        "",
+        *goal,
+    ]
+    return "\n".join(lines + timing + goal + notes) + "\n"
 
 
 if __name__ == "__main__":

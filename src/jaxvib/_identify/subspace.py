@@ -9,7 +9,7 @@ where every DOF is sensed, to $M^{-1}K$, $M^{-1}C$, $D_1$ (Eq. 13).
 """
 
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import ClassVar
 
 import equinox as eqx
@@ -27,6 +27,11 @@ from .._uncertainty import Uncertainty, propagate, scaled_inverse
 from .base import AbstractIdentifier
 
 _QUANTITIES = ("x", "v", "a")
+# Default horizon (block rows): HORIZON_PER_ORDER x the order, capped so that the block
+# Hankel data matrix has COLUMNS_PER_ROW times more columns than rows (see
+# `Subspace._horizon`; measured in benchmarks/bench_subspace.py's horizon sweep).
+HORIZON_PER_ORDER = 2.5
+COLUMNS_PER_ROW = 6
 # Derivative order of each measured quantity: its output row of mode j is psi_j lambda_j^k.
 _DERIVATIVE = {"x": 0, "v": 1, "a": 2}
 
@@ -120,11 +125,54 @@ def _block_rows(w, start: int, rows: int, cols: int):
 
 
 def _po_moesp(u, y, horizon: int, order: int):
-    """A, C (and the singular values) of the given order by PO-MOESP."""
-    L32 = _projected_block(u, y, horizon)
+    """A, C (and the singular values) of the given order by PO-MOESP, through the QR of the
+    stacked block Hankel matrices (full float64 accuracy; differentiable)."""
+    L32 = _projected_block_qr(u, y, horizon)
     U, s_k = _leading_svd(L32, order)
     A, C = _realise_ac(U, s_k, order, y.shape[1])
     return A, C, _linalg.svdvals(L32)
+
+
+# Noise-free data: s[order] / s[0] below this goes back to the QR path (`Subspace.fit`).
+_EXACT_GAP = 1e-7
+
+
+def _po_moesp_gram(u, y, horizon: int, order: int):
+    """A, C and the singular values of L32 like `_po_moesp`, from the Gram matrix of the
+    block Hankel data (`_projected_block`) and the eigen-decomposition of L32 L32^T (its
+    eigenvalues are the squared singular values, the eigenvectors the left singular
+    vectors). Both square the conditioning: fine under noise, where the statistical error
+    dominates by orders of magnitude, but values below ~1e-8 of the largest are round-off
+    (noise-free data go through `_po_moesp`)."""
+    L32 = _projected_block(u, y, horizon)
+    V, e = _leading_eigh(L32 @ L32.T, order)
+    pos = e > 0
+    s = jnp.where(pos, jnp.sqrt(jnp.where(pos, e, 1.0)), 0.0)  # finite derivative at 0
+    A, C = _realise_ac(V, s, order, y.shape[1])
+    return A, C, s
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _leading_eigh(M, k: int):
+    """The k leading eigenvectors of the symmetric M and all its eigenvalues, descending,
+    with a derivative that needs only e_i != e_j for j among the k leading ones (as
+    `_leading_svd`: the clustered eigenvalues of the noise subspace would make JAX's eigh
+    rule NaN although those vectors are never used)."""
+    e, V = _linalg.eigh(M)
+    return V[:, ::-1][:, :k], e[::-1]
+
+
+@_leading_eigh.defjvp
+def _leading_eigh_jvp(k, primals, tangents):
+    (M,), (dM,) = primals, tangents
+    e, V = _linalg.eigh(M)
+    e, V = e[::-1], V[:, ::-1]
+    dP = V.T @ dM @ V
+    ek = e[:k]
+    same = jnp.arange(e.shape[0])[:, None] == jnp.arange(k)[None, :]
+    den = ek[None, :] - e[:, None]
+    omega = jnp.where(same, 0.0, dP[:, :k] / jnp.where(same, 1.0, den))
+    return (V[:, :k], e), (V @ omega, jnp.diag(dP))
 
 
 def _realise_ac(U, s, order: int, p: int):
@@ -168,7 +216,115 @@ def _observability_svd(u, y, horizon: int):
     return U, s
 
 
+def _exact_refit(us, ys, A, C, s, horizon: int, order: int):
+    """Noise-free data: the realisation again through the QR path (`_po_moesp`), with the
+    support ratio s[order-1] / s[0] of that path."""
+    del A, C, s
+    A, C, s = _po_moesp(us, ys, horizon, order)
+    return A, C, s[order - 1] / s[0]
+
+
+def _keep_gram(us, ys, A, C, s, horizon: int, order: int):
+    del us, ys, horizon
+    return A, C, s[order - 1] / s[0]
+
+
+def _fast_length(n: int) -> int:
+    """The least 2^a 3^b 5^c >= n (an FFT length without large prime factors)."""
+    best = 1 << int(math.ceil(math.log2(n)))
+    p5 = 1
+    while p5 < best:
+        p3 = p5
+        while p3 < best:
+            k = p3
+            while k < n:
+                k *= 2
+            best = min(best, k)
+            p3 *= 3
+        p5 *= 5
+    return best
+
+
+def _hankel_gram(w, rows: int, cols: int, order_index=None):
+    r"""Gram matrix $W^T W$ of the transposed block Hankel matrix $W$ whose row j holds
+    $w_j, \dots, w_{j + rows - 1}$ (j < cols), without forming W: block (a, b) is
+    $\sum_{j < cols} w_{j+a} w_{j+b}^T$. The first block row comes from the lag products
+    of the whole record (one FFT correlation, O(m log m) per channel pair) minus the
+    samples past `cols`; every other block differs from the first row's by a sum of
+    rank-one end corrections (an exclusive cumulative sum down each block diagonal). Cost
+    O(q^2 m log m + rows^2 q^2) for q channels instead of O(m rows^2 q^2) for the product
+    (or the QR) of W itself. `order_index` (static) lists the rows/columns to return, in
+    that order (position a * q + c: block row a, channel c; default all in order)."""
+    m, q = w.shape
+    nfft = _fast_length(m + rows)
+    Wf = jnp.fft.rfft(w, n=nfft, axis=0)
+    # full[d, c, e] = sum_{j <= m-1-d} w[j, c] w[j+d, e]
+    full = jnp.fft.irfft(jnp.conj(Wf)[:, :, None] * Wf[:, None, :], n=nfft, axis=0)[:rows]
+    t = jnp.arange(rows)
+    d = jnp.arange(rows)
+    later = jnp.minimum(t[:, None] + d[None, :], m - 1)
+    head = w[t][:, None, :, None] * w[later][:, :, None, :]  # (t, d, q, q)
+    tail_idx = jnp.minimum(cols + t[:, None] + d[None, :], m - 1)
+    tail = w[cols + t][:, None, :, None] * w[tail_idx][:, :, None, :]
+    # First block row: drop the samples j >= cols (t <= rows - 2 - d of the tail).
+    keep = (t[:, None] + d[None, :] <= rows - 2)[:, :, None, None]
+    G0 = full - jnp.sum(jnp.where(keep, tail, 0.0), axis=0)
+    # Block (a, a + d) = G0[d] + sum_{t < a} (tail[t, d] - head[t, d]); pairs with
+    # a + d > rows - 1 are never read.
+    steps = jnp.where(keep, tail - head, 0.0)
+    # Exclusive cumulative sum over t (a scan: XLA's CPU cumsum is quadratic in length).
+    _, cum = jax.lax.scan(lambda c, x: (c + x, c), jnp.zeros_like(steps[0]), steps)
+    diag = G0[None] + cum  # (a, d, q, q)
+    if order_index is None:
+        order_index = np.arange(rows * q)
+    return diag.reshape(-1)[_gram_gather(rows, q, tuple(order_index))]
+
+
+@lru_cache(maxsize=32)
+def _gram_gather(rows: int, q: int, order_index: tuple[int, ...]):
+    # Flat index into diag (a, d, q, q) of entry (I, J) of the Gram matrix, rows and columns
+    # taken in `order_index` (position a * q + c = block row a, channel c): block (a, b) is
+    # diag[a, b - a] for a <= b and its transpose diag[b, a - b].T below the diagonal.
+    idx = np.asarray(order_index)
+    a, c = idx // q, idx % q
+    A, B = a[:, None], a[None, :]
+    Ci, Cj = c[:, None], c[None, :]
+    upper = A <= B
+    lo, lag = np.minimum(A, B), np.abs(A - B)
+    c1, c2 = np.where(upper, Ci, Cj), np.where(upper, Cj, Ci)
+    return (((lo * rows + lag) * q + c1) * q + c2).astype(np.int32)
+
+
 def _projected_block(u, y, horizon: int):
+    """The block L32 of the LQ factorisation of the stacked block Hankel matrices
+    [U_f; U_p; Y_p; Y_f]. The lower triangle L is the transposed Cholesky factor of their
+    Gram matrix (`_hankel_gram` of [u, y] with 2i block rows, rows and columns permuted
+    into that order; L L^T = H^T H is what the QR of H gives too, up to column signs that
+    leave L32's left singular vectors and singular values unchanged). Noise-free data make
+    the Gram matrix singular (Y_p, Y_f lie in the span of the inputs and the state), so a
+    ridge of 1e-13 of its mean diagonal keeps the factorisation defined; that perturbs the
+    projection by the same relative amount."""
+    m, r = u.shape
+    p = y.shape[1]
+    i = horizon
+    q = r + p
+    cols = m - 2 * i + 1
+    blk = np.arange(2 * i)[:, None] * q
+    uf = (blk[i:] + np.arange(r)[None, :]).ravel()
+    up = (blk[:i] + np.arange(r)[None, :]).ravel()
+    yp = (blk[:i] + r + np.arange(p)[None, :]).ravel()
+    yf = (blk[i:] + r + np.arange(p)[None, :]).ravel()
+    perm = np.concatenate([uf, up, yp, yf])
+    G = _hankel_gram(jnp.concatenate([u, y], axis=1), 2 * i, cols, perm)
+    ridge = 1e-13 * jnp.trace(G) / G.shape[0]
+    L = _linalg.cholesky(G + ridge * jnp.eye(G.shape[0]))
+    a, b = i * r, i * (r + p)
+    return L[a + b :, a : a + b]
+
+
+def _projected_block_qr(u, y, horizon: int):
+    """L32 by a Householder QR of the stacked block Hankel matrices (the reference that
+    `_projected_block` reproduces; kept for tests)."""
     m, r = u.shape
     p = y.shape[1]
     i = horizon
@@ -283,18 +439,30 @@ class Subspace(AbstractIdentifier):
     physical second-order form when every DOF is sensed.
 
     **Method.** The future outputs are projected on the past inputs and outputs with the
-    future inputs removed (PO-MOESP, Verhaegen 1994: one QR of the stacked block Hankel
-    matrices $[U_f; U_p; Y_p; Y_f]$, then an SVD of the small block $L_{32}$); $C$ and $A$
-    follow from the extended observability matrix (first block row; shift invariance by
-    least squares), then $B$, $D$ and the initial state from one linear least-squares fit of
-    the simulated output to the whole record. Why this member of the family: the past
-    inputs and outputs are instrumental variables, so the estimate is consistent under
-    output noise of any colour (N4SID's oblique projection needs the same QR; plain MOESP
-    and OKID-ERA are biased by coloured noise, OKID also needs a long ARX fit first), and
-    the final output-error fit of $(B, D, g_0)$ makes the input matrices the least-squares
-    ones for the identified poles. Cost: one Householder QR of an
-    $(m - 2i + 1) \times 2i(r + p)$ matrix, an SVD of $ip \times i(r + p)$, and a regression
-    with $(N + Nr + pr)$ unknowns; no iteration.
+    future inputs removed (PO-MOESP, Verhaegen 1994: the lower triangle $L$ of the LQ
+    factorisation of the stacked block Hankel matrices $[U_f; U_p; Y_p; Y_f]$, then the
+    left singular vectors of its block $L_{32}$); $C$ and $A$ follow from the extended
+    observability matrix (first block row; shift invariance by least squares), then $B$,
+    $D$ and the initial state from one linear least-squares fit of the simulated output to
+    the whole record. Why this member of the family: the past inputs and outputs are
+    instrumental variables, so the estimate is consistent under output noise of any colour
+    (N4SID's oblique projection needs the same factorisation; plain MOESP and OKID-ERA are
+    biased by coloured noise, OKID also needs a long ARX fit first), and the final
+    output-error fit of $(B, D, g_0)$ makes the input matrices the least-squares ones for
+    the identified poles.
+
+    **Cost.** $L$ is the Cholesky factor of the Gram matrix of the Hankel data, and that
+    Gram matrix is built without forming the data matrix: lag products of the whole record
+    by FFT plus end corrections, $O(q^2 m \log m + i^2 q^2)$ for $q = r + p$ channels
+    (instead of the $O(m i^2 q^2)$ QR of an $(m - 2i + 1) \times 2i q$ matrix); then a
+    Cholesky of $2iq \times 2iq$, a symmetric eigen-decomposition of $L_{32} L_{32}^T$
+    ($ip \times ip$) and the regression with $(N + Nr + pr)$ unknowns; no iteration. This
+    squares the conditioning, which costs nothing under noise (the statistical error is
+    larger by orders of magnitude) but would lose about half the digits of weakly excited
+    modes on noise-free data: when $s_{N+1} / s_1 < 10^{-7}$ (noise-free to about that
+    level) the realisation is recomputed by Householder QR of the Hankel data at the least
+    horizon that holds the order (2 ceil(N / p) + 2, or the given `horizon`), which is exact
+    to rounding there (only those records pay for it, also under `vmap`).
 
     **Continuous time.** Zero-order hold assumed (inputs constant between samples, as a
     DAC or `ZeroOrderHold()` gives; then the realisation is exact):
@@ -317,8 +485,16 @@ class Subspace(AbstractIdentifier):
     - `order`: the state dimension N (2 per mode). Default 2 x (number of sensed DOFs),
       the complete model when every DOF is sensed; read `stats["singular_values"]` or a
       stabilisation diagram to choose it otherwise.
-    - `horizon`: block rows i of the Hankel matrices (default: enough rows for the order,
-      at least ceil(N / p) + 1, and 2 ceil(N / p) + 2).
+    - `horizon`: block rows i of the Hankel matrices. Default (data-adaptive):
+      $i = \max(2\lceil N/p \rceil + 2,\ \min(\lceil 2.5 N \rceil,\
+      \lfloor (m + 1) / (12 (r + p) + 2) \rfloor))$: 2.5 block rows per state, capped where
+      the Hankel data matrix would have fewer than 6 columns per row ($m - 2i + 1 \ge
+      6 \cdot 2i(r + p)$), never below the least that holds the order. Longer horizons
+      average more noise: on the 8-DOF benchmark chain (order 16, 8 outputs, 4800 samples,
+      default 40) the median worst frequency and damping errors at 1 and 5 % noise fall
+      1.7-9x from the least horizon (6) to 40 and change little at 60 (damping 10 % lower,
+      frequency up to 10 % higher; benchmarks/bench_subspace.py, horizon sweep); exact
+      data are exact at any horizon.
     - `physical`: `None` (default) gives the physical `StateSpaceModel` when possible and
       the `RealisationModel` otherwise; `True` requires it (error if impossible);
       `False` always gives the `RealisationModel`.
@@ -339,7 +515,9 @@ class Subspace(AbstractIdentifier):
     part + 1j std of the imaginary part, order of `eigenvalues()` of the realisation),
     `frequency_std` and `damping_std` (one per mode, the order of `stats`).
 
-    **stats:** `singular_values` (of L32: the order shows as a gap), `residual_norm`
+    **stats:** `singular_values` (of L32 at the horizon used: the order shows as a gap;
+    from the Gram path, so values below about 1e-8 of the largest are round-off),
+    `residual_norm`
     (relative output error of the identified model simulated from the measured inputs),
     `n_samples`, `order`, `frequencies` (rad/s, one per mode) and `damping_ratios`,
     `mode_shapes` (p x N complex, displacement shapes at the sensors, largest entry 1),
@@ -429,11 +607,19 @@ class Subspace(AbstractIdentifier):
             )
         return tuple(q for q in _QUANTITIES if q in self.outputs)
 
-    def _horizon(self, order: int, p: int) -> int:
+    def _horizon(self, order: int, p: int, m: int | None = None, r: int = 1) -> int:
+        """Block rows i: `horizon` if given; else the least that holds the order,
+        2 ceil(N / p) + 2, raised towards `HORIZON_PER_ORDER` x N and capped where the
+        Hankel data matrix stops having `COLUMNS_PER_ROW` times more columns than rows
+        (m - 2i + 1 >= 6 x 2i(r + p)). Without `m`: the least."""
         if self.horizon is not None:
             return self.horizon
-        k = math.ceil(order / p)
-        return max(k + 1, 2 * k + 2)
+        least = 2 * math.ceil(order / p) + 2
+        if m is None:
+            return least
+        target = math.ceil(HORIZON_PER_ORDER * order)
+        cap = (m + 1) // (2 * COLUMNS_PER_ROW * (r + p) + 2)
+        return max(least, min(target, cap))
 
     def _check(self, data) -> TimeRecord:
         if not isinstance(data, TimeRecord):
@@ -470,7 +656,7 @@ class Subspace(AbstractIdentifier):
         p = y.shape[1]
         n = rec.n
         order = 2 * n if self.order is None else self.order
-        i = self._horizon(order, p)
+        i = self._horizon(order, p, m, r)
         if i * p < order + p:
             raise ValueError(
                 f"`horizon` = {i} block rows of {p} outputs cannot hold order {order}: "
@@ -498,7 +684,21 @@ class Subspace(AbstractIdentifier):
         # the QR and the SVD rank decision independent of units.
         us, ys, su, sy = _unit_rms(u, y)
 
-        A, Cs, s = _po_moesp(us, ys, i, order)
+        # The fast path (Gram matrix, O(m i q^2 log m)); noise-free data, where it would lose
+        # half the digits in weakly excited directions, are redone by QR at the least
+        # horizon that holds the order (exact data need no more; computed only then).
+        A, Cs, s = _po_moesp_gram(us, ys, i, order)
+        i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
+        A, Cs, support = _linalg.lazy_cond(
+            s[order] < _EXACT_GAP * s[0],
+            partial(_exact_refit, horizon=i_exact, order=order),
+            partial(_keep_gram, horizon=i_exact, order=order),
+            us,
+            ys,
+            A,
+            Cs,
+            s,
+        )
         Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
         ls = _lstsq.solve(Z, Yv)
         theta = ls.P[:, 0]
@@ -555,7 +755,7 @@ class Subspace(AbstractIdentifier):
         n_samples = jnp.asarray(m)
         finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(y))
         ok_poles = jnp.all(jnp.isfinite(lam))
-        supported = s[order - 1] > 1e-12 * s[0]
+        supported = support > 1e-12
         result = RESULTS.where(
             finite,
             RESULTS.where(
