@@ -5,7 +5,7 @@ import tempfile
 
 # The test processes never use the user's persistent compilation cache or JAX cache
 # settings: the block below gives the run its own. One CPU device per test process (xdist
-# runs one process per core already); the all-core default is tested in subprocesses
+# runs one process per core already); the all-core setting is tested in subprocesses
 # (test_runtime, test_study_scale). Set JAXVIB_HOST_DEVICES to run the suite otherwise.
 os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 os.environ.pop("JAXVIB_CACHE", None)
