@@ -38,8 +38,8 @@
 Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine at load
 average 20-29, session 12 of issue 15; each command under `timeout`):
 
-- Two host devices (why it stays opt-in: the deadlock above): OutputError and Subspace studies (the `tests/helpers.py` cases, 64
-  trials in blocks of 16 per device, both devices at once) 2 and 3 times (Chebyshev once), all
+- Two host devices (why it stays opt-in: the deadlock above): OutputError, Subspace, Chebyshev and StateSpace studies (the `tests/helpers.py` cases, 64
+  trials in blocks of 16 per device, both devices at once) 3, 5, 3 and 2 times, all
   trials successful, none hung; the Study, sweep, resume, CLI, two-process and
   contract Monte Carlo tests (every registered identifier) passed with
   `JAXVIB_HOST_DEVICES=auto`; but the smaller OutputError study test above hung in two
