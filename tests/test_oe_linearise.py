@@ -48,6 +48,6 @@ def test_structured_linearisation_matches_forward_mode_jacobian(kind):
     z = z0 * (1 + 0.05 * jnp.sin(jnp.arange(z0.size)))  # away from the start
     got = jax.jit(lambda zz: prob.linearise(zz))(z)
     want = jax.jit(lambda zz: prob.linearise_reference(zz))(z)
-    for g, w in zip(got, want):
+    for g, w in zip(got, want, strict=True):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-8,
                                    atol=1e-10 * float(jnp.max(jnp.abs(w))))
