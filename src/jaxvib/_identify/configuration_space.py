@@ -286,6 +286,9 @@ def _massive(M, rows):
     acceleration is only noise, far below the threshold; where round-off decides the
     mass's sign the force test does not depend on it.)"""
     w = rows.w[:, None]
-    a_rms = jnp.sqrt(jnp.sum(w * rows.a**2, axis=0) / jnp.maximum(jnp.sum(w), 1e-300))
-    force = jnp.diagonal(M) * a_rms
+    # RMS scaled by each channel's peak: no overflow or underflow at extreme data scales.
+    peak = jnp.max(jnp.abs(jnp.where(w > 0, rows.a, 0.0)), axis=0)
+    unit = jnp.where(peak > 0, peak, 1.0)
+    mean_sq = jnp.sum(w * (rows.a / unit[None, :]) ** 2, axis=0) / jnp.maximum(jnp.sum(w), 1e-300)
+    force = jnp.diagonal(M) * (peak * jnp.sqrt(mean_sq))
     return force > 1e-7 * jnp.max(jnp.abs(force))
