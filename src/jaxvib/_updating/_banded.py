@@ -22,7 +22,7 @@ import numpy as np
 from jax.custom_derivatives import SymbolicZero
 
 from .. import _linalg
-from ._eigen import _SQRT_EPS, _subspace_iterate, _subspace_tangents
+from ._eigen import _SQRT_EPS, _subspace_iterate, _subspace_tangents, subspace_sizes
 
 
 def bandwidth(pm) -> int:
@@ -77,12 +77,7 @@ class BandedModes(eqx.Module):
         return max(self.bandwidth, 16) if self.block_size is None else self.block_size
 
     def sizes(self, n: int, k: int) -> tuple[int, int]:
-        g = max(8, k // 2) if self.guard is None else self.guard
-        s = min(n, k + g)
-        blk = min(n, s + 10 if self.block is None else self.block)
-        if blk < s:
-            raise ValueError(f"`block` must be at least k + guard = {s}, got {blk}.")
-        return s, blk
+        return subspace_sizes(n, k, self.guard, self.block)
 
     def blocks(self, n: int):
         """Static block layout: (number of blocks, padded size)."""

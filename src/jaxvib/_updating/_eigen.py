@@ -79,6 +79,17 @@ class DenseModes(eqx.Module):
         return lowest_modes(K, M, k)
 
 
+def subspace_sizes(n: int, k: int, guard: int | None, block: int | None) -> tuple[int, int]:
+    """(converged vectors + guard vectors, iterated block size) of a subspace iteration for
+    the k lowest of n modes (shared by `SubspaceModes` and `BandedModes`)."""
+    g = max(8, k // 2) if guard is None else guard
+    s = min(n, k + g)
+    b = min(n, s + 10 if block is None else block)
+    if b < s:
+        raise ValueError(f"`block` must be at least k + guard = {s}, got {b}.")
+    return s, b
+
+
 class SubspaceModes(eqx.Module):
     r"""The k lowest modes only, by shift-invert subspace iteration (Bathe's method),
     for large models.
@@ -109,12 +120,7 @@ class SubspaceModes(eqx.Module):
     shift: float | None = eqx.field(static=True, default=None)
 
     def sizes(self, n: int, k: int) -> tuple[int, int]:
-        g = max(8, k // 2) if self.guard is None else self.guard
-        s = min(n, k + g)
-        b = min(n, s + 10 if self.block is None else self.block)
-        if b < s:
-            raise ValueError(f"`block` must be at least k + guard = {s}, got {b}.")
-        return s, b
+        return subspace_sizes(n, k, self.guard, self.block)
 
     def __call__(self, K, M, k: int):
         return _subspace_modes(K, M, k, self)
