@@ -220,7 +220,9 @@ def test_invalid_meta_json_is_rewritten_and_chunks_reused(tmp_path, fresh, monke
     runs, saves = [], []
     real_run, real_save = _trials.Runner.run, _store.ChunkStore.save
     monkeypatch.setattr(
-        _trials.Runner, "run", lambda self, start, n: runs.append((start, n)) or real_run(self, start, n)
+        _trials.Runner,
+        "run",
+        lambda self, start, n: runs.append((start, n)) or real_run(self, start, n),
     )
     monkeypatch.setattr(
         _store.ChunkStore, "save", lambda self, i, *a: saves.append(i) or real_save(self, i, *a)
@@ -814,8 +816,13 @@ def test_undriven_decoupled_dof_with_absolute_noise_is_not_successful(symmetric)
     ident = jv.ConfigurationSpace(symmetric=symmetric)
     sol = jv.identify(noisy, ident, throw=False)
     assert sol.result == jv.RESULTS.poorly_determined
-    with pytest.raises(jv.IdentificationError, match=r"mass at DOF\(s\) 3 is zero or negative"):
+    with pytest.raises(
+        jv.IdentificationError, match=r"mass at DOF\(s\) 3 is zero or negative"
+    ) as e:
         jv.identify(noisy, ident)
+    # No self-contradicting "only N of the N directions" sentence beside it.
+    p = int(sol.stats["unknowns"])
+    assert f"only {p} of the {p} directions" not in str(e.value), str(e.value)
     # The same DOF driven (a force on every DOF): the fit is right and successful.
     m3 = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
     exc3 = jv.Multisine(

@@ -10,7 +10,7 @@ from .._checks import as_float, check_positive_definite, check_square, check_sym
 from .._lstsq import finite
 from .._measure import GaussianNoise
 from .._model import StructuralModel
-from .._solution import RESULTS, Identification
+from .._solution import RESULTS, Identification, failure
 from . import _noise
 from ._diagnose import explain_regression
 from ._noise import EstimatedNoise, FitChecks
@@ -263,6 +263,16 @@ class ConfigurationSpace(AbstractIdentifier):
                     "homogeneous and noisy data give them the trivial solution. Apply a force "
                     "at (or coupled to) these DOFs, or give `known_mass`."
                 )
+        unexplained = _noise.unexplained_dofs(solution, self.checks)
+        st = solution.stats
+        if (
+            massless
+            and not unexplained
+            and int(np.asarray(st["statistical_rank"])) >= int(np.asarray(st["unknowns"]))
+        ):
+            # Every direction of the regressor is determined: the zero mass is the only
+            # reason, and the noise-floor diagnosis would contradict itself.
+            return f"ConfigurationSpace: {RESULTS[failure(solution.result)]}" + massless
         Z, _, w, labels = self._regression(rows)
         Zw = np.asarray(Z) * np.sqrt(np.asarray(w))[:, None]
         text = explain_regression(
@@ -273,7 +283,7 @@ class ConfigurationSpace(AbstractIdentifier):
             "ConfigurationSpace",
             needs_forces=None if self.known_mass is not None else rows.n,
             noise_dead=_noise.dofs_at_noise_level(data, rows, self.noise),
-            unexplained=_noise.unexplained_dofs(solution, self.checks),
+            unexplained=unexplained,
         )
         return text + massless
 
