@@ -13,6 +13,7 @@ through the scan), never from finite differences.
 
 from typing import Any
 
+import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,7 @@ import numpy as np
 from .. import _linalg
 from .._checks import concrete
 from .._model import StateSpaceModel, StructuralModel, _sort_eigenvalues, _state_matrix
+from .._simulate import _force, _guard
 
 QUANTITIES = ("x", "v", "a")
 
@@ -357,13 +359,93 @@ def discretise(MinvK, MinvC, D1, dt):
 def predict(structure: Structure, sensors: Sensors, theta, g0, u, dt):
     """Simulated measured channels (m, p) for held forces u (m, r) and initial state g0."""
     MinvK, MinvC, D1 = structure.matrices(theta)
-    n = structure.n
     Phi, Gam = discretise(MinvK, MinvC, D1, dt)
 
     def step(g, uj):
         return Phi @ g + Gam @ uj, g
 
     _, G = jax.lax.scan(step, g0, u)
+    return _channels(sensors, G, u, MinvK, MinvC, D1)
+
+
+def predict_continuous(
+    structure: Structure,
+    sensors: Sensors,
+    theta,
+    g0,
+    excitation,
+    ts,
+    simulator,
+    *,
+    forward: bool = False,
+):
+    """Simulated measured channels (m, p) for a continuous excitation f(t), by
+    `diffrax.diffeqsolve` of g' = A g + [0; D1] f(t) from g0 at ts[0], saved at the sample
+    times `ts`, with the settings of `simulator` (a `jaxvib.Diffrax`: solver, tolerances,
+    steps clipped onto the sample times and the excitation's jumps, as `simulate`). The
+    accelerations use f at the sample times, as `simulate` records them.
+
+    `forward=True` makes the solve forward-mode differentiable (`diffrax.ForwardMode`:
+    `jax.jvp`/`jax.jacfwd`, exact derivatives of the discrete solution); the default
+    (`diffrax.RecursiveCheckpointAdjoint`) is reverse-mode differentiable instead."""
+    MinvK, MinvC, D1 = structure.matrices(theta)
+    n, r = D1.shape
+    J = excitation.initial_velocity_impulse()
+    if J is not None:  # an impulse at t0 adds M^-1 B J to the velocity (as `simulate`)
+        g0 = g0 + jnp.concatenate([jnp.zeros(n), D1 @ J])
+    A = _state_matrix(MinvK, MinvC)
+    Bss = jnp.concatenate([jnp.zeros((n, r)), D1])
+    G = _solve_linear(A, Bss, g0, excitation, ts, simulator, forward)
+    return _channels(sensors, G, excitation.sample(ts), MinvK, MinvC, D1)
+
+
+def _linear_field(t, g, args):
+    # Module level (not a closure), so diffrax's compilation cache is shared (as _simulate).
+    A, Bss, exc, guard = args
+    return A @ g + Bss @ _force(exc, t, guard)
+
+
+_LINEAR_TERM = diffrax.ODETerm(_linear_field)
+
+
+def _solve_linear(A, Bss, g0, excitation, ts, simulator, forward: bool):
+    """States (m, 2n) at `ts` of g' = A g + Bss f(t), g(ts[0]) = g0 (NaN where diffrax
+    fails, e.g. beyond `max_steps`: a result code downstream, never an exception)."""
+    jumps = excitation.jump_times(ts[0], ts[-1])
+    if jumps is not None and jumps.shape[0] == 0:
+        jumps = None
+    max_steps = simulator.max_steps
+    if max_steps is None:
+        # The model is a traced unknown here: the bound of `simulate` for traced values
+        # (the samples and jumps, each a step, plus 2**20), a loop bound, not a cost.
+        extra = 0 if jumps is None else int(jumps.shape[0])
+        steps = 4 * (int(ts.shape[0]) + extra) + 4096 + 2**20
+        max_steps = 1 << (steps - 1).bit_length()
+    controller = diffrax.ClipStepSizeController(
+        diffrax.PIDController(rtol=simulator.rtol, atol=simulator.atol),
+        step_ts=ts,
+        jump_ts=jumps,
+    )
+    sol = diffrax.diffeqsolve(
+        _LINEAR_TERM,
+        simulator.solver,
+        t0=ts[0],
+        t1=ts[-1],
+        dt0=None,
+        y0=g0,
+        args=(A, Bss, excitation, None if jumps is None else _guard(jumps, ts)),
+        saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=controller,
+        adjoint=diffrax.ForwardMode() if forward else diffrax.RecursiveCheckpointAdjoint(),
+        max_steps=max_steps,
+        throw=False,
+    )
+    return jnp.where(sol.result == diffrax.RESULTS.successful, sol.ys, jnp.nan)
+
+
+def _channels(sensors: Sensors, G, u, MinvK, MinvC, D1):
+    """The measured channels (m, p) from the states G (m, 2n) and forces u (m, r)."""
+    n = MinvK.shape[0]
     X, V = G[:, :n], G[:, n:]
     idx = np.asarray(sensors.dofs)
     out = []

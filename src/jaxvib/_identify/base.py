@@ -45,6 +45,9 @@ class AbstractIdentifier(eqx.Module):
     - `settings_ok() -> bool array`: traceable value checks of the settings (e.g. a
       `known_mass` that is positive definite) for when they are traced (vmap over
       settings); a False gives `RESULTS.invalid_data`.
+    - `check_data(data) -> None`: value checks of the data against the settings on
+      concrete values, run by `identify` before its jitted fit so they can raise a clear
+      error (default: none; the traced counterpart belongs in `fit` as a result code).
     """
 
     cli_name: ClassVar[str] = ""
@@ -77,6 +80,9 @@ class AbstractIdentifier(eqx.Module):
     def settings_ok(self):
         """Traceable value checks of the settings (default: none)."""
         return jnp.array(True)
+
+    def check_data(self, data) -> None:
+        """Concrete value checks of the data against the settings (default: none)."""
 
 
 def registry() -> dict[str, type[AbstractIdentifier]]:
@@ -135,6 +141,7 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
         # Value checks need values: run them here, before the jitted fit, where they can
         # name the record and field. Inside the fit they are a result code instead.
         check_values(data, identifier.stacks_records)
+        identifier.check_data(data)
     sol = eqx.filter_jit(_fit)(data, identifier)
     if throw:
         if concrete(sol.result):

@@ -13,9 +13,12 @@ import numpy as np
 import optimistix as optx
 
 from .. import _linalg
+from .._checks import concrete
+from .._excitation import AbstractExcitation
 from .._model import StateSpaceModel, StructuralModel
 from .._parametrised._rank import describe_null_space
 from .._record import TimeRecord
+from .._simulate import AbstractSimulator, Diffrax, ZeroOrderHold
 from .._solution import RESULTS, Identification
 from .._uncertainty import build, scaled_inverse, state_names
 from ._output_model import (
@@ -26,6 +29,7 @@ from ._output_model import (
     make_sensors,
     make_structure,
     predict,
+    predict_continuous,
 )
 from .base import AbstractIdentifier
 
@@ -126,6 +130,10 @@ def levenberg_marquardt(rtol: float = 1e-10, atol: float = 1e-10):
     return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=_LeastSquaresQR())
 
 
+# A record's `f` agrees with the excitation's samples to this fraction of their peak.
+_AGREE_TOL = 1e-8
+
+
 def _as_records(data) -> list[TimeRecord]:
     if isinstance(data, TimeRecord):
         return [data]
@@ -139,13 +147,18 @@ def _as_records(data) -> list[TimeRecord]:
 
 
 class _Data(eqx.Module):
-    """The records as OutputError sees them: measured channels, masks, held forces."""
+    """The records as OutputError sees them: measured channels, masks, held forces (the
+    excitation's samples when one is given), and with a continuous excitation the sample
+    times and the excitations."""
 
     Y: list  # (m_k, p) measured channels, zero where missing
     mask: list  # (m_k, p) bool, True where a sample is used
     u: list  # (m_k, r) held forces
     dt: list
     finite: jax.Array  # no inf in the used data or the forces
+    t: list | None = None  # (m_k,) sample times (continuous excitation only)
+    exc: tuple | None = None  # one excitation per record (continuous excitation only)
+    agrees: Any = True  # records' `f` agree with the excitation's samples
 
 
 class OutputError(AbstractIdentifier):
@@ -154,14 +167,17 @@ class OutputError(AbstractIdentifier):
     Minimises $\sum_{k,j,c} \sigma_c^{-2}\,(y_{kjc} - \hat y_{kjc}(p))^2$ over the model
     parameters and the unknown initial state of each record k, where $\hat y$ is the
     model's response to the *measured* forces by the exact zero-order-hold recursion
-    (the force held over each sample interval; see `ZeroOrderHold`) and $y$ the measured
-    x, v and/or a channels. Unlike equation-error least squares (ConfigurationSpace,
+    (the force held over each sample interval; see `ZeroOrderHold`), or, when the force
+    is a continuous excitation (`excitation=`: a swept sine, a multisine, a force
+    interpolated between its samples), by `diffrax.diffeqsolve` of the model's
+    first-order ODE driven by it; $y$ is the measured x, v and/or a channels. Unlike equation-error least squares (ConfigurationSpace,
     StateSpace), noise on the responses does not bias the estimate: it is consistent
     and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
 
     The sensitivities come from JAX-differentiated system matrices propagated by their
     own exact recursion (forward mode, never finite differences), accumulated straight into
-    per-channel normal equations; the default iteration is Gauss-Newton, safeguarded by a
+    per-channel normal equations (with `excitation=`: forward mode through the diffrax
+    solve, `diffrax.ForwardMode`); the default iteration is Gauss-Newton, safeguarded by a
     line search and Levenberg-Marquardt damping on the same normal equations (the cost
     never increases), stopped when the step is below ~0.3 of the estimate's standard errors
     (Fisher metric); any optimistix least-squares solver can be given instead. Channel weights $1/\sigma_c$: the given `noise`
@@ -197,6 +213,19 @@ class OutputError(AbstractIdentifier):
     - `solver`: default (None) the safeguarded Gauss-Newton above; or an optimistix
       least-squares solver, e.g. `jaxvib.levenberg_marquardt()`.
     - `max_steps`: per pass (default 100).
+    - `excitation`: the force as a continuous excitation (any jaxvib excitation, e.g.
+      `SweptSine`, `Multisine`, `Sampled(t, f, interpolation="linear")`), or a tuple of
+      one per record. The records may then have `f=None`; a record's `f`, when given,
+      must equal the excitation's samples at its times (the held midpoint values with
+      `simulator=ZeroOrderHold()`). Default None: the records' sampled `f`, held over
+      each interval (exact for zero-order-hold forces; for a continuous force that is an
+      O(dt) model error, which biases the estimate even on exact data).
+    - `simulator`: with `excitation`, how the model response is computed: `Diffrax()`
+      (default; its solver, `rtol`, `atol` and `max_steps`, stepping onto the sample
+      times and the excitation's jumps, as `simulate`) or `ZeroOrderHold()` (the
+      excitation held at each interval's midpoint, as `simulate(...,
+      simulator=ZeroOrderHold())` and `cramer_rao` by default). The default start
+      (least squares or `Subspace`) uses the excitation's samples as the forces.
 
     **Returns** (through [`jaxvib.identify`][]): an `Identification` with the model, the
     `initial_conditions` `(x0, v0)` (stacked over records when several), `uncertainty` (a
@@ -241,8 +270,34 @@ class OutputError(AbstractIdentifier):
     noise: Any = None
     solver: Any = None
     max_steps: int = eqx.field(static=True, default=100)
+    excitation: Any = None
+    simulator: Any = None
 
     def __check_init__(self):
+        exc = self.excitation
+        excs = tuple(exc) if isinstance(exc, list | tuple) else (exc,)
+        if exc is not None and (
+            not excs or not all(isinstance(e, AbstractExcitation) for e in excs)
+        ):
+            bad = next((e for e in excs if not isinstance(e, AbstractExcitation)), exc)
+            raise TypeError(
+                "`excitation` must be a jaxvib excitation (SweptSine, Multisine, "
+                "Sampled(t, f, interpolation='linear'), ...) or a tuple of one per record, "
+                f"got {type(bad).__name__}."
+            )
+        if self.simulator is not None:
+            if not isinstance(self.simulator, Diffrax | ZeroOrderHold):
+                raise TypeError(
+                    "`simulator` must be jaxvib.Diffrax(...) or jaxvib.ZeroOrderHold(), got "
+                    f"{type(self.simulator).__name__}."
+                )
+            if exc is None:
+                raise ValueError(
+                    "`simulator=` applies to a continuous `excitation=`; without one the "
+                    "records' sampled `f` is held over each interval (exact zero-order "
+                    "hold). For a force measured and interpolated between its samples pass "
+                    "`excitation=jaxvib.Sampled(record.t, record.f, interpolation='linear')`."
+                )
         if self.initial_state not in ("estimate", "zero"):
             raise ValueError(
                 f"`initial_state` must be 'estimate' or 'zero', got {self.initial_state!r}."
@@ -275,19 +330,105 @@ class OutputError(AbstractIdentifier):
         return 2 * n + r + 2
 
     # --- set-up -----------------------------------------------------------------------
+    @property
+    def _continuous(self) -> bool:
+        """The model response by diffrax (a continuous excitation with `Diffrax()`)."""
+        return self.excitation is not None and not isinstance(self.simulator, ZeroOrderHold)
+
+    def _sim(self) -> AbstractSimulator:
+        return Diffrax() if self.simulator is None else self.simulator
+
+    def _excitations(self, records) -> tuple | None:
+        """One excitation per record (None without `excitation=`), shape-checked."""
+        if self.excitation is None:
+            return None
+        exc = self.excitation
+        K = len(records)
+        if isinstance(exc, AbstractExcitation):
+            if K != 1:
+                raise ValueError(
+                    f"`excitation` is one excitation but the data hold {K} records: pass a "
+                    f"tuple of {K} excitations, one per record (the same one repeated if the "
+                    "tests share it)."
+                )
+            excs = (exc,)
+        else:
+            excs = tuple(exc)
+            if len(excs) != K:
+                raise ValueError(
+                    f"`excitation` holds {len(excs)} excitations but the data hold {K} "
+                    "records: give one per record."
+                )
+        for k, (e, rec) in enumerate(zip(excs, records, strict=True)):
+            where = f" (record {k})" if K > 1 else ""
+            if rec.f is not None and rec.f.shape[1] != e.r:
+                raise ValueError(
+                    f"`excitation`{where} has {e.r} channels but the record's `f` has "
+                    f"{rec.f.shape[1]}; they must describe the same force channels."
+                )
+        if len({e.r for e in excs}) != 1:
+            raise ValueError(
+                f"The excitations have {sorted({e.r for e in excs})} channels; all records "
+                "must have the same force channels."
+            )
+        return excs
+
+    def _excitation_samples(self, exc, t):
+        """The forces (m, r) the model sees at the samples: f(t_j) (diffrax), or the value
+        at each interval's midpoint, held over it (zero-order hold, as `simulate`)."""
+        if self._continuous:
+            return exc.sample(t)
+        return exc.sample(t + (t[1] - t[0]) / 2)
+
+    def check_data(self, data) -> None:
+        """On concrete data (before the jitted fit): a record's `f` must agree with the
+        excitation's samples."""
+        if self.excitation is None or not concrete(self.excitation):
+            return
+        records = _as_records(data)
+        excs = self._excitations(records)
+        for k, (e, rec) in enumerate(zip(excs, records, strict=True)):
+            if rec.f is None:
+                continue
+            want = np.asarray(self._excitation_samples(e, rec.t))
+            got = np.asarray(rec.f)
+            err = np.max(np.abs(got - want))
+            peak = np.max(np.abs(want))
+            if not err <= _AGREE_TOL * peak:
+                where = f"record {k}'s" if len(records) > 1 else "the record's"
+                at = (
+                    "at its sample times"
+                    if self._continuous
+                    else "at the midpoints of its intervals (simulator=ZeroOrderHold())"
+                )
+                raise ValueError(
+                    f"`excitation` does not match {where} `f`: the excitation sampled {at} "
+                    f"differs from `f` by up to {err:.3g} (peak {peak:.3g}). Pass the "
+                    "excitation that made the record, or the record with `f=None`"
+                    + (
+                        ""
+                        if not self._continuous
+                        else "; a record from simulate(..., simulator=ZeroOrderHold()) holds the "
+                        "midpoint values, so use simulator=ZeroOrderHold() for it"
+                    )
+                    + "."
+                )
+
     def _setup(self, records):
         qs = [tuple(q for q in QUANTITIES if getattr(rec, q) is not None) for rec in records]
         if len(set(qs)) != 1:
             raise ValueError(
-                "All records must measure the same quantities (x, v, a); got "
-                f"{sorted(set(qs))}."
+                f"All records must measure the same quantities (x, v, a); got {sorted(set(qs))}."
             )
         quantities = qs[0]
         channels = {rec.n for rec in records}
         if len(channels) != 1:
             raise ValueError(f"All records must have the same response channels, got {channels}.")
         nch = channels.pop()
+        excs = self._excitations(records)
         rs = {0 if rec.f is None else rec.f.shape[1] for rec in records}
+        if excs is not None:
+            rs = {excs[0].r}
         if len(rs) != 1:
             raise ValueError(f"All records must have the same force channels, got {sorted(rs)}.")
         r = rs.pop()
@@ -322,34 +463,73 @@ class OutputError(AbstractIdentifier):
             B = jnp.zeros((n, r)).at[np.asarray(dofs)].set(rec.B)
         S = make_structure(self.structure, n=n, r=r, known_mass=self.known_mass, B=B)
         if S.r != r:
-            raise ValueError(
-                f"The structure has {S.r} force channels but the records have {r}."
-            )
+            if excs is not None:
+                raise ValueError(
+                    f"`excitation` has {r} channels but the model has r = {S.r} force "
+                    "channels (columns of B); match them."
+                )
+            raise ValueError(f"The structure has {S.r} force channels but the records have {r}.")
         return S, sensors, quantities
 
     def _data(self, records, quantities, r) -> _Data:
         Y, mask, u, dt = [], [], [], []
         finite = jnp.array(True)
-        for rec in records:
+        agrees = jnp.array(True)
+        excs = self._excitations(records)
+        for k, rec in enumerate(records):
             y = jnp.concatenate([getattr(rec, q) for q in quantities], axis=1)
             ok = ~jnp.isnan(y)
             if rec.weights is not None:
                 ok = ok & (rec.weights[:, None] > 0)
             finite = finite & jnp.all(jnp.where(ok, jnp.isfinite(y), True))
-            f = jnp.zeros((rec.m, r)) if rec.f is None else rec.f
+            if excs is not None:
+                f = self._excitation_samples(excs[k], rec.t)
+                if rec.f is not None:  # traced counterpart of `check_data`
+                    err = jnp.max(jnp.abs(rec.f - f))
+                    agrees = agrees & (err <= _AGREE_TOL * jnp.max(jnp.abs(f)))
+            else:
+                f = jnp.zeros((rec.m, r)) if rec.f is None else rec.f
             finite = finite & jnp.all(jnp.isfinite(f))
             Y.append(jnp.where(ok, y, 0.0))
             mask.append(ok)
             u.append(jnp.where(jnp.isfinite(f), f, 0.0))
             dt.append(rec.t[1] - rec.t[0])
-        return _Data(Y, mask, u, dt, finite)
+        if self._continuous:
+            return _Data(Y, mask, u, dt, finite, [rec.t for rec in records], excs, agrees)
+        return _Data(Y, mask, u, dt, finite, agrees=agrees)
+
+    def _start_data(self, data, records, d):
+        """The data the start's identifier sees: with an excitation, the records with the
+        excitation's samples as their forces."""
+        if self.excitation is None:
+            return data
+        out = []
+        for rec, f in zip(records, d.u, strict=True):
+            B = rec.B
+            if B is None and f.shape[1] == rec.n:
+                B = jnp.eye(rec.n)
+            out.append(
+                TimeRecord(
+                    t=rec.t,
+                    x=rec.x,
+                    v=rec.v,
+                    a=rec.a,
+                    f=f,
+                    B=B,
+                    weights=rec.weights,
+                    missing=rec.missing,
+                )
+            )
+        return out[0] if isinstance(data, TimeRecord) else out
 
     def _start(self, data, records, S, quantities):
         init = self.initial
         if init is None:
             if S.kind == "parametrised":
                 return S.pack(S.pmodel)
-            if set(quantities) == set(QUANTITIES) and records[0].f is not None:
+            if set(quantities) == set(QUANTITIES) and (
+                records[0].f is not None or self.excitation is not None
+            ):
                 from .configuration_space import ConfigurationSpace
                 from .state_space import StateSpace
 
@@ -375,7 +555,7 @@ class OutputError(AbstractIdentifier):
                 raise ValueError("Each record needs at least two samples.")
         S, sensors, quantities = self._setup(records)
         d = self._data(records, quantities, S.r)
-        theta0 = self._start(data, records, S, quantities)
+        theta0 = self._start(self._start_data(data, records, d), records, S, quantities)
         n, P, K = S.n, S.size, len(records)
         est_g0 = self.initial_state == "estimate"
         Q = P + (2 * n * K if est_g0 else 0)
@@ -389,20 +569,17 @@ class OutputError(AbstractIdentifier):
         g_scale = _state_scale(S, sensors, theta0, d)
         scale = jnp.concatenate([scale_t] + ([jnp.tile(g_scale, K)] if est_g0 else []))
 
-        def residuals(params, sig):
-            theta = params[:P]
-            out = []
-            for k in range(K):
-                g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if est_g0 else jnp.zeros(2 * n)
-                yk = predict(S, sensors, theta, g0, d.u[k], d.dt[k])
-                out.append(jnp.where(d.mask[k], (yk - d.Y[k]) / sig[None, :], 0.0).ravel())
-            return jnp.concatenate(out)
-
-        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps)
+        sim = self._sim() if self._continuous else None
+        prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps, sim)
         to_params = prob.to_params  # solver coordinates -> parameters (positivity: Structure)
 
+        def residuals(params, sig, forward=False):
+            # Records stacked, each (m_k, p) row-major: as the errors, weighted.
+            return (prob.errors_params(params, forward=forward) / sig[None, :]).ravel()
+
         def scaled(z, sig):
-            return residuals(to_params(z), sig)
+            # optimistix's solvers linearise by forward mode (diffrax.ForwardMode).
+            return residuals(to_params(z), sig, forward=True)
 
         def channel_rms(params):
             r = residuals(params, jnp.ones_like(sig_signal))
@@ -449,9 +626,7 @@ class OutputError(AbstractIdentifier):
         dparams = jax.jvp(prob.to_params, (zfinal,), (jnp.ones_like(zfinal),))[1]
         dparams = jax.lax.stop_gradient(dparams)
         fisher = (
-            jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2])
-            / dparams[:, None]
-            / dparams[None, :]
+            jnp.einsum("c,cqs->qs", 1 / ns**2, lin_final[2]) / dparams[:, None] / dparams[None, :]
         )
         _, Fs = scaled_inverse(fisher)
         w = _linalg.eigh(Fs)[0]
@@ -477,8 +652,12 @@ class OutputError(AbstractIdentifier):
         result = RESULTS.where(
             d.finite & jnp.all(jnp.isfinite(params)), result, RESULTS.nonfinite_data
         )
+        # A record's `f` that is not the excitation's samples (`check_data` raises on it).
+        result = RESULTS.where(d.agrees, result, RESULTS.invalid_data)
         names = S.names + (state_names(n, K) if est_g0 else ())
-        unc = build(S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std))
+        unc = build(
+            S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std)
+        )
         theta, unc = S.mark_undetermined(theta, Fs, unc)  # parametrised: NaN, named by explain
         r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
         stats = {
@@ -501,7 +680,10 @@ class OutputError(AbstractIdentifier):
         else:
             ic = None
         return Identification(
-            model=S.model(theta), result=result, stats=stats, initial_conditions=ic,
+            model=S.model(theta),
+            result=result,
+            stats=stats,
+            initial_conditions=ic,
             uncertainty=unc,
         )
 
@@ -587,7 +769,8 @@ class OutputError(AbstractIdentifier):
                 lines.append(
                     f"The output sensitivities have rank {int(st['rank'])} < "
                     f"{int(st['unknowns'])} unknowns; the data do not determine the "
-                    "combination of " + ", ".join(unc.names[i] for i in top)
+                    "combination of "
+                    + ", ".join(unc.names[i] for i in top)
                     + ". Add sensors or excitations, or use a structure with fewer "
                     "parameters (known mass, parametrised model)."
                 )
@@ -612,7 +795,6 @@ class OutputError(AbstractIdentifier):
         elif "iterations" in st:
             lines.append(f"({int(st['iterations'])} iterations, cost {float(st['cost']):.3g}.)")
         return " ".join(lines)
-
 
 
 def _rank(fisher):
@@ -654,6 +836,37 @@ class _Problem(eqx.Module):
     scale: jax.Array
     est_g0: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
+    sim: Any = None  # a Diffrax: the response to the continuous excitations d.exc
+
+    def _g0(self, params, k):
+        n, P = self.S.n, self.S.size
+        if not self.est_g0:
+            return jnp.zeros(2 * n)
+        return params[P + 2 * n * k : P + 2 * n * (k + 1)]
+
+    def errors_params(self, params, forward: bool = False):
+        """`errors` at the parameters (model parameters then initial states); with a
+        continuous excitation `forward=True` makes the diffrax solves forward-mode
+        differentiable (the default, reverse mode)."""
+        S, P = self.S, self.S.size
+        out = []
+        for k in range(len(self.d.Y)):
+            g0 = self._g0(params, k)
+            if self.sim is None:
+                yk = predict(S, self.sensors, params[:P], g0, self.d.u[k], self.d.dt[k])
+            else:
+                yk = predict_continuous(
+                    S,
+                    self.sensors,
+                    params[:P],
+                    g0,
+                    self.d.exc[k],
+                    self.d.t[k],
+                    self.sim,
+                    forward=forward,
+                )
+            out.append(jnp.where(self.d.mask[k], yk - self.d.Y[k], 0.0))
+        return jnp.concatenate(out, axis=0)
 
     def to_params(self, z):
         """Solver coordinates -> parameters: the scaling, then the structure's transform
@@ -662,16 +875,9 @@ class _Problem(eqx.Module):
         P = self.S.size
         return jnp.concatenate([self.S.from_unknowns(p[:P]), p[P:]])
 
-    def errors(self, z):
+    def errors(self, z, forward: bool = False):
         """Unweighted model-minus-data errors (sum of m_k, p), zero where skipped."""
-        S, n, P = self.S, self.S.n, self.S.size
-        params = self.to_params(z)
-        out = []
-        for k in range(len(self.d.Y)):
-            g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)] if self.est_g0 else jnp.zeros(2 * n)
-            yk = predict(S, self.sensors, params[:P], g0, self.d.u[k], self.d.dt[k])
-            out.append(jnp.where(self.d.mask[k], yk - self.d.Y[k], 0.0))
-        return jnp.concatenate(out, axis=0)
+        return self.errors_params(self.to_params(z), forward=forward)
 
     def linearise(self, z):
         """Per-channel sums of squares (p,), gradients J_c^T e_c (p, Q) and Gram matrices
@@ -681,7 +887,13 @@ class _Problem(eqx.Module):
         tangents follow their own linear recursion T_{j+1} = Phi T_j + dPhi g_j + dGamma u_j
         (forward-mode sensitivities, exact to round-off), evaluated blockwise so that the
         sequential part is about 2 sqrt(m) small steps and the rest is matrix products;
-        the channel tangents come out channel-major for the Gram matrices."""
+        the channel tangents come out channel-major for the Gram matrices.
+
+        With a continuous excitation (diffrax): JAX's forward-mode Jacobian through the
+        adaptive solves (`diffrax.ForwardMode`: the exact derivative of the computed
+        response; the tangents ride along the primal steps)."""
+        if self.sim is not None:
+            return self.linearise_reference(z)
         S, n, P = self.S, self.S.n, self.S.size
         p = self.sensors.p
         Q = z.shape[0]
@@ -700,14 +912,28 @@ class _Problem(eqx.Module):
                 rows = np.concatenate([np.arange(P), P + 2 * n * k + np.arange(2 * n)])
                 g0 = params[P + 2 * n * k : P + 2 * n * (k + 1)]
                 T0 = jnp.concatenate(
-                    [jnp.zeros((P, 2 * n)), jnp.diag(self.scale[P + 2 * n * k : P + 2 * n * (k + 1)])]
+                    [
+                        jnp.zeros((P, 2 * n)),
+                        jnp.diag(self.scale[P + 2 * n * k : P + 2 * n * (k + 1)]),
+                    ]
                 )
             else:
                 rows = np.arange(P)
                 g0 = jnp.zeros(2 * n)
                 T0 = jnp.zeros((P, 2 * n))
             ssr_k, Gk, Nk = _sensitivity_grams(
-                Phi, Gam, Cm, Dm, dPhi, dGam, dCm, dDm, T0, g0, self.d.u[k], self.d.Y[k],
+                Phi,
+                Gam,
+                Cm,
+                Dm,
+                dPhi,
+                dGam,
+                dCm,
+                dDm,
+                T0,
+                g0,
+                self.d.u[k],
+                self.d.Y[k],
                 self.d.mask[k],
             )
             ix = np.ix_(rows, rows)
@@ -717,9 +943,10 @@ class _Problem(eqx.Module):
         return ssr, G_all, N_all
 
     def linearise_reference(self, z):
-        """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle)."""
+        """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle; with a
+        continuous excitation, the linearisation itself)."""
         E = self.errors(z)
-        J = jax.jacfwd(self.errors)(z)  # (m, p, Q)
+        J = jax.jacfwd(lambda zz: self.errors(zz, forward=True))(z)  # (m, p, Q)
         return (
             jnp.sum(E**2, axis=0),
             jnp.einsum("mp,mpq->pq", E, J),
@@ -895,8 +1122,12 @@ def _gauss_newton(inputs):
         znew = jnp.where(accept, z + cands[best], z)
         lin = jax.lax.cond(accept, lambda zz: prob.linearise(zz), lambda _: lin, znew)
         return (
-            znew, lin, steps + jnp.where(conv, 0, 1), nlin + accept.astype(jnp.int32),
-            conv | ~accept, conv,
+            znew,
+            lin,
+            steps + jnp.where(conv, 0, 1),
+            nlin + accept.astype(jnp.int32),
+            conv | ~accept,
+            conv,
         )
 
     zero = jnp.zeros((), jnp.int32)
@@ -928,6 +1159,7 @@ def _solve_pass(prob, z0, lin0, w, signal):
         lx.AutoLinearSolver(well_posed=None),
     )
     return z, jax.lax.stop_gradient(aux)
+
 
 def _block_scale(S, theta0):
     # One scale per matrix block (entries of one matrix share units), so exact zeros in the
@@ -974,9 +1206,10 @@ def _ljung_box(res, mask, lags: int):
     x = x - (jnp.sum(x, axis=0) / jnp.maximum(jnp.sum(mask, axis=0), 1))[None, :]
     x = jnp.where(mask, x, 0.0)
     c0 = jnp.sum(x * x, axis=0)
-    rho = jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)]) / jnp.where(
-        c0 > 0, c0, 1.0
-    )[None, :]
+    rho = (
+        jnp.stack([jnp.sum(x[k:] * x[:-k], axis=0) for k in range(1, L + 1)])
+        / jnp.where(c0 > 0, c0, 1.0)[None, :]
+    )
     ks = jnp.arange(1, L + 1, dtype=res.dtype)[:, None]
     Qlb = m * (m + 2) * jnp.sum(rho**2 / (m - ks), axis=0)
     return jsp.gammaincc(L / 2, Qlb / 2)
