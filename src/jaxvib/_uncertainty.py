@@ -27,9 +27,11 @@ from ._identify._output_model import (
     make_structure,
     modal_quantities,
     predict,
+    predict_continuous,
 )
 from ._measure import GaussianNoise
 from ._model import StructuralModel
+from ._simulate import Diffrax, ZeroOrderHold
 
 
 class Uncertainty(eqx.Module):
@@ -80,19 +82,21 @@ class Uncertainty(eqx.Module):
     def relative_std(self, name: str) -> jax.Array:
         """RMS relative standard error of a matrix: sqrt(sum std^2) / ||matrix||_F, the
         expected relative Frobenius error of an efficient estimator."""
-        return jnp.sqrt(jnp.sum(self.matrix_std[name] ** 2)) / jnp.linalg.norm(
-            self.matrices[name]
-        )
+        return jnp.sqrt(jnp.sum(self.matrix_std[name] ** 2)) / jnp.linalg.norm(self.matrices[name])
 
     def intervals(self, level: float = 0.95) -> dict[str, tuple[jax.Array, jax.Array]]:
         """Two-sided normal confidence intervals `(low, high)` at `level` for the
         frequencies, damping ratios and matrix entries."""
         z = jss.norm.ppf(0.5 + level / 2)
         out = {
-            "frequencies": (self.frequencies - z * self.frequency_std,
-                            self.frequencies + z * self.frequency_std),
-            "damping_ratios": (self.damping_ratios - z * self.damping_std,
-                               self.damping_ratios + z * self.damping_std),
+            "frequencies": (
+                self.frequencies - z * self.frequency_std,
+                self.frequencies + z * self.frequency_std,
+            ),
+            "damping_ratios": (
+                self.damping_ratios - z * self.damping_std,
+                self.damping_ratios + z * self.damping_std,
+            ),
         }
         for k, v in self.matrices.items():
             s = self.matrix_std[k]
@@ -197,6 +201,7 @@ def cramer_rao(
     initial_state: str = "estimate",
     x0=None,
     v0=None,
+    simulator=None,
 ) -> Uncertainty:
     r"""Cramér-Rao lower bound of a planned experiment, before any data exist.
 
@@ -206,7 +211,9 @@ def cramer_rao(
     reach from a record with Gaussian output noise, propagated to the matrix entries,
     eigenvalues, modal frequencies and damping ratios. The response is the exact
     zero-order-hold recursion (the force held at its value at each interval's midpoint,
-    as `ZeroOrderHold()` simulates), so the bound is that of the sampled data.
+    as `ZeroOrderHold()` simulates), so the bound is that of the sampled data; with
+    `simulator=Diffrax()` the response to the continuous excitation itself (by diffrax, as
+    `OutputError(excitation=..., simulator=Diffrax())` models it).
 
     Pure JAX: differentiable in the excitation's parameters (e.g.
     `jax.grad(lambda e: jnp.sum(cramer_rao(model, e, ts, noise=...).frequency_std))`, the
@@ -233,6 +240,12 @@ def cramer_rao(
     - `initial_state`: `"estimate"` (the initial x0, v0 are unknown nuisance parameters,
       as `OutputError` estimates them) or `"known"`.
     - `x0`, `v0`: the true initial state (default rest).
+    - `simulator`: None or `ZeroOrderHold()` (default: the held midpoint values above), or
+      `Diffrax(...)`: the response to the continuous `excitation` (a jaxvib excitation,
+      not samples; `ts` need not be uniform) by `diffrax.diffeqsolve` with its settings,
+      sensitivities by forward mode through the solve (`diffrax.ForwardMode`). Then the
+      bound is differentiable in the excitation's parameters by forward mode
+      (`jax.jacfwd`), not reverse mode.
 
     **Returns:** an [`jaxvib.Uncertainty`][] with `fisher`, `covariance`, `std`,
     `matrix_std`, `eigenvalue_std`, `frequency_std`, `damping_std` (the bound's standard
@@ -265,12 +278,59 @@ def cramer_rao(
     ts = as_float(ts, "ts", ndim=1)
     if ts.shape[0] < 2:
         raise ValueError("`ts` needs at least two sample times.")
+    if simulator is not None and not isinstance(simulator, Diffrax | ZeroOrderHold):
+        raise TypeError(
+            "`simulator` must be None, jaxvib.ZeroOrderHold() or jaxvib.Diffrax(...), got "
+            f"{type(simulator).__name__}."
+        )
+    if isinstance(simulator, Diffrax):
+        if not isinstance(excitation, AbstractExcitation):
+            raise TypeError(
+                "`excitation` must be a jaxvib excitation (a function of time) with "
+                f"simulator=Diffrax(), got {type(excitation).__name__}; sampled forces are "
+                "held over each interval (the default simulator)."
+            )
+        if excitation.r != S.r:
+            raise ValueError(
+                f"`excitation` has {excitation.r} channels but the model has r = {S.r} force "
+                "channels (columns of B)."
+            )
+        return _bound(
+            S,
+            sensors,
+            model,
+            true,
+            noise,
+            initial_state,
+            x0,
+            v0,
+            n,
+            lambda th, g, fwd: predict_continuous(
+                S, sensors, th, g, excitation, ts, simulator, forward=fwd
+            ),
+        )
     if concrete(ts):
         d = np.diff(np.asarray(ts))
         if not np.allclose(d, d[0], rtol=1e-9, atol=0) or d[0] <= 0:
             raise ValueError("`ts` must be increasing and uniformly spaced (zero-order hold).")
     dt = ts[1] - ts[0]
     u = _held_force(excitation, ts, S.r)
+    return _bound(
+        S,
+        sensors,
+        model,
+        true,
+        noise,
+        initial_state,
+        x0,
+        v0,
+        n,
+        lambda th, g, fwd: predict(S, sensors, th, g, u, dt),
+    )
+
+
+def _bound(S, sensors, model, true, noise, initial_state, x0, v0, n, response):
+    """The bound from `response(theta, g0, forward) -> (m, p)` outputs."""
     g0 = jnp.concatenate(
         [
             jnp.zeros(n) if x0 is None else as_float(x0, "x0", ndim=1),
@@ -280,7 +340,7 @@ def cramer_rao(
     if g0.shape != (2 * n,):
         raise ValueError(f"`x0` and `v0` must have shape ({n},).")
     theta = S.pack(model if is_parametrised(model) else true)
-    y = predict(S, sensors, theta, g0, u, dt)
+    y = response(theta, g0, False)
     sigma = _noise_std(noise, y, sensors)
     estimate_g0 = initial_state == "estimate"
     params = jnp.concatenate([theta, g0]) if estimate_g0 else theta
@@ -288,7 +348,7 @@ def cramer_rao(
 
     def outputs(p):
         g = p[P:] if estimate_g0 else g0
-        return predict(S, sensors, p[:P], g, u, dt) / sigma[None, :]
+        return response(p[:P], g, True) / sigma[None, :]
 
     J = jax.jacfwd(outputs)(params)  # (m, p, Q)
     fisher = jnp.einsum("mcq,mcs->qs", J, J)

@@ -581,14 +581,9 @@ class OutputError(AbstractIdentifier):
             # optimistix's solvers linearise by forward mode (diffrax.ForwardMode).
             return residuals(to_params(z), sig, forward=True)
 
-        def channel_rms(params):
-            r = residuals(params, jnp.ones_like(sig_signal))
-            ssr, start = 0.0, 0
-            for k in range(K):
-                size = d.Y[k].size
-                ssr = ssr + jnp.sum(r[start : start + size].reshape(d.Y[k].shape) ** 2, axis=0)
-                start += size
-            return jnp.sqrt(ssr / n_used)
+        def channel_rms(params, E=None):
+            E = prob.errors_params(params) if E is None else E  # all records stacked
+            return jnp.sqrt(jnp.sum(E**2, axis=0) / n_used)
 
         z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
         lin_final = None
@@ -604,7 +599,8 @@ class OutputError(AbstractIdentifier):
             lin_start = None
         params = to_params(zfinal)
         theta = params[:P]
-        rms = channel_rms(params)
+        E_final = prob.errors_params(params)  # one simulation for the statistics below
+        rms = channel_rms(params, E_final)
         total = jnp.sum(count)
         # Noise std: residual RMS with the degrees of freedom of the fit removed.
         # Floored at 1e-13 of the signal: exact (or dead) channels would divide by zero.
@@ -659,10 +655,10 @@ class OutputError(AbstractIdentifier):
             S, jax.lax.stop_gradient(theta), fisher, names, jax.lax.stop_gradient(noise_std)
         )
         theta, unc = S.mark_undetermined(theta, Fs, unc)  # parametrised: NaN, named by explain
-        r0 = residuals(params, noise_std)[: d.Y[0].size].reshape(d.Y[0].shape)
+        r0 = E_final[: d.Y[0].shape[0]] / noise_std[None, :]
         stats = {
             "iterations": steps,
-            "cost": 0.5 * jnp.sum(residuals(params, noise_std) ** 2),
+            "cost": 0.5 * jnp.sum((E_final / noise_std[None, :]) ** 2),
             "residual_rms": rms,
             "noise_std": noise_std,
             "whiteness": _ljung_box(r0, d.mask[0], lags=20),
@@ -945,8 +941,9 @@ class _Problem(eqx.Module):
     def linearise_reference(self, z):
         """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle; with a
         continuous excitation, the linearisation itself)."""
-        E = self.errors(z)
-        J = jax.jacfwd(lambda zz: self.errors(zz, forward=True))(z)  # (m, p, Q)
+        # jax.jacfwd with the primal of the same trace (one simulation, not two).
+        f = lambda zz: self.errors(zz, forward=True)  # noqa: E731
+        E, J = jax.vmap(lambda t: jax.jvp(f, (z,), (t,)), out_axes=(None, 2))(jnp.eye(z.size))
         return (
             jnp.sum(E**2, axis=0),
             jnp.einsum("mp,mpq->pq", E, J),
