@@ -203,9 +203,7 @@ def _fmt(x):
     return "n/a" if x is None or not np.isfinite(x) else f"{x:.2e}"
 
 
-def comparison(
-    seeds: int, py, venv_note: str, levels=LEVELS, peers=None
-) -> tuple[str, dict]:
+def comparison(seeds: int, py, venv_note: str, levels=LEVELS, peers=None) -> tuple[str, dict]:
     """The table (Markdown) and the per-level results; `peers` (default all of `PEERS`)
     restricts the peers run."""
     peer_names = PEERS if peers is None else [n for n in PEERS if n in peers]
@@ -346,6 +344,22 @@ def horizon_sweep(seeds: int, levels=(0.01, 0.05), horizons=SWEEP) -> str:
     return "\n".join(rows)
 
 
+def _sign(mine, theirs, k: int) -> str:
+    """Paired per-seed comparison of error k (0 frequency, 1 damping): the seeds where
+    jaxvib's error is smaller, and the two-sided sign test's p-value (ties dropped)."""
+    import scipy.stats
+
+    a = np.asarray(mine, dtype=float)[:, k]
+    b = np.asarray(theirs, dtype=float)[:, k]
+    n = min(a.size, b.size)
+    a, b = a[:n], b[:n]
+    better, worse = int(np.sum(a < b)), int(np.sum(a > b))
+    if better + worse == 0:
+        return f"tied on all {n} seeds"
+    p = scipy.stats.binomtest(better, better + worse, 0.5).pvalue
+    return f"jaxvib smaller on {better} of {n} seeds, sign test p = {p:.2f}"
+
+
 def verdict(summary) -> str:
     """The issue's goal, case by case: at least the best peer's accuracy (frequency and
     damping medians) at 1/5 of the most accurate peer's CPU time."""
@@ -363,10 +377,13 @@ def verdict(summary) -> str:
         bz = min(peers.items(), key=lambda kv: kv[1][1])
         ok_f, ok_z = jx[0] <= bf[1][0], jx[1] <= bz[1][1]
         ratio = jx[3] / bf[1][3]
+        jerr = res["jaxvib Subspace"]["err"]
         lines.append(
             f"- {level:.0%}: frequency {_fmt(jx[0])} vs best peer {bf[0]} {_fmt(bf[1][0])} "
-            f"({'met' if ok_f else 'NOT met'}); damping {_fmt(jx[1])} vs best {bz[0]} "
-            f"{_fmt(bz[1][1])} ({'met' if ok_z else 'NOT met'}); CPU time "
+            f"({'met' if ok_f else 'NOT met'}; paired: "
+            f"{_sign(jerr, res[bf[0]]['err'], 0)}); damping {_fmt(jx[1])} vs best {bz[0]} "
+            f"{_fmt(bz[1][1])} ({'met' if ok_z else 'NOT met'}; paired: "
+            f"{_sign(jerr, res[bz[0]]['err'], 1)}); CPU time "
             f"{ratio:.2f}x the most accurate peer's ({'met' if ratio <= 0.2 else 'NOT met'}: "
             "goal <= 0.2x)."
         )
@@ -545,10 +562,60 @@ def painter_street(py, quick: bool) -> str:
     return "\n".join(lines)
 
 
-def main(quick: bool = False, peers=None, painter: bool = True) -> str:
+PAIRED = {"mdof SRIM": {"horizon": 40}, "SIPPY N4SID": {"f": 30}}
+
+
+def paired(seeds: int, level: float = 0.01, settings=None) -> str:
+    """More seeds at one noise level for jaxvib (default horizon) and the peers at fixed
+    settings (default `PAIRED`: the settings tuned at 1 % noise in the main table): the
+    medians over `seeds` records and over the first 20, and the paired per-seed comparison
+    (the median of 20 seeds has a sampling error of roughly +-20 %)."""
+    settings = PAIRED if settings is None else settings
+    py, note = peer_python()
+    model = chain8()
+    w0, z0 = _truth(model)
+    noise = jv.GaussianNoise(relative=level, on=("a",))
+    recs = [noise(r, key=jax.random.key(1000 + s)) for s, r in enumerate(records(model, seeds))]
+    fit = _jaxvib_fit({})
+    jax.block_until_ready(fit(recs[0]))
+    lams, _, cpu = _time_jaxvib(fit, recs)
+    errs = {"jaxvib Subspace": np.asarray([errors(lam, w0, z0) for lam in lams], dtype=float)}
+    cpus = {"jaxvib Subspace": float(np.median(cpu))}
+    if py is not None:
+        u = np.stack([np.asarray(r.f) for r in recs])
+        y = np.stack([np.asarray(r.a) for r in recs])
+        configs = [dict(tool=n, setting=st) for n, st in settings.items()]
+        out, fail = run_peers(py, u, y, DT, ORDER, configs)
+        for c, cfg in enumerate(configs):
+            if out is not None:
+                errs[cfg["tool"]] = np.asarray(
+                    [errors(lam, w0, z0) for lam in out[f"lam_{c}"]], dtype=float
+                )
+                cpus[cfg["tool"]] = float(np.nanmedian(out[f"cpu_{c}"]))
+    rows = [
+        f"Paired comparison at {level:.0%} noise, {seeds} seeds (the records of the main table "
+        f"and {seeds - 20} more; peers at {json.dumps(settings)}; {note}):",
+        "",
+        "| tool | median worst rel. freq. error, all seeds (first 20) | median worst abs. "
+        "damping error, all seeds (first 20) | frequency: paired vs jaxvib | damping: paired "
+        "vs jaxvib | ms CPU per record |",
+        "|---|---|---|---|---|---|",
+    ]
+    mine = errs["jaxvib Subspace"]
+    for name, e in errs.items():
+        cells = [f"{_fmt(np.median(e[:, k]))} ({_fmt(np.median(e[:20, k]))})" for k in (0, 1)]
+        pair = ["-", "-"] if e is mine else [_sign(mine, e, k) for k in (0, 1)]
+        rows.append(
+            f"| {name} | {cells[0]} | {cells[1]} | {pair[0]} | {pair[1]} | {cpus[name] * 1e3:.0f} |"
+        )
+    return "\n".join(rows)
+
+
+def main(quick: bool = False, peers=None, painter: bool = True, seeds=None) -> str:
     """The Markdown section; `peers` (names of `PEERS`, default all) restricts the peers,
-    `painter=False` skips the Painter Street part."""
-    seeds = 4 if quick else 20
+    `painter=False` skips the Painter Street part; `seeds` (default 20, `quick` 4)."""
+    if seeds is None:
+        seeds = 4 if quick else 20
     py, venv_note = peer_python()
     load0 = os.getloadavg()
     sweep = horizon_sweep(2 if quick else 6)
@@ -588,7 +655,22 @@ def main(quick: bool = False, peers=None, painter: bool = True) -> str:
     return "\n".join(out)
 
 
+def _option(name: str):
+    return next((a.split("=", 1)[1] for a in sys.argv if a.startswith(f"--{name}=")), None)
+
+
 if __name__ == "__main__":
-    # --peers=mdof SRIM,pyOMA2 SSI-IOcov runs only those peers; --no-painter skips it.
-    chosen = next((a.split("=", 1)[1].split(",") for a in sys.argv if a.startswith("--peers=")), None)
-    print(main(quick="--quick" in sys.argv, peers=chosen, painter="--no-painter" not in sys.argv))
+    # --peers=mdof SRIM,pyOMA2 SSI-IOcov runs only those peers; --no-painter skips it;
+    # --seeds=N seeds per level; --paired=N only the paired comparison at 1 % on N seeds.
+    if _option("paired") is not None:
+        print(paired(int(_option("paired"))))
+    else:
+        chosen = _option("peers")
+        print(
+            main(
+                quick="--quick" in sys.argv,
+                peers=None if chosen is None else chosen.split(","),
+                painter="--no-painter" not in sys.argv,
+                seeds=None if _option("seeds") is None else int(_option("seeds")),
+            )
+        )

@@ -178,7 +178,12 @@ def test_standard_errors_cover_a_small_monte_carlo():
     truth = {"frequencies": np.abs(lam), "damping_ratios": -lam.real / np.abs(lam)}
     for key, t in truth.items():
         est = np.asarray(sols.stats[key])
-        sd = np.asarray(getattr(sols.uncertainty, {"frequencies": "frequency_std", "damping_ratios": "damping_std"}[key]))
+        sd = np.asarray(
+            getattr(
+                sols.uncertainty,
+                {"frequencies": "frequency_std", "damping_ratios": "damping_std"}[key],
+            )
+        )
         ratio = est.std(axis=0) / sd.mean(axis=0)
         assert np.all((ratio > 0.6) & (ratio < 1.5)), (key, ratio)
         coverage = np.mean(np.abs(est - t) < 2 * sd, axis=0)
@@ -212,3 +217,28 @@ def test_gram_projection_matches_qr_and_default_horizon():
     assert sub._horizon(16, 8, 1500, 1) == 13
     assert sub._horizon(16, 8, 300, 1) == 6
     assert jv.Subspace(horizon=9)._horizon(16, 8, 4800, 1) == 9
+
+
+def test_noise_free_records_skip_the_long_horizon():
+    # Noise-free: the QR path at the least horizon (6 block rows of 8 outputs), exact to
+    # 1e-8, and the Gram path's horizon (7 here) is never computed: its singular values
+    # past 6 x 8 are zero. 1 % noise: the Gram path at the default horizon. In one vmapped
+    # batch each record takes its own path and gives what it gives alone.
+    model = CHAINS["non_proportional"]()
+    exact = random_force_record(model, m=800, seed=4)
+    noisy = jv.GaussianNoise(relative=0.01, on=("a",))(exact, key=jax.random.key(5))
+    ident = jv.Subspace(physical=False)
+    assert ident._horizon(16, 8, 800, 1) == 7 and ident._horizon(16, 8) == 6
+    fit = jax.jit(lambda r: jv.identify(r, ident, throw=False))
+    one = [fit(exact), fit(noisy)]
+    s_exact, s_noisy = (np.asarray(sol.stats["singular_values"]) for sol in one)
+    assert s_exact.shape == s_noisy.shape == (56,)
+    assert np.all(s_exact[48:] == 0) and s_exact[15] / s_exact[0] > 1e-6
+    assert np.all(s_noisy[48:] > 1e-6 * s_noisy[0])
+    assert eig_err(one[0].model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
+    assert 1e-6 < eig_err(one[1].model.eigenvalues(), model.eigenvalues()) < 0.05
+    stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), noisy, exact)
+    both = jax.jit(jax.vmap(lambda r: jv.identify(r, ident, throw=False)))(stacked)
+    eigs = jax.vmap(lambda mdl: mdl.eigenvalues())(both.model)
+    np.testing.assert_allclose(eigs[0], one[1].model.eigenvalues(), rtol=1e-10)
+    np.testing.assert_allclose(eigs[1], one[0].model.eigenvalues(), rtol=1e-10)

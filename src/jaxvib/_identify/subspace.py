@@ -216,17 +216,22 @@ def _observability_svd(u, y, horizon: int):
     return U, s
 
 
-def _exact_refit(us, ys, A, C, s, horizon: int, order: int):
-    """Noise-free data: the realisation again through the QR path (`_po_moesp`), with the
-    support ratio s[order-1] / s[0] of that path."""
+def _exact_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
+    """Noise-free data: the realisation through the QR path (`_po_moesp`) at the least
+    horizon, which is exact to rounding there; its singular values are padded with zeros
+    to the length of the Gram path's (`_gram_path`), whose horizon it skips."""
     del A, C, s
-    A, C, s = _po_moesp(us, ys, horizon, order)
-    return A, C, s[order - 1] / s[0]
+    A, C, s = _po_moesp(us, ys, exact_horizon, order)
+    pad = horizon * ys.shape[1] - s.shape[0]
+    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
 
 
-def _keep_gram(us, ys, A, C, s, horizon: int, order: int):
-    del us, ys, horizon
-    return A, C, s[order - 1] / s[0]
+def _gram_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
+    """Noisy data: the Gram path at `horizon` (`A`, `C`, `s`: that of `exact_horizon`,
+    reused when the two are equal)."""
+    if horizon != exact_horizon:
+        A, C, s = _po_moesp_gram(us, ys, horizon, order)
+    return A, C, s, s[order - 1] / s[0]
 
 
 def _fast_length(n: int) -> int:
@@ -459,10 +464,13 @@ class Subspace(AbstractIdentifier):
     ($ip \times ip$) and the regression with $(N + Nr + pr)$ unknowns; no iteration. This
     squares the conditioning, which costs nothing under noise (the statistical error is
     larger by orders of magnitude) but would lose about half the digits of weakly excited
-    modes on noise-free data: when $s_{N+1} / s_1 < 10^{-7}$ (noise-free to about that
-    level) the realisation is recomputed by Householder QR of the Hankel data at the least
-    horizon that holds the order (2 ceil(N / p) + 2, or the given `horizon`), which is exact
-    to rounding there (only those records pay for it, also under `vmap`).
+    modes on noise-free data. So the record is first tested at the least horizon that holds
+    the order (2 ceil(N / p) + 2, or the given `horizon`; a Gram pass there is cheap):
+    when $s_{N+1} / s_1 < 10^{-7}$ (noise-free to about that level) the realisation comes
+    from a Householder QR of the Hankel data at that horizon, which is exact to rounding,
+    and the long horizon is never computed; otherwise from the Gram path at the long
+    horizon (under `vmap` each record takes its own path; the QR runs only when some
+    record needs it).
 
     **Continuous time.** Zero-order hold assumed (inputs constant between samples, as a
     DAC or `ZeroOrderHold()` gives; then the realisation is exact):
@@ -516,7 +524,8 @@ class Subspace(AbstractIdentifier):
     `frequency_std` and `damping_std` (one per mode, the order of `stats`).
 
     **stats:** `singular_values` (of L32 at the horizon used: the order shows as a gap;
-    from the Gram path, so values below about 1e-8 of the largest are round-off),
+    from the Gram path, so values below about 1e-8 of the largest are round-off; for a
+    noise-free record those of the QR at the least horizon, padded with zeros),
     `residual_norm`
     (relative output error of the identified model simulated from the measured inputs),
     `n_samples`, `order`, `frequencies` (rad/s, one per mode) and `damping_ratios`,
@@ -684,20 +693,22 @@ class Subspace(AbstractIdentifier):
         # the QR and the SVD rank decision independent of units.
         us, ys, su, sy = _unit_rms(u, y)
 
-        # The fast path (Gram matrix, O(m i q^2 log m)); noise-free data, where it would lose
-        # half the digits in weakly excited directions, are redone by QR at the least
-        # horizon that holds the order (exact data need no more; computed only then).
-        A, Cs, s = _po_moesp_gram(us, ys, i, order)
+        # Noise-free data first: the Gram matrix at the least horizon that holds the order
+        # (cheap) shows whether the record is noise-free (s[N+1] / s[1] below
+        # `_EXACT_GAP`); then the QR path at that horizon, exact to rounding there (the Gram
+        # path would lose half the digits of weakly excited modes), and the long horizon is
+        # never computed. Otherwise the fast path (Gram matrix, O(m i q^2 log m)) at the
+        # horizon `i` that averages the noise.
         i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
-        A, Cs, support = _linalg.lazy_cond(
-            s[order] < _EXACT_GAP * s[0],
-            partial(_exact_refit, horizon=i_exact, order=order),
-            partial(_keep_gram, horizon=i_exact, order=order),
+        least = _po_moesp_gram(us, ys, i_exact, order)
+        s_least = least[2]
+        A, Cs, s, support = _linalg.lazy_cond(
+            s_least[order] < _EXACT_GAP * s_least[0],
+            partial(_exact_path, horizon=i, exact_horizon=i_exact, order=order),
+            partial(_gram_path, horizon=i, exact_horizon=i_exact, order=order),
             us,
             ys,
-            A,
-            Cs,
-            s,
+            *least,
         )
         Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
         ls = _lstsq.solve(Z, Yv)
