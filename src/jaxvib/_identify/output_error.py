@@ -244,6 +244,9 @@ class OutputError(AbstractIdentifier):
     ```python
     sol = jaxvib.identify(record, jaxvib.OutputError())
     sol.model.eigenvalues(), sol.uncertainty.frequency_std
+    # The force a continuous swept sine (the record's f, if any, its samples):
+    sweep = jaxvib.SweptSine(1.0, 1.0, 12.0, 15.0)
+    sol = jaxvib.identify(record, jaxvib.OutputError(excitation=sweep))
     ```
     """
 
