@@ -180,3 +180,21 @@ def test_cramer_rao_with_diffrax_matches_the_held_force_bound():
     )
     with pytest.raises(TypeError, match="`excitation` must be a jaxvib excitation"):
         jv.cramer_rao(pm.model(), np.asarray(u), ts, noise=noise, simulator=jv.Diffrax())
+
+
+def test_zero_order_hold_option_holds_the_midpoint_values():
+    # simulator=ZeroOrderHold(): the excitation held at each interval's midpoint (as
+    # simulate(..., simulator=ZeroOrderHold()) records f), through the sampled-force path.
+    ts = _ts()[:120]
+    exc = jv.Sampled(ts, jnp.sin(0.7 * ts) + jnp.cos(3.1 * ts), interpolation="zoh")
+    full = jv.simulate(_chain().model(), exc, ts, simulator=jv.ZeroOrderHold())
+    rec = jv.TimeRecord(t=full.t, a=full.a, f=full.f, B=full.B)
+    oe = jv.OutputError(excitation=exc, simulator=jv.ZeroOrderHold())
+    oe.check_data(rec)  # agrees with the held values
+    S, sensors, quantities = oe._setup([rec])
+    d = oe._data([rec], quantities, S.r)
+    assert d.exc is None and bool(d.agrees)
+    np.testing.assert_array_equal(np.asarray(d.u[0]), np.asarray(full.f))
+    smooth = jv.SweptSine(1.0, 1.0, 12.0, ts[-1])
+    with pytest.raises(ValueError, match="midpoints of its intervals"):
+        jv.OutputError(excitation=smooth, simulator=jv.ZeroOrderHold()).check_data(rec)

@@ -170,9 +170,9 @@ class OutputError(AbstractIdentifier):
     (the force held over each sample interval; see `ZeroOrderHold`), or, when the force
     is a continuous excitation (`excitation=`: a swept sine, a multisine, a force
     interpolated between its samples), by `diffrax.diffeqsolve` of the model's
-    first-order ODE driven by it; $y$ is the measured x, v and/or a channels. Unlike equation-error least squares (ConfigurationSpace,
-    StateSpace), noise on the responses does not bias the estimate: it is consistent
-    and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
+    first-order ODE driven by it; $y$ is the measured x, v and/or a channels. Unlike
+    equation-error least squares (ConfigurationSpace, StateSpace), noise on the responses
+    does not bias the estimate: it is consistent and asymptotically efficient (at the Cramér-Rao bound, [`jaxvib.cramer_rao`][]).
 
     The sensitivities come from JAX-differentiated system matrices propagated by their
     own exact recursion (forward mode, never finite differences), accumulated straight into
