@@ -19,8 +19,9 @@ error of the damping ratio (zeta is 0.02-0.07), and "modes recovered": true mode
 nearest pole is within 1 % in frequency and 0.01 in damping ratio. Medians over seeds.
 
 **Timing.** Wall-clock and process CPU seconds per record, medians over seeds; jaxvib
-after compilation (jit of `identify(record, Subspace(...))`, compile time reported
-separately), peers inside one subprocess in the peer venv (numpy BLAS on one thread).
+after compilation (jit of `identify(record, Subspace(...))` returning the whole
+`Identification`, so B, D, the initial state and the stats are timed too; compile time
+reported separately), peers inside one subprocess in the peer venv (numpy BLAS on one thread).
 Both run in this one benchmark run, one after the other, on a shared machine: the load
 average is printed, and the CPU seconds are the figure to compare.
 
@@ -184,15 +185,24 @@ def run_peers(py, u, y, dt, order, configs, keep_abcd=False):
 
 # --- the shaker comparison ---------------------------------------------------------------
 def _jaxvib_fit(setting):
+    """The jitted identification, returning the eigenvalues and the whole `Identification`
+    (model, stats, result code): the timing covers everything `identify` computes (B, D,
+    the initial state, the residual, the mode shapes), not only the eigenvalues (XLA
+    would drop the rest of the work if only they were returned)."""
     ident = jv.Subspace(order=ORDER, physical=False, **setting)
-    return jax.jit(lambda r: jv.identify(r, ident, throw=False).model.eigenvalues())
+
+    def fit(r):
+        sol = jv.identify(r, ident, throw=False)
+        return sol.model.eigenvalues(), sol
+
+    return jax.jit(fit)
 
 
 def _time_jaxvib(fit, recs):
     lams, wall, cpu = [], [], []
     for r in recs:
         t0, c0 = time.perf_counter(), time.process_time()
-        lam = fit(r).block_until_ready()
+        lam, _ = jax.block_until_ready(fit(r))
         wall.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
         lams.append(np.asarray(lam))

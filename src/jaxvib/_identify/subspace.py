@@ -133,8 +133,11 @@ def _po_moesp(u, y, horizon: int, order: int):
     return A, C, _linalg.svdvals(L32)
 
 
-# Noise-free data: s[order] / s[0] below this goes back to the QR path (`Subspace.fit`).
-_EXACT_GAP = 1e-7
+# Noise-free data: s[order] / s[0] of the Gram path at the least horizon below this takes
+# the QR path (`Subspace.fit`). The Gram path's own floor on noise-free data is about 1e-7
+# (the 1e-13 ridge of `_projected_block`, square-rooted): 10x above it; 1 % output noise
+# gives about 1e-4 to 1e-2.
+_EXACT_GAP = 1e-6
 
 
 def _po_moesp_gram(u, y, horizon: int, order: int):
@@ -466,9 +469,9 @@ class Subspace(AbstractIdentifier):
     larger by orders of magnitude) but would lose about half the digits of weakly excited
     modes on noise-free data. So the record is first tested at the least horizon that holds
     the order (2 ceil(N / p) + 2, or the given `horizon`; a Gram pass there is cheap):
-    when $s_{N+1} / s_1 < 10^{-7}$ (noise-free to about that level) the realisation comes
-    from a Householder QR of the Hankel data at that horizon, which is exact to rounding,
-    and the long horizon is never computed; otherwise from the Gram path at the long
+    when $s_{N+1} / s_1 < 10^{-6}$ (noise-free: the Gram path's floor there is about
+    $10^{-7}$) the realisation comes from a Householder QR of the Hankel data at that
+    horizon, which is exact to rounding, and the long horizon is never computed; otherwise from the Gram path at the long
     horizon (under `vmap` each record takes its own path; the QR runs only when some
     record needs it).
 
