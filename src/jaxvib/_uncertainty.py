@@ -340,7 +340,7 @@ def _bound(S, sensors, model, true, noise, initial_state, x0, v0, n, response):
     if g0.shape != (2 * n,):
         raise ValueError(f"`x0` and `v0` must have shape ({n},).")
     theta = S.pack(model if is_parametrised(model) else true)
-    y = response(theta, g0, False)
+    y = response(theta, g0, True)  # forward mode throughout (jax.jacfwd in the excitation)
     sigma = _noise_std(noise, y, sensors)
     estimate_g0 = initial_state == "estimate"
     params = jnp.concatenate([theta, g0]) if estimate_g0 else theta

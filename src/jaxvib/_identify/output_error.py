@@ -225,7 +225,11 @@ class OutputError(AbstractIdentifier):
       times and the excitation's jumps, as `simulate`) or `ZeroOrderHold()` (the
       excitation held at each interval's midpoint, as `simulate(...,
       simulator=ZeroOrderHold())` and `cramer_rao` by default). The default start
-      (least squares or `Subspace`) uses the excitation's samples as the forces.
+      (least squares or `Subspace`) uses the excitation's samples as the forces. With
+      `Diffrax()` the fit is differentiable in the data by forward mode (`jax.jvp`,
+      `jax.jacfwd`, through the implicit function theorem as for sampled forces), not by
+      `jax.grad`: diffrax's forward-mode solves are while loops, which JAX cannot
+      transpose.
 
     **Returns** (through [`jaxvib.identify`][]): an `Identification` with the model, the
     `initial_conditions` `(x0, v0)` (stacked over records when several), `uncertainty` (a
@@ -576,13 +580,12 @@ class OutputError(AbstractIdentifier):
         prob = _Problem(S, sensors, d, scale, est_g0, self.max_steps, sim)
         to_params = prob.to_params  # solver coordinates -> parameters (positivity: Structure)
 
-        def residuals(params, sig, forward=False):
+        def residuals(params, sig):
             # Records stacked, each (m_k, p) row-major: as the errors, weighted.
-            return (prob.errors_params(params, forward=forward) / sig[None, :]).ravel()
+            return (prob.errors_params(params) / sig[None, :]).ravel()
 
         def scaled(z, sig):
-            # optimistix's solvers linearise by forward mode (diffrax.ForwardMode).
-            return residuals(to_params(z), sig, forward=True)
+            return residuals(to_params(z), sig)
 
         def channel_rms(params, E=None):
             E = prob.errors_params(params) if E is None else E  # all records stacked
@@ -843,10 +846,11 @@ class _Problem(eqx.Module):
             return jnp.zeros(2 * n)
         return params[P + 2 * n * k : P + 2 * n * (k + 1)]
 
-    def errors_params(self, params, forward: bool = False):
-        """`errors` at the parameters (model parameters then initial states); with a
-        continuous excitation `forward=True` makes the diffrax solves forward-mode
-        differentiable (the default, reverse mode)."""
+    def errors_params(self, params):
+        """`errors` at the parameters (model parameters then initial states). With a
+        continuous excitation the diffrax solves are forward-mode differentiable
+        (`diffrax.ForwardMode`): the Jacobians, and `jax.jvp`/`jax.jacfwd` through the
+        fit (the implicit function theorem's products are forward over forward)."""
         S, P = self.S, self.S.size
         out = []
         for k in range(len(self.d.Y)):
@@ -862,7 +866,7 @@ class _Problem(eqx.Module):
                     self.d.exc[k],
                     self.d.t[k],
                     self.sim,
-                    forward=forward,
+                    forward=True,
                 )
             out.append(jnp.where(self.d.mask[k], yk - self.d.Y[k], 0.0))
         return jnp.concatenate(out, axis=0)
@@ -874,9 +878,9 @@ class _Problem(eqx.Module):
         P = self.S.size
         return jnp.concatenate([self.S.from_unknowns(p[:P]), p[P:]])
 
-    def errors(self, z, forward: bool = False):
+    def errors(self, z):
         """Unweighted model-minus-data errors (sum of m_k, p), zero where skipped."""
-        return self.errors_params(self.to_params(z), forward=forward)
+        return self.errors_params(self.to_params(z))
 
     def linearise(self, z):
         """Per-channel sums of squares (p,), gradients J_c^T e_c (p, Q) and Gram matrices
@@ -945,8 +949,9 @@ class _Problem(eqx.Module):
         """`linearise` by JAX's forward-mode Jacobian of `errors` (the test oracle; with a
         continuous excitation, the linearisation itself)."""
         # jax.jacfwd with the primal of the same trace (one simulation, not two).
-        f = lambda zz: self.errors(zz, forward=True)  # noqa: E731
-        E, J = jax.vmap(lambda t: jax.jvp(f, (z,), (t,)), out_axes=(None, 2))(jnp.eye(z.size))
+        E, J = jax.vmap(lambda t: jax.jvp(self.errors, (z,), (t,)), out_axes=(None, 2))(
+            jnp.eye(z.size)
+        )
         return (
             jnp.sum(E**2, axis=0),
             jnp.einsum("mp,mpq->pq", E, J),
@@ -1145,6 +1150,14 @@ def _stationarity(root, _, inputs):
     # The fixed point's condition (gradient of the weighted cost), for the implicit
     # function theorem: the estimate is differentiated through it, not through the steps.
     prob, _z0, _lin0, w, _signal = inputs
+    if prob.sim is not None:
+        # Diffrax: the gradient J^T W e by forward mode (diffrax.ForwardMode), so that the
+        # implicit function theorem's Jacobian-vector products of it are forward over
+        # forward (a reverse-mode gradient through the solve cannot be jvp'd).
+        E, J = jax.vmap(lambda t: jax.jvp(prob.errors, (root,), (t,)), out_axes=(None, 2))(
+            jnp.eye(root.size, dtype=root.dtype)
+        )
+        return jnp.einsum("mp,mpq->q", E * w[None, :], J)
     return jax.grad(lambda z: 0.5 * jnp.dot(w, jnp.sum(prob.errors(z) ** 2, axis=0)))(root)
 
 
