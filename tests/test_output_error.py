@@ -259,13 +259,15 @@ def test_fewer_sensors_with_the_parametrised_chain_builder():
 def test_structured_sensitivities_match_forward_mode_jacobian():
     # The per-channel normal equations from the blockwise tangent recursion against JAX's
     # forward-mode Jacobian of the residuals: x and a at all DOFs, two records (lengths
-    # 203 and 150: blocks with padding), 10 % dropouts, each structure and initial state.
+    # 23 and 17: 5 blocks of 5 and 5 of 4, both with padding), 10 % dropouts, each
+    # structure and initial state. Both sides in one jitted program per structure (eager
+    # dispatch of the scans and the Jacobian, at lengths 203 and 150, took 61 s of CPU).
     from jaxvib._identify import output_error as oe
 
     model = _chain(B=np.eye(3)[:, 1:])
     recs = [
         jv.measure(_white_record(model, m=m, key=k, x0=x0), quantities=("x", "a", "f"))
-        for m, k, x0 in ((203, 1, jnp.array([0.02, -0.01, 0.0])), (150, 2, None))
+        for m, k, x0 in ((23, 1, jnp.array([0.02, -0.01, 0.0])), (17, 2, None))
     ]
     a = np.array(recs[1].a)
     a[np.random.default_rng(0).random(a.shape) < 0.1] = np.nan
@@ -282,7 +284,10 @@ def test_structured_sensitivities_match_forward_mode_jacobian():
         scale = jnp.concatenate([oe._block_scale(S, th0)] + g_scale)
         z = jnp.concatenate([th0, 0.01 * jnp.ones(scale.size - S.size)]) / scale
         prob = oe._Problem(S, sensors, d, scale, est, 10)
-        for got, want in zip(prob.linearise(z), prob.linearise_reference(z), strict=True):
+        both = eqx.filter_jit(lambda p, z: (p.linearise(z), p.linearise_reference(z)))
+        got_all, want_all = both(prob, z)
+        assert int(np.sum(np.isnan(a))) > 0  # the dropouts are there
+        for got, want in zip(got_all, want_all, strict=True):
             assert float(jnp.max(jnp.abs(got - want)) / jnp.max(jnp.abs(want))) < 1e-12
 
 
