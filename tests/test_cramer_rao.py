@@ -97,8 +97,14 @@ def test_fisher_matches_finite_differences():
     cov = np.asarray(crb.covariance)
     np.testing.assert_allclose(cov @ F_jax, np.eye(p0.size), atol=1e-6)
     P = 2 * n * n + n * r
-    std_w = np.sqrt(np.einsum("ip,pq,iq->i", _np_frequency_gradient(p0, n, P), cov[:P, :P],
-                              _np_frequency_gradient(p0, n, P)))
+    std_w = np.sqrt(
+        np.einsum(
+            "ip,pq,iq->i",
+            _np_frequency_gradient(p0, n, P),
+            cov[:P, :P],
+            _np_frequency_gradient(p0, n, P),
+        )
+    )
     np.testing.assert_allclose(np.asarray(crb.frequency_std), std_w, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(crb.frequencies), _np_modal(p0[:P], n)[0], rtol=1e-12)
 
@@ -158,16 +164,18 @@ def test_differentiable_in_the_excitation_and_vmaps_over_designs():
     model = _chain()
     ts = jnp.arange(200) * 0.05
 
+    # Jitted, and both derivatives from one gradient program: three compiled programs
+    # (value, gradient, vmap) instead of eager dispatch (21.7 -> 12.9 s of CPU).
+    @jax.jit
     def objective(amp, phase):
         exc = jv.Harmonic(amp[None], jnp.array([4.0]), phase[None])
         crb = jv.cramer_rao(model, exc, ts, noise=1e-3, initial_state="known")
         return jnp.sum(crb.frequency_std**2)
 
     amp, ph = jnp.array(1.0), jnp.array(0.3)
-    g = jax.grad(objective)(amp, ph)
+    g, gp = jax.jit(jax.grad(objective, argnums=(0, 1)))(amp, ph)
     # Absolute noise: doubling the force halves every standard error (variance / 4).
     assert float(g) == pytest.approx(-2 * float(objective(amp, ph)) / 1.0, rel=1e-6)
-    gp = jax.grad(objective, argnums=1)(amp, ph)
     h = 1e-5
     fd = (objective(amp, ph + h) - objective(amp, ph - h)) / (2 * h)
     assert float(gp) == pytest.approx(float(fd), rel=1e-5)
