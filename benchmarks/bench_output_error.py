@@ -141,6 +141,29 @@ def _okid_era_row(recs, level, w0, z0, tune):
     )
 
 
+def _sign_test(k: int, n: int) -> float:
+    """Two-sided sign-test p-value of k successes in n fair trials."""
+    from math import comb
+
+    tail = sum(comb(n, i) for i in range(min(k, n - k) + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def _paired(oe, peer, name: str) -> str:
+    """Seed-by-seed comparison of OutputError's worst errors with a peer's."""
+    a, b = np.asarray(oe, dtype=float)[:, :2], np.asarray(peer, dtype=float)[:, :2]
+    n = a.shape[0]
+    parts = []
+    for k, what in enumerate(("frequency", "damping")):
+        wins = int(np.sum(a[:, k] < b[:, k]))
+        ratio = float(np.median(a[:, k] / b[:, k]))
+        parts.append(
+            f"{what}: OutputError smaller on {wins} of {n} seeds (sign test p = "
+            f"{_sign_test(wins, n):.2f}, median per-seed ratio {ratio:.2f})"
+        )
+    return f"paired vs {name}, " + "; ".join(parts)
+
+
 def _median_row(rows):
     a = np.asarray(rows, dtype=float)
     return [float(np.median(a[:, k])) for k in range(a.shape[1])]
@@ -224,6 +247,7 @@ def comparison(
             errs, times, cpus = run_peer(h, recs)
             tm = (float(np.median(times)), float(np.median(cpus))) if times else (np.nan,) * 2
             peers[name] = (_median_row(errs), tm, h)
+            notes.append(f"{level:.0%}: {_paired(oe, errs, name)}.")
         lines.append(
             f"| {level:.0%} | Cramér-Rao bound | {_fmt(crb_row[0])} | {_fmt(crb_row[1])} | "
             f"{_fmt(crb_row[2])} | {_fmt(crb_row[3])} | | |"
@@ -253,7 +277,8 @@ def comparison(
                 f"| {level:.0%} | {name} (order {ORDER}, horizon {h}) | {_fmt(pm[0])} | "
                 f"{_fmt(pm[1])} | n/a | n/a | {pt[0]:.3g} / {pt[1]:.3g} | {seeds} |"
             )
-        lines.append(_okid_era_row(recs, level, w0, z0, tune))
+        if "--no-okid-era" not in sys.argv:
+            lines.append(_okid_era_row(recs, level, w0, z0, tune))
     return "\n".join(lines + [""] + notes)
 
 
