@@ -35,6 +35,16 @@ if os.environ.get("JAXVIB_TEST_XLA_OPT", "0") != "default":
     _opt = "--xla_backend_optimization_level=0"
     if _opt not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_opt}".strip()
+# XLA's legacy CPU fusion emitters instead of the new ones (suite time): OutputError's fit
+# compiled in 6.9 instead of 11.0 s of CPU (median of 3 interleaved compiles of one lowered
+# program, same result to the last bit); test_contract's OutputError jit/vmap test took 26.5
+# instead of 41.0 s of CPU and test_exact_accelerations_only_one_white_force 20.5 instead of
+# 30.1 (the two runs side by side, load ~13 on 2 cores). JAXVIB_TEST_XLA_FUSION=new keeps
+# XLA's default (new) fusion emitters.
+if os.environ.get("JAXVIB_TEST_XLA_FUSION", "legacy") != "new":
+    _fusion = "--xla_cpu_use_fusion_emitters=false"
+    if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_fusion}".strip()
 # --- end of the XLA optimisation block ---
 
 import jax  # noqa: E402
