@@ -122,7 +122,8 @@ def _env(devices: int | None = None, blas_threads: int = 1, cache: str | None = 
     )
     for var in ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "XLA_FLAGS"):
         env.pop(var, None)
-    # default: every core (JAXVIB_HOST_DEVICES=auto; jaxvib's own default is one device)
+    # default: every core (jaxvib's own default since session 13; set explicitly so that an
+    # inherited JAXVIB_HOST_DEVICES does not change the rows)
     env["JAXVIB_HOST_DEVICES"] = str(devices) if devices else "auto"
     if cache:
         env["JAXVIB_CACHE_DIR"] = cache

@@ -4,9 +4,11 @@ import shutil
 import tempfile
 
 # The test processes never use the user's persistent compilation cache or JAX cache
-# settings: the block below gives the run its own. One CPU device per test process (xdist
-# runs one process per core already); the all-core setting is tested in subprocesses
-# (test_runtime, test_study_scale). Set JAXVIB_HOST_DEVICES to run the suite otherwise.
+# settings: the block below gives the run its own. One CPU device per test process, not
+# jaxvib's all-core default: xdist runs one process per core already, and a study compiles
+# one program per device (two devices: twice the suite's compile time, for no coverage a
+# subprocess test lacks). The default is tested in subprocesses (test_runtime,
+# test_study_scale); JAXVIB_HOST_DEVICES=2 (or auto) runs the suite on several devices.
 os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 os.environ.pop("JAXVIB_CACHE", None)
 os.environ.pop("JAXVIB_CACHE_DIR", None)

@@ -87,9 +87,9 @@ def test_second_process_reuses_the_persistent_cache(tmp_path):
     assert second["K_error"] == first["K_error"] < 1e-8
 
 
-def test_one_cpu_device_per_core_on_request():
+def test_one_cpu_device_per_core_by_default():
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    assert _run(PROBE)["cpu_devices"] == 1
+    assert _run(PROBE)["cpu_devices"] == cores  # the default
     assert _run(PROBE, JAXVIB_HOST_DEVICES="auto")["cpu_devices"] == cores
     assert _run(PROBE, JAXVIB_HOST_DEVICES="1")["cpu_devices"] == 1
     assert _run(PROBE, JAXVIB_HOST_DEVICES="3")["cpu_devices"] == 3

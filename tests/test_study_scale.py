@@ -106,7 +106,7 @@ def _as_result(path):
 
 
 def test_all_core_setting_does_not_change_any_statistic(tmp_path):
-    # One device here; a fresh process with one CPU device per core.
+    # One device here; a fresh process with jaxvib's default (one CPU device per core).
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     here = jv.monte_carlo(
         study(), trials=100, key=KEY, chunk_size=32, progress=False, devices=jax.devices()[:1]
@@ -116,7 +116,7 @@ def test_all_core_setting_does_not_change_any_statistic(tmp_path):
     code = ONE.format(tests=TESTS, out=str(out))
     run = subprocess.run(
         [sys.executable, "-c", code],
-        env=_env(JAXVIB_HOST_DEVICES="auto"),
+        env=_env(),
         capture_output=True,
         text=True,
         timeout=600,

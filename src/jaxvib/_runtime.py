@@ -12,28 +12,35 @@
    default 1 s (its identifiers compile in ~0.1-0.5 s each), unless
    `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` is set. A folder that cannot be created
    (read-only home) means no cache, not an error.
-2. **One CPU device per core, on request** (`JAXVIB_HOST_DEVICES=auto`, or a count). XLA
-   shows a CPU as one device; a Monte Carlo study shards its trials over devices, so this is
-   what makes a study use every core. If
-   JAX has not started its backends yet and the user has not chosen a CPU device count
-   (`JAX_NUM_CPU_DEVICES`, `jax_num_cpu_devices`, or
-   `--xla_force_host_platform_device_count` in `XLA_FLAGS`), jaxvib sets
-   `jax_num_cpu_devices` to the number of cores this process may use (its CPU affinity).
-   Unset or `JAXVIB_HOST_DEVICES=1` keeps JAX's single CPU device; a positive integer asks
-   for that many; `auto` one per core. It is NOT the default, because
-   `Study(identifier=OutputError())` (tests/test_output_error.py::
-   test_study_runs_output_error_vmapped) deadlocked on two host devices in session 12 (0 %
-   CPU for minutes; gdb: two XLA pool threads inside `lapack_dtrsm_ffi`,
-   `TriMatrixEquationSolverKernel`, i.e. a batched triangular solve splitting its batch
-   over the pool, not routed through `_linalg`; probably a derivative, since `_linalg`'s
-   `custom_jvp` rules call the plain batched functions, but not verified). Effect on the user's process:
-   `jax.devices("cpu")` lists that many devices (`jax.devices()` too when the CPU is the
-   default backend); arrays and jitted functions still go to the first device unless
-   placed elsewhere; nothing changes on a GPU backend, and no environment variable is changed (child processes are
-   not affected). The identifiers' LAPACK calls under `vmap` go through `_linalg` (one
-   matrix at a time on CPU) because jaxlib's batched LAPACK kernels deadlock when two CPU
-   devices run them at once; the hang above shows one batched call is still left. A
-   custom identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
+2. **One CPU device per core, by default.** XLA shows a CPU as one device; a Monte Carlo
+   study shards its trials over devices, so this is what makes a study use every core
+   without the user knowing about host devices. If JAX has not started its backends yet
+   and the user has not chosen a CPU device count (`JAX_NUM_CPU_DEVICES`,
+   `jax_num_cpu_devices`, or `--xla_force_host_platform_device_count` in `XLA_FLAGS`),
+   jaxvib sets `jax_num_cpu_devices` to the number of cores this process may use (its CPU
+   affinity). `JAXVIB_HOST_DEVICES=1` turns it off (JAX's single CPU device), a positive
+   integer asks for that many devices, `auto` (or unset) one per core. Effect on the
+   user's process: `jax.devices("cpu")` lists that many devices (`jax.devices()` too when
+   the CPU is the default backend); arrays and jitted functions still go to the first
+   device unless placed elsewhere, so single-device code runs as before; nothing changes
+   on a GPU backend, and no environment variable is changed (child processes are not
+   affected). JAX's CPU client shares one intra-op thread pool (one thread per core)
+   between its devices, so the devices do not add threads.
+
+   It was opt-in until session 13: `Study(identifier=OutputError())` (tests/
+   test_output_error.py::test_study_runs_output_error_vmapped) stalled on two host devices
+   in session 12 (0 % CPU for minutes; gdb: two XLA pool threads inside
+   `lapack_dtrsm_ffi`). Cause: jaxlib 0.10.2's batched LAPACK kernels hand the pieces of
+   a large batch (about 2e5 elements of work or more) to the intra-op pool
+   (`jax::ParallelBatchMap`) and block the calling pool thread until they are done; with
+   every pool thread blocked so, nothing runs the pieces. A standalone reproduction
+   (`jax.vmap` of two triangular solves, 64 matrices of 32 x 32, two devices) runs at
+   about one call per second of wall time with almost no CPU, and the same with one
+   device. `_linalg`'s wrappers loop over the batch one matrix at a time (a call on one
+   matrix never splits), and since session 13 their derivative rules do too (before,
+   `jvp`/`jacfwd` of a wrapper called the plain batched function: OutputError's
+   sensitivities went through a batched `expm` and its triangular solves). A custom
+   identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
 
 Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine at load
 average 20-29, session 12 of issue 15; each command under `timeout`):
@@ -136,7 +143,7 @@ def _setup_devices() -> None:
     if requested.lower() == "auto":
         count = cores()
     elif not requested:
-        count = 1  # opt-in: see the docstring (an OutputError study deadlocked on 2 devices)
+        count = cores()  # the default: one CPU device per core
     else:
         try:
             count = int(requested)
@@ -144,8 +151,8 @@ def _setup_devices() -> None:
             count = 0
         if count < 1:
             raise ValueError(
-                f"JAXVIB_HOST_DEVICES must be 'auto' (one CPU device per core) or a positive "
-                f"integer (1 keeps JAX's single CPU device), got {requested!r}."
+                f"JAXVIB_HOST_DEVICES must be 'auto' (one CPU device per core, the default) "
+                f"or a positive integer (1 keeps JAX's single CPU device), got {requested!r}."
             )
     if backends_initialised():
         applied["host_devices"] = "JAX had already started"

@@ -9,9 +9,9 @@ def use_host_devices(count: int | None = None) -> int:
     """Ask JAX for `count` CPU devices (default: one per core), so that
     [`jaxvib.monte_carlo`][] shards trials across them.
 
-    `import jaxvib` does this only when `JAXVIB_HOST_DEVICES` asks for it (`auto`: one device
-    per core; or a count); by default JAX keeps one CPU device (an OutputError study
-    deadlocked on two host devices, see `jaxvib._runtime`). JAX reads the setting (`jax_num_cpu_devices`) once, when
+    `import jaxvib` already does this by default (one device per core; `JAXVIB_HOST_DEVICES`
+    sets a count, `1` turns it off; see `jaxvib._runtime`); this function is for a process
+    that turned it off or wants another count. JAX reads the setting (`jax_num_cpu_devices`) once, when
     it starts its backends: call it **before any JAX computation** (right after
     `import jaxvib`, before creating an array or calling `jax.devices()`). On a GPU or a cluster
     (`jax.distributed.initialize()`) this is not needed: `monte_carlo` uses `jax.devices()`

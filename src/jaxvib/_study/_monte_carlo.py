@@ -376,7 +376,7 @@ def monte_carlo(
     trial (rank deficient, too few samples, ...) is a result code, never an exception.
     Trials run `jax.vmap`ped in blocks of a fixed size per device (one compiled program
     per device, whatever the number of trials: the last block is padded), every device
-    at once (on a CPU, several devices with `JAXVIB_HOST_DEVICES=auto` or
+    at once (on a CPU, one device per core by default: `JAXVIB_HOST_DEVICES`,
     `use_host_devices`). On a cluster
     (`jax.distributed.initialize()` in every process first) the blocks are split over the
     devices of all processes and the results gathered, so every process returns the whole
@@ -556,7 +556,9 @@ def sweep(
             desc=f"point {j + 1}/{len(grid)}",
         )
         if bound:
-            lvl_noise = with_level(study.noise, s["noise_level"]) if "noise_level" in s else study.noise
+            lvl_noise = (
+                with_level(study.noise, s["noise_level"]) if "noise_level" in s else study.noise
+            )
             res = _with_bound(res, sub, lvl_noise)
         points.append(s)
         results.append(res)
