@@ -42,18 +42,23 @@
    sensitivities went through a batched `expm` and its triangular solves). A custom
    identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
 
-Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine at load
-average 20-29, session 12 of issue 15; each command under `timeout`):
+Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine; each command under
+`timeout`):
 
-- Two host devices (why it stays opt-in: the deadlock above): OutputError, Subspace, Chebyshev and StateSpace studies (the `tests/helpers.py` cases, 64
-  trials in blocks of 16 per device, both devices at once) 3, 5, 3 and 2 times, all
-  trials successful, none hung; the Study, sweep, resume, CLI, two-process and
-  contract Monte Carlo tests (every registered identifier) passed with
-  `JAXVIB_HOST_DEVICES=auto`; but the smaller OutputError study test above hung in two
-  runs (the second confirmed: 0 % CPU for over 2 minutes, then the gdb backtraces above). Before that run the triangular solves left outside
-  `_linalg` (Chebyshev series, modal basis and covariance, the models' `modes` and
-  `natural_frequencies`, the parametrised null space's complete QR) were routed through
-  it (their primal calls; their derivatives still call the batched functions).
+- Two host devices, session 13 (load average 13-18): the OutputError study's block
+  program (the `Study` of test_study_runs_output_error_vmapped, 64 trials) held 6 batched
+  LAPACK calls before the derivative rules (`getrf` and `trsm` on 128 x 5 x 5 stacks:
+  the `expm` inside `jacfwd` of the discretisation) and none after (all 8 on single
+  matrices; counted in its lowered program). With the rules, that test passed 6 times in
+  a row on `JAXVIB_HOST_DEVICES=2` (38-103 s each). Before the rules, the same test under
+  `timeout 300` ran out of time twice (once compiling, once after pytest had reported a
+  pass), and the study looped 20 times in one process without hanging: the stall is not
+  reproducible on demand; the standalone kernel reproduction above is.
+- Session 12 (load average 20-29): OutputError, Subspace, Chebyshev and StateSpace studies
+  (the `tests/helpers.py` cases, 64 trials in blocks of 16 per device, both devices at
+  once) 3, 5, 3 and 2 times, all trials successful, none hung; the Study, sweep, resume,
+  CLI, two-process and contract Monte Carlo tests passed with `JAXVIB_HOST_DEVICES=auto`;
+  the smaller OutputError study test hung in two runs (0 % CPU for over 2 minutes).
 - Cache: test files run with the cache on in a fresh folder (runtime, Study and contract
   Monte Carlo, Chebyshev/modal/parametrised, CLI/identify/state-space cold and then warm
   from the same folder) and benchmark processes reusing a filled folder (bench_study,
