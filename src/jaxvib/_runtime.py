@@ -24,22 +24,24 @@
    the CPU is the default backend); arrays and jitted functions still go to the first
    device unless placed elsewhere, so single-device code runs as before; nothing changes
    on a GPU backend, and no environment variable is changed (child processes are not
-   affected). JAX's CPU client shares one intra-op thread pool (one thread per core)
-   between its devices, so the devices do not add threads.
+   affected). Threads: 17 in a process with one or two devices that ran a matrix product
+   on each, 29 with eight (session 13, 2 cores).
 
    It was opt-in until session 13: `Study(identifier=OutputError())` (tests/
    test_output_error.py::test_study_runs_output_error_vmapped) stalled on two host devices
    in session 12 (0 % CPU for minutes; gdb: two XLA pool threads inside
-   `lapack_dtrsm_ffi`). Cause: jaxlib 0.10.2's batched LAPACK kernels hand the pieces of
-   a large batch (about 2e5 elements of work or more) to the intra-op pool
-   (`jax::ParallelBatchMap`) and block the calling pool thread until they are done; with
-   every pool thread blocked so, nothing runs the pieces. A standalone reproduction
-   (`jax.vmap` of two triangular solves, 64 matrices of 32 x 32, two devices) runs at
-   about one call per second of wall time with almost no CPU, and the same with one
-   device. `_linalg`'s wrappers loop over the batch one matrix at a time (a call on one
-   matrix never splits), and since session 13 their derivative rules do too (before,
-   `jvp`/`jacfwd` of a wrapper called the plain batched function: OutputError's
-   sensitivities went through a batched `expm` and its triangular solves). A custom
+   `lapack_dtrsm_ffi`). A mechanism that stalls so: jaxlib 0.10.2's batched LAPACK
+   kernels hand the pieces of a large batch to the intra-op pool (`jax::ParallelBatchMap`;
+   for `trsm` from roughly 2e5 multiply-adds per call) and block the calling pool thread
+   until they are done, so with every pool thread blocked nothing runs the pieces. A
+   standalone reproduction (`jax.vmap` of two triangular solves, 64 matrices of 32 x 32)
+   runs at one call per 1-4 s of wall time with almost no CPU, on one device or two; 128
+   matrices of 5 x 5 (below the split) run 200 calls in 4 s. `_linalg`'s wrappers loop
+   over the batch one matrix at a time (a call on one matrix never splits), and since
+   session 13 their derivative rules do too (before, `jvp`/`jacfwd` of a wrapper called
+   the plain batched function: OutputError's sensitivities went through a batched `expm`
+   and its triangular solves). Not established: that session 12's hang was this one (the
+   batched calls of that study's 64-trial program were 128 x 5 x 5 stacks, below the split). A custom
    identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
 
 Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine; each command under
