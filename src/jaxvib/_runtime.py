@@ -54,7 +54,8 @@ Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine; each comm
   matrices; counted in its lowered program). With the rules, that test passed 6 times in
   a row on `JAXVIB_HOST_DEVICES=2` (38-103 s each), and on two host devices
   tests/test_output_error.py (13 passed, 1404 s), test_subspace.py with
-  test_subspace_painter.py (13 passed, 318 s) and test_runtime.py (7 passed) passed. Before the rules, the same test under
+  test_subspace_painter.py (13 passed, 318 s), test_study.py with test_study_cli.py and
+  test_study_scale.py (17 passed, 774 s) and test_runtime.py (7 passed) passed. Before the rules, the same test under
   `timeout 300` ran out of time twice (once compiling, once after pytest had reported a
   pass), and the study looped 20 times in one process without hanging: the stall is not
   reproducible on demand; the standalone kernel reproduction above is.
