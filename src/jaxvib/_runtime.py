@@ -12,41 +12,58 @@
    default 1 s (its identifiers compile in ~0.1-0.5 s each), unless
    `JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS` is set. A folder that cannot be created
    (read-only home) means no cache, not an error.
-2. **One CPU device per core, on request** (`JAXVIB_HOST_DEVICES=auto`, or a count). XLA
-   shows a CPU as one device; a Monte Carlo study shards its trials over devices, so this is
-   what makes a study use every core. If
-   JAX has not started its backends yet and the user has not chosen a CPU device count
-   (`JAX_NUM_CPU_DEVICES`, `jax_num_cpu_devices`, or
-   `--xla_force_host_platform_device_count` in `XLA_FLAGS`), jaxvib sets
-   `jax_num_cpu_devices` to the number of cores this process may use (its CPU affinity).
-   Unset or `JAXVIB_HOST_DEVICES=1` keeps JAX's single CPU device; a positive integer asks
-   for that many; `auto` one per core. It is NOT the default, because
-   `Study(identifier=OutputError())` (tests/test_output_error.py::
-   test_study_runs_output_error_vmapped) deadlocked on two host devices in session 12 (0 %
-   CPU for minutes; gdb: two XLA pool threads inside `lapack_dtrsm_ffi`,
-   `TriMatrixEquationSolverKernel`, i.e. a batched triangular solve splitting its batch
-   over the pool, not routed through `_linalg`; probably a derivative, since `_linalg`'s
-   `custom_jvp` rules call the plain batched functions, but not verified). Effect on the user's process:
-   `jax.devices("cpu")` lists that many devices (`jax.devices()` too when the CPU is the
-   default backend); arrays and jitted functions still go to the first device unless
-   placed elsewhere; nothing changes on a GPU backend, and no environment variable is changed (child processes are
-   not affected). The identifiers' LAPACK calls under `vmap` go through `_linalg` (one
-   matrix at a time on CPU) because jaxlib's batched LAPACK kernels deadlock when two CPU
-   devices run them at once; the hang above shows one batched call is still left. A
-   custom identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
+2. **One CPU device per core, by default.** XLA shows a CPU as one device; a Monte Carlo
+   study shards its trials over devices, so this is what makes a study use every core
+   without the user knowing about host devices. If JAX has not started its backends yet
+   and the user has not chosen a CPU device count (`JAX_NUM_CPU_DEVICES`,
+   `jax_num_cpu_devices`, or `--xla_force_host_platform_device_count` in `XLA_FLAGS`),
+   jaxvib sets `jax_num_cpu_devices` to the number of cores this process may use (its CPU
+   affinity). `JAXVIB_HOST_DEVICES=1` turns it off (JAX's single CPU device), a positive
+   integer asks for that many devices, `auto` (or unset) one per core. Effect on the
+   user's process: `jax.devices("cpu")` lists that many devices (`jax.devices()` too when
+   the CPU is the default backend); arrays and jitted functions still go to the first
+   device unless placed elsewhere, so single-device code runs as before; nothing changes
+   on a GPU backend, and no environment variable is changed (child processes are not
+   affected). Threads: 17 in a process with one or two devices that ran a matrix product
+   on each, 29 with eight (session 13, 2 cores).
 
-Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine at load
-average 20-29, session 12 of issue 15; each command under `timeout`):
+   It was opt-in until session 13: `Study(identifier=OutputError())` (tests/
+   test_output_error.py::test_study_runs_output_error_vmapped) stalled on two host devices
+   in session 12 (0 % CPU for minutes; gdb: two XLA pool threads inside
+   `lapack_dtrsm_ffi`). A mechanism that stalls so: jaxlib 0.10.2's batched LAPACK
+   kernels hand the pieces of a large batch to the intra-op pool (`jax::ParallelBatchMap`;
+   for `trsm` from roughly 2e5 multiply-adds per call) and block the calling pool thread
+   until they are done, so with every pool thread blocked nothing runs the pieces. A
+   standalone reproduction (`jax.vmap` of two triangular solves, 64 matrices of 32 x 32)
+   runs at one call per 1-4 s of wall time with almost no CPU, on one device or two; 128
+   matrices of 5 x 5 (below the split) run 200 calls in 4 s. `_linalg`'s wrappers loop
+   over the batch one matrix at a time (a call on one matrix never splits), and since
+   session 13 their derivative rules do too (before, `jvp`/`jacfwd` of a wrapper called
+   the plain batched function: OutputError's sensitivities went through a batched `expm`
+   and its triangular solves). Not established: that session 12's hang was this one (the
+   batched calls of that study's 64-trial program were 128 x 5 x 5 stacks, below the split). A custom
+   identifier that calls `jnp.linalg` under `vmap` directly should use `_linalg`.
 
-- Two host devices (why it stays opt-in: the deadlock above): OutputError, Subspace, Chebyshev and StateSpace studies (the `tests/helpers.py` cases, 64
-  trials in blocks of 16 per device, both devices at once) 3, 5, 3 and 2 times, all
-  trials successful, none hung; the Study, sweep, resume, CLI, two-process and
-  contract Monte Carlo tests (every registered identifier) passed with
-  `JAXVIB_HOST_DEVICES=auto`; but the smaller OutputError study test above hung in two
-  runs (the second confirmed: 0 % CPU for over 2 minutes, then the gdb backtraces above). Before that run the triangular solves left outside
-  `_linalg` (Chebyshev series, modal basis and covariance, the models' `modes` and
-  `natural_frequencies`, the parametrised null space's complete QR) were routed through
-  it (their primal calls; their derivatives still call the batched functions).
+Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine; each command under
+`timeout`):
+
+- Two host devices, session 13 (load average 13-18): the OutputError study's block
+  program (the `Study` of test_study_runs_output_error_vmapped, 64 trials) held 6 batched
+  LAPACK calls before the derivative rules (`getrf` and `trsm` on 128 x 5 x 5 stacks:
+  the `expm` inside `jacfwd` of the discretisation) and none after (all 8 on single
+  matrices; counted in its lowered program). With the rules, that test passed 6 times in
+  a row on `JAXVIB_HOST_DEVICES=2` (38-103 s each), and on two host devices
+  tests/test_output_error.py (13 passed, 1404 s), test_subspace.py with
+  test_subspace_painter.py (13 passed, 318 s), test_study.py with test_study_cli.py and
+  test_study_scale.py (17 passed, 774 s) and test_runtime.py (7 passed) passed. Before the rules, the same test under
+  `timeout 300` ran out of time twice (once compiling, once after pytest had reported a
+  pass), and the study looped 20 times in one process without hanging: the stall is not
+  reproducible on demand; the standalone kernel reproduction above is.
+- Session 12 (load average 20-29): OutputError, Subspace, Chebyshev and StateSpace studies
+  (the `tests/helpers.py` cases, 64 trials in blocks of 16 per device, both devices at
+  once) 3, 5, 3 and 2 times, all trials successful, none hung; the Study, sweep, resume,
+  CLI, two-process and contract Monte Carlo tests passed with `JAXVIB_HOST_DEVICES=auto`;
+  the smaller OutputError study test hung in two runs (0 % CPU for over 2 minutes).
 - Cache: test files run with the cache on in a fresh folder (runtime, Study and contract
   Monte Carlo, Chebyshev/modal/parametrised, CLI/identify/state-space cold and then warm
   from the same folder) and benchmark processes reusing a filled folder (bench_study,
@@ -136,7 +153,7 @@ def _setup_devices() -> None:
     if requested.lower() == "auto":
         count = cores()
     elif not requested:
-        count = 1  # opt-in: see the docstring (an OutputError study deadlocked on 2 devices)
+        count = cores()  # the default: one CPU device per core
     else:
         try:
             count = int(requested)
@@ -144,8 +161,8 @@ def _setup_devices() -> None:
             count = 0
         if count < 1:
             raise ValueError(
-                f"JAXVIB_HOST_DEVICES must be 'auto' (one CPU device per core) or a positive "
-                f"integer (1 keeps JAX's single CPU device), got {requested!r}."
+                f"JAXVIB_HOST_DEVICES must be 'auto' (one CPU device per core, the default) "
+                f"or a positive integer (1 keeps JAX's single CPU device), got {requested!r}."
             )
     if backends_initialised():
         applied["host_devices"] = "JAX had already started"
