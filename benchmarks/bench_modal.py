@@ -12,7 +12,9 @@ Gaussian noise of 0%, 1% and 5% of each channel's RMS, fixed keys, 20 seeds per 
   of MDOF_HORIZONS), the choice printed. scipy LM (seconds per fit) runs on the first
   SCIPY_TRIALS trials of each level only.
 
-The numpy baselines run in a subprocess with one BLAS thread. Timings are per fit, after
+The numpy baselines run in a subprocess of the peer venv (JAXVIB_PEER_VENV, default
+<tmp>/jaxvib-peer-venv, where mdof is installed) with one BLAS thread; jaxvib runs with
+one XLA thread. Timings are per fit, after
 warm-up; "batched" is one `jax.vmap` call over all trials of a noise level.
 """
 
@@ -30,6 +32,7 @@ DT, M_SAMPLES, ORDER = 0.25, 1200, 16
 MDOF_HORIZONS = (50, 100, 150)
 MDOF_TUNE = 3  # 1 % trials the horizon is tuned on
 SCIPY_TRIALS = 1
+REPS = 3  # timed runs per record (jaxvib and mdof alike); the least counts
 
 
 def _match(est_w, est_z, true_w, true_z):
@@ -122,16 +125,24 @@ def _baseline(path):
             a, w, nfev = _scipy_fit(t, X, a0, w0)
             ts = time.process_time() - t0  # one run: LM fits take seconds
             out["scipy"].append([key, a.tolist(), w.tolist(), ts, int(nfev)])
-        # One timed run per record (warmed up by the tuning above), process CPU seconds;
-        # the median over the 20 records of a level is the figure.
-        t0 = time.process_time()
-        a, w = _mdof_era(X, horizon)
-        out["mdof"].append([key, a.tolist(), w.tolist(), time.process_time() - t0])
+        # Timed runs per record (warmed up by the tuning above), process CPU seconds, the
+        # least of REPS; the median over the 20 records of a level is the figure.
+        times = []
+        for _ in range(REPS):
+            t0 = time.process_time()
+            a, w = _mdof_era(X, horizon)
+            times.append(time.process_time() - t0)
+        out["mdof"].append([key, a.tolist(), w.tolist(), min(times)])
     print(json.dumps(out))
 
 
 # ---------------------------------------------------------------- jaxvib side
 def main(quick: bool = False) -> str:
+    # One XLA thread, like the single-threaded numpy baselines: on a loaded 2-core machine
+    # Eigen's thread pool adds waiting to the process CPU time of these small problems.
+    os.environ.setdefault(
+        "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+    )
     import equinox as eqx
     import jax
     import jax.numpy as jnp
@@ -178,7 +189,7 @@ def main(quick: bool = False) -> str:
             A0.append(np.asarray(start.alpha))
             W0.append(np.asarray(start.omega))
         Xs, A0, W0 = np.stack(Xs), np.stack(A0), np.stack(W0)
-        res = {"era": [], "fit": [], "ok": 0, "iters": []}
+        res = {"era": [], "fit": [], "ok": 0, "flagged": 0, "iters": [], "resolved": []}
         good = np.all(np.isfinite(A0), axis=1) & np.all(np.isfinite(W0), axis=1)
         res["era_failed"] = int(np.sum(~good))
         for X, a0, w0 in zip(Xs[good], A0[good], W0[good], strict=True):
@@ -187,6 +198,10 @@ def main(quick: bool = False) -> str:
             v = sol.value
             res["fit"].append(_match(v.omega, v.damping_ratios()[1::2], true_w, true_z))
             res["ok"] += int(sol.result == jv.RESULTS.successful)
+            # Converged with a mode that carries no signal (decays within a sample): the
+            # other modes stand, the spurious one is flagged.
+            res["flagged"] += int(sol.result == jv.RESULTS.spurious_modes)
+            res["resolved"].append(int(np.sum(np.asarray(sol.stats["resolved"]))))
             res["iters"].append(int(sol.stats["iterations"]))
         # Timings (warm). One at a time: all trials in sequence, per fit; batched: one vmap
         # over the same trials, per fit (min of `reps` runs each, against machine noise).
@@ -196,11 +211,14 @@ def main(quick: bool = False) -> str:
         nb = xs.shape[0]
 
         def cpu(fn, *args):
-            # Process CPU seconds of one warm run (the machine is shared: wall clock
-            # measures the other jobs too).
-            t0 = time.process_time()
-            jax.block_until_ready(fn(*args))
-            return time.process_time() - t0
+            # Process CPU seconds of a warm run, the least of REPS (the machine is shared:
+            # wall clock measures the other jobs too, and so, less, does CPU time).
+            times = []
+            for _ in range(REPS):
+                t0 = time.process_time()
+                jax.block_until_ready(fn(*args))
+                times.append(time.process_time() - t0)
+            return min(times)
 
         # One run per trial (warm: compiled above), median over trials.
         res["t_one"] = float(
@@ -220,8 +238,14 @@ def main(quick: bool = False) -> str:
         env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         env.pop("OPENBLAS_CORETYPE", None)
         env.pop("OPENBLAS_L2_SIZE", None)
+        # mdof lives in the peer venv (bench_subspace's: JAXVIB_PEER_VENV, default
+        # <tmp>/jaxvib-peer-venv), never in jaxvib's environment; scipy is there too.
+        venv = os.environ.get(
+            "JAXVIB_PEER_VENV", os.path.join(tempfile.gettempdir(), "jaxvib-peer-venv")
+        )
+        py = os.path.join(venv, "bin", "python")
         out = subprocess.run(
-            [sys.executable, __file__, "--baseline", path],
+            [py if os.path.exists(py) else sys.executable, __file__, "--baseline", path],
             env=env,
             capture_output=True,
             text=True,
@@ -245,13 +269,13 @@ def main(quick: bool = False) -> str:
         f"Load average (1 min) at start / end: {load0:.1f} / {os.getloadavg()[0]:.1f} on "
         f"{os.cpu_count()} logical cores shared with other jobs.",
         "",
-        "| noise | jaxvib GN freq | scipy LM freq | jaxvib GN zeta | scipy LM zeta | jaxvib ERA freq | mdof ERA freq | jaxvib ERA zeta | mdof ERA zeta | GN converged |",
+        "| noise | jaxvib GN freq | scipy LM freq | jaxvib GN zeta | scipy LM zeta | jaxvib ERA freq | mdof ERA freq | jaxvib ERA zeta | mdof ERA zeta | GN successful; modes flagged resolved (median) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     timing = [
         "",
-        "Time per fit (process CPU seconds, warm, median over trials; numpy baselines "
-        "single-threaded) and ratios (baseline / jaxvib):",
+        "Time per fit (process CPU seconds, warm, least of 3 runs per record, median over "
+        "trials; numpy baselines single-threaded, jaxvib on one XLA thread) and ratios (baseline / jaxvib):",
         "",
         "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib ERA + GN | mdof ERA / (ERA + GN) | jaxvib GN iterations (median, max) | scipy LM nfev |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -276,7 +300,8 @@ def main(quick: bool = False) -> str:
         lines.append(
             f"| {lvl:.0%} | {med(r['fit'], 0)} | {med(sc_err, 0)} | {med(r['fit'], 1)} | {med(sc_err, 1)} | "
             f"{med(r['era'], 0)} | {med(md_err, 0)} | {med(r['era'], 1)} | {med(md_err, 1)} | "
-            f"{r['ok']}/{len(r['fit'])}"
+            f"{r['ok']}/{len(r['fit'])} (+{r['flagged']} spurious_modes); resolved "
+            f"{int(np.median(r['resolved']))} (min {min(r['resolved'])})"
             + (f" (jaxvib ERA start failed on {r['era_failed']})" if r["era_failed"] else "")
             + " |"
         )

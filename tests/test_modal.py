@@ -297,3 +297,29 @@ def test_heavily_damped_noisy_chain_returns_the_resolvable_modes():
         assert abs(sol.value.omega[j] - lam[i].imag) < 4 * float(sol.stats["omega_std"][j])
         assert abs(zeta[j] + lam[i].real / abs(lam[i])) < 0.05
     assert float(np.min(w)) > 0.1  # no spurious near-zero mode
+
+
+def test_reseeding_recovers_the_mode_the_era_start_loses():
+    # 8-DOF chain, c = 9 (zeta 1.4-15 %), 1 % noise: ERA at order 16 spends one mode on
+    # noise and merges the close, heavily damped top pair (1.108 and 1.167 rad/s); the
+    # plain fit from it keeps that local minimum, re-seeding splits the merged mode.
+    model = jv.systems.spring_mass_chain(c=9.0)
+    J = np.array([1.0, -1.2, 1.4, -1.6, 1.7, -1.8, 1.9, -2.0])
+    rec = jv.simulate(model, jv.Impulse(J), jnp.arange(1200) * 0.25, simulator=ZOH)
+    rec = jv.GaussianNoise(relative=0.01, on=("x",))(rec, key=jax.random.key(10))
+    start = jv.era(rec, order=16, stabilisation=0).value
+    lam = _true_eigs(model)
+    plain = jv.fit_damped_modes(rec, start, reseed=0, throw=False)
+    sol = jv.fit_damped_modes(rec, start)
+    assert sol.result == jv.RESULTS.successful
+    assert float(sol.stats["residual_norm"]) < float(plain.stats["residual_norm"])
+    assert int(sol.stats["iterations"]) <= 20
+
+    def nearest(modes):
+        return [int(np.argmin(np.abs(np.asarray(modes.omega) - w))) for w in lam.imag]
+
+    assert len(set(nearest(plain.value))) < 8  # two true modes share one fitted mode
+    idx = nearest(sol.value)
+    assert len(set(idx)) == 8  # one fitted mode per true mode
+    w_std = np.asarray(sol.stats["omega_std"])[idx]
+    assert np.all(np.abs(np.asarray(sol.value.omega)[idx] - lam.imag) < 4 * w_std)

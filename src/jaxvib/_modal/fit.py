@@ -11,7 +11,7 @@ import optimistix as optx
 from .. import _linalg
 from .._checks import concrete
 from .._solution import RESULTS, IdentificationError, error_if_failed, message
-from ._basis import amplitudes, basis, project
+from ._basis import basis, project
 from ._data import free_response
 from ._solution import DampedModes, ModalFit
 from .era import era
@@ -88,6 +88,7 @@ def fit_damped_modes(
     damped: bool = True,
     n_modes: int | None = None,
     quantity: str | None = None,
+    reseed: int = 2,
     throw: bool = True,
 ) -> ModalFit:
     r"""Fit Eq. (58), $x(t) = 2\sum_i e^{-\alpha_i t}(C_i\cos\omega_i t - S_i\sin\omega_i t)$,
@@ -116,24 +117,37 @@ def fit_damped_modes(
     - `damped`: fit the damped model (default) or the undamped Eq. (46).
     - `n_modes`: number of modes for the automatic start (default: ERA's order choice).
     - `quantity`: `"x"` (default when measured), `"v"` or `"a"`; the model form is the same.
+    - `reseed`: passes of re-seeding of unresolved modes (below; default iteration only).
     - `throw`: raise when the fit does not converge; with `throw=False` the code is in
       `result` (use this under `jax.vmap`).
 
     **Default iteration.** Gauss-Newton on the 2k nonlinear unknowns with Kaufman's
     variable-projection Jacobian (assembled in closed form: each unknown moves two basis
-    columns), unit-norm Jacobian columns, a truncated-SVD step (a mode carrying no signal,
-    or a direction two merged modes leave undetermined, gets no step), and the step
-    halved (up to 10 times) until the cost decreases. It stops at the noise floor: when the step's predicted cost decrease
+    columns), unit-norm Jacobian columns and a truncated normal-equation step from one
+    small (2k x 2k) eigendecomposition per iteration (a mode carrying no signal, or a
+    direction two merged modes leave undetermined, gets no step). When the Gauss-Newton
+    step does not lower the cost, Levenberg-Marquardt damping is added (from the same
+    eigendecomposition, up to 12 times, growing 10x) and relaxed again after success. It
+    stops at the noise floor: when the step's predicted cost decrease
     $\|J\delta\|^2$ is below a quarter of the residual variance $s^2 = \|r\|^2/\nu$, i.e.
     the step is under half a standard error (in the metric $J^TJ/s^2$) and further steps
     only move within the noise; on noise-free data, when the step is below 1e-10 of the
     unknowns. A step that cannot decrease the cost ends the iteration as not converged.
-    So a converged fit may hold modes the data do not resolve (they wander within their
+
+    **Re-seeding** (`reseed` passes, default 2, damped model): a noisy start (ERA spends an
+    order on noise, merges a close heavily damped pair, or leaves a pole at the Nyquist
+    frequency) converges to a local minimum with one mode fitting noise while two true
+    modes share another. Each pass restarts the least resolved mode as the partner of each
+    fitted mode in turn (that mode split 3 % apart), refits the candidate with the
+    lowest cost, and keeps it when its cost is lower (the better local minimum of the
+    likelihood). Fixed shapes: jit- and vmap-able; a pass costs 2k cost evaluations and
+    one refit, and is skipped when every mode resolves. `reseed=0` turns it off. A
+    converged fit may still hold modes the data do not resolve (they wander within their
     large standard errors): read `stats["resolved"]`.
 
     **Returns:** a [`jaxvib.ModalFit`][]: `value` (a [`jaxvib.DampedModes`][], modes sorted by
     omega), `result` (`RESULTS.fit_not_converged` if the iteration did not converge, or two
-    modes merged into a dependent basis), `stats` (`iterations`, `residual_norm`,
+    modes merged into a dependent basis), `stats` (`iterations` (all passes), `residual_norm`,
     `basis_pivot_ratio`, `alpha_std` and `omega_std`: first-order standard errors from the
     variable-projection Jacobian, `resolved`: per-mode quality flag, True when both
     standard errors are below 5 % of |lambda|, alpha > 0, at least half a cycle fits
@@ -143,7 +157,8 @@ def fit_damped_modes(
     than 1e-6 of the signal or decays within one sample (a given start, or under jit).
 
     **Resolvable modes only.** With the automatic start (`initial` None or `"era"`, outside
-    jit) the modes that do not resolve are dropped and the rest refitted (when the fit
+    jit) the modes that do not resolve are dropped one at a time, the least resolved first,
+    and the rest refitted (when the fit
     diverges, the highest starting mode goes first), so asking for more modes
     than heavily damped or noisy data hold returns the ones they do hold (`stats["dropped"]`
     counts the others); the result fails only when not one mode resolves.
@@ -165,10 +180,10 @@ def fit_damped_modes(
         )
     tau, X, w = free_response(record, quantity, "fit_damped_modes")
     alpha0, omega0 = _initial(record, initial, n_modes, damped, quantity)
-    sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped)
+    sol = _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped, reseed)
     automatic = initial is None or (isinstance(initial, str) and initial == "era")
     if automatic and concrete(sol.result):
-        sol = _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped)
+        sol = _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped, reseed)
     if throw:
         if concrete(sol.result):
             if sol.result != RESULTS.successful:
@@ -178,9 +193,9 @@ def fit_damped_modes(
     return sol
 
 
-def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped):
+def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped, reseed):
     # The automatic (ERA) start may hold more modes than the data resolve (heavy damping,
-    # noise, too large an order): refit on the resolved ones; when the fit diverged or
+    # noise, too large an order): drop the least resolved mode and refit; when the fit diverged or
     # resolved none, drop the highest starting mode (where ERA puts its noise modes and
     # the most heavily damped ones lie). Each pass has fewer
     # modes, so this ends; it fails only when not even one mode resolves.
@@ -194,14 +209,20 @@ def _keep_resolved(sol, tau, X, w, alpha0, omega0, solver, max_steps, damped):
         if ok and flags.all():
             break
         if ok and flags.any():
-            a0 = np.asarray(sol.value.alpha)[flags]
-            w0 = np.asarray(sol.value.omega)[flags]
+            # Drop the least resolved mode only (largest relative standard error): with it
+            # gone, a borderline neighbour it was trading signal with may resolve.
+            a, wv = np.asarray(sol.value.alpha), np.asarray(sol.value.omega)
+            lam = np.hypot(a, wv)
+            err = (np.asarray(sol.stats["alpha_std"]) + np.asarray(sol.stats["omega_std"])) / lam
+            err = np.where(np.isfinite(err), err, np.inf)
+            keep = flags | (np.arange(a.shape[0]) != int(np.argmax(np.where(flags, -1.0, err))))
+            a0, w0 = a[keep], wv[keep]
         elif a0.shape[0] > 1:
             keep = np.arange(a0.shape[0]) != int(np.argmax(np.hypot(a0, w0)))
             a0, w0 = a0[keep], w0[keep]
         else:
             break
-        sol = _fit(tau, X, w, jnp.asarray(a0), jnp.asarray(w0), solver, max_steps, damped)
+        sol = _fit(tau, X, w, jnp.asarray(a0), jnp.asarray(w0), solver, max_steps, damped, reseed)
     stats = dict(sol.stats)
     stats["dropped"] = jnp.asarray(n_start - int(sol.value.omega.shape[0]))
     return ModalFit(value=sol.value, result=sol.result, stats=stats)
@@ -240,9 +261,19 @@ def _contributions(tau, X, w, alpha, omega, C, S):
 # below _STEP_RTOL of the parameters (noise-free data, quadratic convergence).
 _NOISE_TOL = 0.25
 _STEP_RTOL = 1e-10
-_MAX_HALVINGS = 10
+# Levenberg-Marquardt fallback: when the Gauss-Newton step does not lower the cost, the
+# damping grows by _LM_GROW (from _LM_START of the largest curvature), at most _LM_TRIES
+# times per iteration; after a success it shrinks by the same factor (back to plain GN).
+_LM_START = 1e-6
+_LM_GROW = 10.0
+_LM_TRIES = 12
 _DEAD_COLUMN = 1e-7
-_SVD_RCOND = 1e-10
+# Directions of the unit-column normal matrix with curvature below this fraction of the
+# largest are undetermined (two merged modes): no step along them (a truncated
+# pseudo-inverse; singular-value ratio 1e-7).
+_EIG_RCOND = 1e-14
+# Re-seeding (below) splits a mode into two this fraction of its frequency apart.
+_SPLIT = 0.03
 
 
 def _vp(tau, X, sw, y, scale, damped, xnorm):
@@ -254,7 +285,8 @@ def _vp(tau, X, sw, y, scale, damped, xnorm):
 
 def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
     """Kaufman's variable-projection Jacobian of the residual, -P_perp (dPhi/dy) coef: each
-    parameter moves only its mode's two basis columns, so it is assembled in closed form."""
+    parameter moves only its mode's two basis columns, so it is assembled in closed form.
+    Returned as (m, p, 2k): residual rows (sample, channel), one column per unknown."""
     alpha, omega = _unpack(y, scale, damped)
     k = omega.shape[0]
     Phi = basis(tau, alpha, omega) * sw[:, None]
@@ -266,91 +298,197 @@ def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
     if damped:
         D = jnp.concatenate([-t * (Pc * C + Ps * S), D], axis=1)  # d/d alpha first
     D = D - jnp.einsum("mi,inp->mnp", Q, jnp.einsum("mi,mnp->inp", Q, D))
-    J = -D * (scale / xnorm)
-    return J.transpose(0, 2, 1).reshape(-1, D.shape[1])
+    return (-D * (scale / xnorm)).transpose(0, 2, 1)
+
+
+def _normal_equations(J, r):
+    """Unit-column normal matrix of J (m, p, n) as an eigendecomposition, and the gradient
+    in its eigenbasis: every step below (GN, LM, covariance) reuses it. A column below
+    _DEAD_COLUMN (J is dimensionless: relative residual per relative change of an
+    unknown; not relative to the largest column, which a mode at the Nyquist frequency
+    with a huge amplitude can make enormous) belongs to a mode that carries no signal (its unknowns are
+    undetermined): it gets no step, nor do directions below _EIG_RCOND (merged modes).
+    Forming J^T J (n x n) costs a fraction of an SVD of the (m p) x n Jacobian; it loses
+    no accuracy that matters here, since the iteration refines its own steps and the
+    directions it cannot resolve are truncated."""
+    A = jnp.einsum("mpi,mpj->ij", J, J)
+    d = jnp.sqrt(jnp.diag(A))
+    live = d > _DEAD_COLUMN
+    d = jnp.where(live, d, 1.0)
+    A = jnp.where(live[:, None] & live[None, :], A / d[:, None] / d[None, :], 0.0)
+    g = jnp.where(live, jnp.einsum("mpi,mp->i", J, r) / d, 0.0)
+    ev, V = _linalg.eigh(A)
+    keep = ev > _EIG_RCOND * ev[-1]
+    h = jnp.where(keep, V.T @ g, 0.0)
+    return ev, V, h, keep, d
 
 
 def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
-    """Damped Gauss-Newton on the variable-projection residual: Kaufman Jacobian with
-    unit-norm columns, truncated-SVD step, step halving until the cost decreases, and the
-    noise-floor stopping rule above. Returns (y, steps, converged)."""
+    """Gauss-Newton on the variable-projection residual (Kaufman Jacobian, unit columns,
+    truncated normal-equation step) with a Levenberg-Marquardt fallback when a step does
+    not lower the cost, and the noise-floor stopping rule above. Returns (y, steps,
+    converged, ev) with ev the variable-projection state at y."""
     m, p = X.shape
     npar = y0.shape[0]
     n_lin = 2 * npar * p // (2 if damped else 1)
     dof = jnp.maximum(m * p - npar - n_lin, 1)
 
     def cond(state):
-        i, _, _, done, _ = state
+        i, _, _, _, done, _ = state
         return (i < max_steps) & ~done
 
     def body(state):
-        i, y, ev, _, _ = state
+        i, y, ev, lm, _, _ = state
         cost, r = ev[0], ev[1]
         J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, *ev[1:])
-        # Unit columns; a column below _DEAD_COLUMN of the largest belongs to a mode that
-        # carries no signal (its parameters are undetermined): it gets no step, and
-        # neither do exactly dependent directions (two merged modes), by the
-        # truncated-SVD solve.
-        d = jnp.linalg.norm(J, axis=0)
-        live = d > _DEAD_COLUMN * jnp.max(d)
-        d = jnp.where(live, d, 1.0)
-        U, sv, Vt = _linalg.svd(jnp.where(live[None, :], J / d[None, :], 0.0))
-        g = U.T @ r.reshape(-1)
-        keep = sv > _SVD_RCOND * sv[0]
-        g = jnp.where(keep, g, 0.0)
-        step = -(Vt.T @ (g / jnp.where(keep, sv, 1.0))) / d
-        pred = jnp.sum(g**2)
+        eig, V, h, keep, d = _normal_equations(J, r.reshape(m, p))
+        safe = jnp.where(keep, eig, 1.0)
+        pred = jnp.sum(jnp.where(keep, h**2 / safe, 0.0))  # ||J step||^2 of the GN step
+        gn_step = -(V @ jnp.where(keep, h / safe, 0.0)) / d
         small = (pred <= _NOISE_TOL * cost / dof) | (
-            jnp.max(jnp.abs(step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
+            jnp.max(jnp.abs(gn_step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
         )
 
-        def halve(ls):
-            t, _ = ls
-            t = t / 2
-            return t, _vp(tau, X, sw, y + t * step, scale, damped, xnorm)
+        def step(mu):
+            return -(V @ jnp.where(keep, h / (safe + mu), 0.0)) / d
+
+        def retry(ls):
+            j, mu, _ = ls
+            mu = jnp.maximum(mu * _LM_GROW, _LM_START * eig[-1])
+            return j + 1, mu, _vp(tau, X, sw, y + step(mu), scale, damped, xnorm)
 
         def worse(ls):
-            t, e = ls
-            return (~jnp.isfinite(e[0]) | (e[0] > cost)) & (t > 2.0**-_MAX_HALVINGS)
+            j, _, e = ls
+            return (~jnp.isfinite(e[0]) | (e[0] > cost)) & (j < _LM_TRIES)
 
-        t, new = jax.lax.while_loop(
-            worse, halve, (jnp.asarray(1.0), _vp(tau, X, sw, y + step, scale, damped, xnorm))
+        mu0 = jnp.where(lm > 0, lm / _LM_GROW, 0.0)
+        mu0 = jnp.where(mu0 < _LM_START * eig[-1], 0.0, mu0)
+        _, mu, new = jax.lax.while_loop(
+            worse,
+            retry,
+            (jnp.asarray(0), mu0, _vp(tau, X, sw, y + step(mu0), scale, damped, xnorm)),
         )
         better = jnp.isfinite(new[0]) & (new[0] <= cost)
-        y = jnp.where(better, y + t * step, y)
+        y = jnp.where(better, y + step(mu), y)
         ev = jax.tree.map(lambda a, b: jnp.where(better, a, b), new, ev)
         ok = jnp.isfinite(pred) & small
-        return i + 1, y, ev, ok | ~better, ok
+        return i + 1, y, ev, mu, ok | ~better, ok
 
     ev0 = _vp(tau, X, sw, y0, scale, damped, xnorm)
-    state = (jnp.asarray(0), y0, ev0, jnp.asarray(False), jnp.asarray(False))
-    steps, y, _, _, converged = jax.lax.while_loop(cond, body, state)
-    return y, steps, converged
+    zero = jnp.asarray(0.0)
+    state = (jnp.asarray(0), y0, ev0, zero, jnp.asarray(False), jnp.asarray(False))
+    steps, y, ev, _, _, converged = jax.lax.while_loop(cond, body, state)
+    return y, steps, converged, ev
 
 
 @eqx.filter_jit
-def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
+def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped, reseed=0):
     scale = jnp.max(jnp.abs(omega0))
     scale = jnp.where(scale > 0, scale, 1.0)
     y0 = jnp.concatenate([alpha0, omega0]) / scale if damped else omega0 / scale
-    xnorm = jnp.linalg.norm(X * jnp.sqrt(w)[:, None])
+    sw = jnp.sqrt(w)
+    xnorm = jnp.linalg.norm(X * sw[:, None])
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
-    args = (tau, X, jnp.sqrt(w), scale, damped, xnorm)
     if solver is None:
-        y, steps, converged = _gauss_newton(
-            tau, X, jnp.sqrt(w), y0, scale, damped, xnorm, max_steps
-        )
+        y, steps, converged, ev = _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps)
+        sol = _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged)
+        for _ in range(reseed if damped else 0):
+            sol = _reseed(tau, X, w, sol, scale, xnorm, max_steps)
+        return sol
     else:
+        args = (tau, X, sw, scale, damped, xnorm)
         res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
         y, steps = res.value, res.stats["num_steps"]
         converged = res.result == optx.RESULTS.successful
+        ev = _vp(tau, X, sw, y, scale, damped, xnorm)
+    return _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged)
+
+
+def _reseed(tau, X, w, sol, scale, xnorm, max_steps):
+    """One pass of re-seeding: when a fitted mode does not resolve, the fit may sit at a
+    local minimum where two true modes share one fitted mode and the spare one fits noise
+    (ERA spends an order on noise, or merges a close, heavily damped pair). The least
+    resolved mode restarts as the partner of each fitted mode in turn (that mode split
+    into two, omega_j -+ max(3 % of omega_j, pi / T)), the candidate with the lowest
+    variable-projection cost is refitted, and the refit is kept when its cost is lower
+    (the better local minimum of the likelihood). Fixed shapes and a data-dependent
+    branch: jit- and vmap-able."""
+    flags = sol.stats["resolved"]
+    k = sol.value.omega.shape[0]
+
+    # Everything the branch reads is an operand: `lazy_cond` under `vmap` cannot close
+    # over batched values.
+    def again(a, wv, flags, steps, a_std, w_std, resid, tau, X, w, scale, xnorm):
+        sw = jnp.sqrt(w)
+        lam = jnp.hypot(a, wv)
+        score = w_std / lam + a_std / lam
+        # Undetermined modes first (the highest of them: where ERA puts its noise modes).
+        score = jnp.where(jnp.isfinite(score), score, 1e300 + lam)
+        u = jnp.argmax(jnp.where(flags, -1.0, score))
+        T = tau[-1] - tau[0]
+        half = jnp.maximum(_SPLIT * wv, jnp.pi / T)
+        ja = jnp.concatenate([a, a])
+        jw = jnp.concatenate([wv - half, wv + half])
+        cand_a = jnp.where(jnp.arange(k)[None, :] == u, ja[:, None], a[None, :])
+        cand_w = jnp.where(jnp.arange(k)[None, :] == u, jw[:, None], wv[None, :])
+        ys = jnp.concatenate([cand_a, cand_w], axis=1) / scale
+
+        def cost(y):
+            c = _vp(tau, X, sw, y, scale, True, xnorm)[0]
+            return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+        # The unresolved mode split from itself is no new start.
+        itself = jnp.concatenate([jnp.arange(k), jnp.arange(k)]) == u
+        best = ys[jnp.argmin(jnp.where(itself, jnp.inf, jax.vmap(cost)(ys)))]
+        y, n, converged, ev = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
+        y0 = jnp.concatenate([a, wv]) / scale
+        take = jnp.isfinite(ev[0]) & (ev[0] < resid**2)
+        return jnp.where(take, y, y0), take, converged, steps + n
+
+    def skip(a, wv, flags, steps, a_std, w_std, resid, tau, X, w, scale, xnorm):
+        return jnp.concatenate([a, wv]) / scale, jnp.asarray(False), jnp.asarray(False), steps
+
+    st = sol.stats
+    y, take, converged, steps = _linalg.lazy_cond(
+        ~jnp.all(flags),
+        again,
+        skip,
+        sol.value.alpha,
+        sol.value.omega,
+        flags,
+        st["iterations"],
+        st["alpha_std"],
+        st["omega_std"],
+        st["residual_norm"],
+        tau,
+        X,
+        w,
+        scale,
+        xnorm,
+    )
+    ev = _vp(tau, X, jnp.sqrt(w), y, scale, True, xnorm)
+    new = _assess(tau, X, w, y, ev, scale, True, xnorm, steps, converged)
+    out = jax.tree.map(lambda n, o: jnp.where(take, n, o), new, sol)
+    out.stats["iterations"] = steps
+    return out
+
+
+def _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged):
+    """The fitted modes (sorted by omega) with amplitudes, result code and the quality
+    statistics, from the variable-projection state `ev` at the solution `y`."""
+    sw = jnp.sqrt(w)
+    cost, r, Q, R, norms, QtX = ev
     alpha, omega = _unpack(y, scale, damped)
+    k = omega.shape[0]
+    coef = _linalg.solve_upper(R, QtX) / norms[:, None]  # (2k, p): C rows, then S rows
     # A negative fitted frequency is the same mode with S of opposite sign.
+    C, S = coef[:k].T, coef[k:].T * jnp.sign(jnp.where(omega == 0, 1.0, omega))[None, :]
     omega = jnp.abs(omega)
     order = jnp.argsort(omega)
-    alpha, omega = alpha[order], omega[order]
-    C, S, pivot = amplitudes(tau, X, w, alpha, omega)
-    resid = jnp.linalg.norm(_residual(y, args))
+    alpha, omega, C, S = alpha[order], omega[order], C[:, order], S[:, order]
+    dR = jnp.abs(jnp.diag(R))
+    pivot = jnp.min(dR) / jnp.max(dR)
+    resid = jnp.sqrt(cost)
     ok = (
         converged
         & jnp.isfinite(resid)
@@ -367,23 +505,26 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
     )
     # First-order standard errors of (alpha, omega) from the variable-projection Jacobian
     # (Kaufman's form of Golub-Pereyra's): cov = s^2 (J^T J)^-1, s^2 the residual variance.
-    J = _kaufman_jacobian(
-        tau, args[2], y, scale, damped, xnorm, *_vp(tau, X, args[2], y, scale, damped, xnorm)[1:]
-    )
-    nres, npar = J.shape
-    dof = jnp.maximum(nres - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
-    s2 = resid**2 / dof
-    R = _linalg.qr_r(J)
-    Rinv = _linalg.solve_upper(R, jnp.eye(npar))
-    std_y = jnp.sqrt(s2 * jnp.sum(Rinv**2, axis=1)) * scale
+    J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX)
+    npar = y.shape[0]
+    eig, V, _, keep, d = _normal_equations(J, r.reshape(X.shape))
+    dof = jnp.maximum(r.shape[0] - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
+    s2 = cost / dof
+    # A wider inverse than the steps' (singular-value ratio 1e-10): a nearly undetermined
+    # direction gives its unknowns a large variance; a dead column (no signal), an
+    # infinite one.
+    wide = eig > 1e-20 * eig[-1]
+    inv = jnp.where(wide, 1.0 / jnp.where(wide, eig, 1.0), 0.0)
+    var_y = jnp.sum(V**2 * inv[None, :], axis=1) / d**2
+    live = jnp.sqrt(jnp.einsum("mpi,mpi->i", J, J)) > _DEAD_COLUMN
+    std_y = jnp.where(live, jnp.sqrt(s2 * var_y), jnp.inf)
+    std_y = std_y * scale
     if damped:
-        k = npar // 2
         a_std, w_std = std_y[:k][order], std_y[k:][order]
     else:
         a_std, w_std = jnp.zeros_like(omega), std_y[order]
     lam_abs = jnp.sqrt(alpha**2 + omega**2)
     T = tau[-1] - tau[0]
-    k_modes = omega.shape[0]
     resolved = (
         jnp.isfinite(omega)
         & jnp.isfinite(w_std)
@@ -394,7 +535,7 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped):
         & (a_std < _RESOLVED_STD * lam_abs)
         # Above the noise: a mode's part of the fit exceeds _NOISE_MODE times what its
         # nonlinear and amplitude unknowns pick up from pure noise (~ sqrt(n s^2)).
-        & (contrib > _NOISE_MODE * jnp.sqrt((npar // k_modes + 2 * X.shape[1]) * s2))
+        & (contrib > _NOISE_MODE * jnp.sqrt((npar // k + 2 * X.shape[1]) * s2))
     )
     stats = {
         "iterations": steps,
