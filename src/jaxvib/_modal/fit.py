@@ -139,8 +139,9 @@ def fit_damped_modes(
     frequency) converges to a local minimum with one mode fitting noise while two true
     modes share another. Each pass restarts the least resolved mode as the partner of each
     fitted mode in turn (that mode split 3 % apart), refits the candidate with the
-    lowest cost, and keeps it when its cost is lower (the better local minimum of the
-    likelihood). Fixed shapes: jit- and vmap-able; a pass costs 2k cost evaluations and
+    lowest cost, and keeps it when its cost is lower by more than the (2 + 2p) s^2 that
+    fitting noise with a mode's unknowns would give, and never once the relative residual
+    is below 1e-10 (the better local minimum of the likelihood, not round-off). Fixed shapes: jit- and vmap-able; a pass costs 2k cost evaluations and
     one refit, and is skipped when every mode resolves. `reseed=0` turns it off. A
     converged fit may still hold modes the data do not resolve (they wander within their
     large standard errors): read `stats["resolved"]`.
@@ -274,6 +275,7 @@ _DEAD_COLUMN = 1e-7
 _EIG_RCOND = 1e-14
 # Re-seeding (below) splits a mode into two this fraction of its frequency apart.
 _SPLIT = 0.03
+_RESEED_FLOOR = 1e-20
 
 
 def _vp(tau, X, sw, y, scale, damped, xnorm):
@@ -410,8 +412,8 @@ def _reseed(tau, X, w, sol, scale, xnorm, max_steps):
     (ERA spends an order on noise, or merges a close, heavily damped pair). The least
     resolved mode restarts as the partner of each fitted mode in turn (that mode split
     into two, omega_j -+ max(3 % of omega_j, pi / T)), the candidate with the lowest
-    variable-projection cost is refitted, and the refit is kept when its cost is lower
-    (the better local minimum of the likelihood). Fixed shapes and a data-dependent
+    variable-projection cost is refitted, and the refit is kept when its cost is lower by
+    more than noise alone would give (the better local minimum of the likelihood). Fixed shapes and a data-dependent
     branch: jit- and vmap-able."""
     flags = sol.stats["resolved"]
     k = sol.value.omega.shape[0]
@@ -442,7 +444,14 @@ def _reseed(tau, X, w, sol, scale, xnorm, max_steps):
         best = ys[jnp.argmin(jnp.where(itself, jnp.inf, jax.vmap(cost)(ys)))]
         y, n, converged, ev = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
         y0 = jnp.concatenate([a, wv]) / scale
-        take = jnp.isfinite(ev[0]) & (ev[0] < resid**2)
+        # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would
+        # take from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off
+        # or noise is no new mode.
+        m, p = X.shape
+        dof = jnp.maximum(m * p - 2 * k - 2 * k * p, 1)
+        # A fit already at round-off (relative residual 1e-10) has nothing left to find.
+        noise = jnp.maximum((2 + 2 * p) * resid**2 / dof, _RESEED_FLOOR)
+        take = jnp.isfinite(ev[0]) & (resid**2 - ev[0] > noise)
         return jnp.where(take, y, y0), take, converged, steps + n
 
     def skip(a, wv, flags, steps, a_std, w_std, resid, tau, X, w, scale, xnorm):
