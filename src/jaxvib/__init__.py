@@ -3,7 +3,8 @@
 Importing jaxvib turns on 64-bit floats in JAX (`jax_enable_x64`): identification to
 eight digits needs float64 throughout. It also turns on JAX's persistent compilation cache
 in a per-user folder (see `_runtime.py` and the README: `JAXVIB_NO_CACHE=1`,
-`JAXVIB_CACHE_DIR`); one CPU device per core on request (`JAXVIB_HOST_DEVICES=auto`).
+`JAXVIB_CACHE_DIR`), and, when JAX's backends have not started and no count was chosen,
+one CPU device per usable core (`JAXVIB_HOST_DEVICES=1` turns that off).
 """
 
 import jax as _jax
