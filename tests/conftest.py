@@ -37,13 +37,12 @@ if os.environ.get("JAXVIB_TEST_XLA_OPT", "0") != "default":
     _opt = "--xla_backend_optimization_level=0"
     if _opt not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_opt}".strip()
-# XLA's legacy CPU fusion emitters instead of the new ones (suite time): OutputError's fit
-# compiled in 6.9 instead of 11.0 s of CPU (median of 3 interleaved compiles of one lowered
-# program, same result to the last bit); test_contract's OutputError jit/vmap test took 26.5
-# instead of 41.0 s of CPU and test_exact_accelerations_only_one_white_force 20.5 instead of
-# 30.1 (the two runs side by side, load ~13 on 2 cores). JAXVIB_TEST_XLA_FUSION=new keeps
-# XLA's default (new) fusion emitters.
-if os.environ.get("JAXVIB_TEST_XLA_FUSION", "legacy") != "new":
+# XLA's legacy CPU fusion emitters compile faster (an OutputError fit 6.9 instead of 11.0 s
+# of CPU) but are NOT the default: with them two identifiability verdicts at 1e-8 relative
+# noise flip (tests/test_statistical_identifiability.py: duplicate forces came back
+# `successful`), i.e. those checks are round-off-sensitive there, and the suite must test
+# the numerics users get. Opt in with JAXVIB_TEST_XLA_FUSION=legacy.
+if os.environ.get("JAXVIB_TEST_XLA_FUSION", "default") == "legacy":
     _fusion = "--xla_cpu_use_fusion_emitters=false"
     if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {_fusion}".strip()
