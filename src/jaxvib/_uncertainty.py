@@ -295,38 +295,21 @@ def cramer_rao(
                 f"`excitation` has {excitation.r} channels but the model has r = {S.r} force "
                 "channels (columns of B)."
             )
-        return _bound(
-            S,
-            sensors,
-            model,
-            true,
-            noise,
-            initial_state,
-            x0,
-            v0,
-            n,
-            lambda th, g, fwd: predict_continuous(
-                S, sensors, th, g, excitation, ts, simulator, forward=fwd
-            ),
-        )
-    if concrete(ts):
-        d = np.diff(np.asarray(ts))
-        if not np.allclose(d, d[0], rtol=1e-9, atol=0) or d[0] <= 0:
-            raise ValueError("`ts` must be increasing and uniformly spaced (zero-order hold).")
-    dt = ts[1] - ts[0]
-    u = _held_force(excitation, ts, S.r)
-    return _bound(
-        S,
-        sensors,
-        model,
-        true,
-        noise,
-        initial_state,
-        x0,
-        v0,
-        n,
-        lambda th, g, fwd: predict(S, sensors, th, g, u, dt),
-    )
+
+        def outputs(th, g, fwd):
+            return predict_continuous(S, sensors, th, g, excitation, ts, simulator, forward=fwd)
+    else:
+        if concrete(ts):
+            d = np.diff(np.asarray(ts))
+            if not np.allclose(d, d[0], rtol=1e-9, atol=0) or d[0] <= 0:
+                raise ValueError("`ts` must be increasing and uniformly spaced (zero-order hold).")
+        dt = ts[1] - ts[0]
+        u = _held_force(excitation, ts, S.r)
+
+        def outputs(th, g, fwd):
+            return predict(S, sensors, th, g, u, dt)
+
+    return _bound(S, sensors, model, true, noise, initial_state, x0, v0, n, outputs)
 
 
 def _bound(S, sensors, model, true, noise, initial_state, x0, v0, n, response):
