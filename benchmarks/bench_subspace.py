@@ -166,8 +166,32 @@ def peer_python() -> tuple[str | None, str]:
         return None, f"could not create the peer venv {venv}: {e}"
 
 
+# `--peer-cache=DIR`: peer results kept per input (records, settings, peer script), so a
+# rerun after a jaxvib change reuses the peers' runs (their results do not depend on jaxvib;
+# their timings are those of the run that made the cache, reported as such).
+PEER_CACHE: Path | None = None
+
+
+def _peer_key(u, y, dt, order, configs, keep_abcd) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (u, y):
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    h.update(json.dumps([float(dt), int(order), configs, bool(keep_abcd)]).encode())
+    h.update(PEER_SCRIPT.read_bytes())
+    return h.hexdigest()[:24]
+
+
 def run_peers(py, u, y, dt, order, configs, keep_abcd=False):
-    """Run `configs` on records u (S, m, r), y (S, m, p) in the peer venv."""
+    """Run `configs` on records u (S, m, r), y (S, m, p) in the peer venv (or reuse the
+    result of the same run from `PEER_CACHE`)."""
+    cached = None
+    if PEER_CACHE is not None:
+        cached = PEER_CACHE / f"{_peer_key(u, y, dt, order, configs, keep_abcd)}.npz"
+        if cached.exists():
+            d = np.load(cached)
+            return {k: d[k] for k in d.files}, None
     with tempfile.TemporaryDirectory() as tmp:
         src, dst = Path(tmp) / "in.npz", Path(tmp) / "out.npz"
         np.savez(
@@ -180,7 +204,11 @@ def run_peers(py, u, y, dt, order, configs, keep_abcd=False):
             tail = out.stderr.strip().splitlines()[-1:] or ["(no message)"]
             return None, f"peer process failed: {tail[0][:200]}"
         d = np.load(dst)
-        return {k: d[k] for k in d.files}, None
+        out = {k: d[k] for k in d.files}
+    if cached is not None:
+        cached.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(cached, **out)
+    return out, None
 
 
 # --- the shaker comparison ---------------------------------------------------------------
@@ -672,6 +700,8 @@ def _option(name: str):
 if __name__ == "__main__":
     # --peers=mdof SRIM,pyOMA2 SSI-IOcov runs only those peers; --no-painter skips it;
     # --seeds=N seeds per level; --paired=N only the paired comparison at 1 % on N seeds.
+    if _option("peer-cache") is not None:
+        PEER_CACHE = Path(_option("peer-cache"))
     if _option("paired") is not None:
         print(paired(int(_option("paired"))))
     else:

@@ -242,3 +242,84 @@ def test_noise_free_records_skip_the_long_horizon():
     eigs = jax.vmap(lambda mdl: mdl.eigenvalues())(both.model)
     np.testing.assert_allclose(eigs[0], one[1].model.eigenvalues(), rtol=1e-10)
     np.testing.assert_allclose(eigs[1], one[0].model.eigenvalues(), rtol=1e-10)
+
+
+def _discrete_record(eigs, m=300, seed=0):
+    """A random discrete realisation (2 inputs, 3 outputs) with the given eigenvalues and
+    its exact response from a random initial state (numpy loop)."""
+    rng = np.random.default_rng(seed)
+    blocks = []
+    for e in eigs:
+        if np.iscomplex(e):
+            blocks.append(np.array([[e.real, e.imag], [-e.imag, e.real]]))
+        else:
+            blocks.append(np.array([[e]]))
+    J = np.zeros((sum(b.shape[0] for b in blocks),) * 2)
+    k = 0
+    for b in blocks:
+        J[k : k + b.shape[0], k : k + b.shape[0]] = b
+        k += b.shape[0]
+    S = rng.normal(size=J.shape)
+    A = S @ J @ np.linalg.inv(S)
+    N = A.shape[0]
+    B, C, D = rng.normal(size=(N, 2)), rng.normal(size=(3, N)), rng.normal(size=(3, 2))
+    g0 = rng.normal(size=N)
+    u = rng.normal(size=(m, 2))
+    y, g = np.zeros((m, 3)), g0.copy()
+    for t in range(m):
+        y[t] = C @ g + D @ u[t]
+        g = A @ g + B @ u[t]
+    theta = np.concatenate([g0, B.T.ravel(), D.T.ravel()])
+    return tuple(jnp.asarray(x) for x in (A, C, u, y, theta))
+
+
+def test_modal_regression_matches_the_qr_of_the_regressor():
+    # (g0, B, D) from the modal normal equations equal the truth (exact data) and the QR of
+    # the tall regressor (noisy outputs) to rounding, with the same residual; a realisation
+    # with a real eigenvalue takes the QR route itself, also per record under vmap.
+    from jaxvib._identify import subspace as S
+
+    pairs = [0.9 * np.exp(0.3j), 0.7 * np.exp(1.1j), 0.95 * np.exp(2.0j)]
+    A, C, u, y, theta = _discrete_record(pairs)
+    fast = jax.jit(S._modal_regression, static_argnums=4)
+    est, res, rank, rel = fast(A, C, u, y, True)
+    assert float(jnp.max(jnp.abs(est - theta)) / jnp.max(jnp.abs(theta))) < 1e-10
+    assert float(rel) < 1e-12 and int(rank) == theta.shape[0]
+    noisy = y + 0.05 * jnp.std(y) * jax.random.normal(jax.random.key(0), y.shape)
+    est, res, rank, rel = fast(A, C, u, noisy, True)
+    ref = S._qr_regression(A, C, u, noisy, True)
+    assert float(jnp.max(jnp.abs(est - ref[0])) / jnp.max(jnp.abs(ref[0]))) < 1e-10
+    np.testing.assert_allclose(res, ref[1], atol=1e-10 * float(jnp.max(jnp.abs(noisy))))
+    np.testing.assert_allclose(rel, ref[3], rtol=1e-10)
+    # Without feedthrough (D = 0 estimated as absent).
+    est0, *_ = fast(A, C, u, noisy, False)
+    ref0 = S._qr_regression(A, C, u, noisy, False)
+    assert float(jnp.max(jnp.abs(est0 - ref0[0])) / jnp.max(jnp.abs(ref0[0]))) < 1e-10
+    # A real eigenvalue: the QR route, exact as well; a vmapped batch mixing both kinds.
+    Ar, Cr, ur, yr, thr = _discrete_record([0.8, 0.5, *pairs[:2]], seed=1)
+    est, *_ = fast(Ar, Cr, ur, yr, True)
+    assert float(jnp.max(jnp.abs(est - thr)) / jnp.max(jnp.abs(thr))) < 1e-10
+    both = jax.jit(jax.vmap(lambda *a: S._modal_regression(*a, True)))(
+        *(jnp.stack([x, xr]) for x, xr in ((A, Ar), (C, Cr), (u, ur), (y, yr)))
+    )
+    for k, t in enumerate((theta, thr)):
+        assert float(jnp.max(jnp.abs(both[0][k] - t)) / jnp.max(jnp.abs(t))) < 1e-10
+
+
+def test_noise_free_record_with_a_quiet_start():
+    # The force starts after the samples of the noise-free test (their data are all zero):
+    # the whole record is tested and identified instead, exact to 1e-8.
+    from jaxvib._identify import subspace as S
+
+    model = CHAINS["non_proportional"]()
+    m = 1500
+    w = np.asarray(model.natural_frequencies())
+    ts = jnp.arange(m) * 0.25 * np.pi / float(w[-1])
+    f = np.random.default_rng(3).normal(size=(m, 1))
+    quiet = S._window_samples(m, jv.Subspace()._horizon(16, 8), 9)
+    f[: quiet + 50] = 0.0
+    rec = simulate_zoh(model, jv.Sampled(ts, jnp.asarray(f), interpolation="zoh"), ts)
+    rec = jv.TimeRecord(t=rec.t, f=rec.f, B=rec.B, a=rec.a)
+    sol = jv.identify(rec, jv.Subspace())
+    assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
+    assert max(state_space_errors(sol.model, model).values()) <= EIGHT_DIGITS

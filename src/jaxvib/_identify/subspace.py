@@ -138,6 +138,14 @@ def _po_moesp(u, y, horizon: int, order: int):
 # (the 1e-13 ridge of `_projected_block`, square-rooted): 10x above it; 1 % output noise
 # gives about 1e-4 to 1e-2.
 _EXACT_GAP = 1e-6
+# The noise-free test on the first samples (`Subspace.fit`): a QR of the block Hankel data
+# of WINDOW_COLUMNS_PER_ROW x (its rows) columns; a record is noise-free there when
+# s[N+1] / s[1] is below _WINDOW_GAP (round-off: about 1e-15 on the benchmark chain, and
+# s[N+1] / s[1] ~ the relative noise otherwise), and the realisation then comes from it
+# (exact to rounding: median worst frequency error 1e-14 on the chain, against 5e-15 from
+# the whole record; measured in benchmarks/bench_subspace.py's records).
+WINDOW_COLUMNS_PER_ROW = 8
+_WINDOW_GAP = 1e-10
 
 
 def _po_moesp_gram(u, y, horizon: int, order: int):
@@ -227,6 +235,38 @@ def _exact_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
     A, C, s = _po_moesp(us, ys, exact_horizon, order)
     pad = horizon * ys.shape[1] - s.shape[0]
     return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
+
+
+def _window_path(us, ys, A, C, s, horizon: int, order: int):
+    """Noise-free data: the realisation of the QR of the first samples (`A`, `C`, `s`),
+    its singular values padded with zeros to the length of the Gram path's."""
+    del us
+    pad = horizon * ys.shape[1] - s.shape[0]
+    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
+
+
+def _whole_record(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
+    """Not noise-free in the first samples: the Gram matrix of the whole record at the
+    least horizon decides between the QR path there (`_exact_path`) and the Gram path at
+    `horizon` (`_gram_path`)."""
+    del A, C, s
+    least = _po_moesp_gram(us, ys, exact_horizon, order)
+    s_least = least[2]
+    return _linalg.lazy_cond(
+        s_least[order] < _EXACT_GAP * s_least[0],
+        partial(_exact_path, horizon=horizon, exact_horizon=exact_horizon, order=order),
+        partial(_gram_path, horizon=horizon, exact_horizon=exact_horizon, order=order),
+        us,
+        ys,
+        *least,
+    )
+
+
+def _window_samples(m: int, horizon: int, q: int) -> int:
+    """Samples of the noise-free test: WINDOW_COLUMNS_PER_ROW x 2 i q Hankel columns (or
+    the whole record)."""
+    cols = min(m - 2 * horizon + 1, WINDOW_COLUMNS_PER_ROW * 2 * horizon * q)
+    return cols + 2 * horizon - 1
 
 
 def _gram_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
@@ -386,16 +426,156 @@ def _input_regression(A, C, u, y, feedthrough: bool):
     return rows.reshape(m * p, -1), y.reshape(m * p, 1)
 
 
+# The modal regression (`_modal_regression`) is used when the realisation's eigenvectors and
+# its normal equations are well conditioned: cond_F(V) below _MODAL_MAX_COND_V and the
+# column-scaled Gram matrix's smallest eigenvalue above _MODAL_MIN_EIG of its largest
+# (regressor condition below 1e7); otherwise (real eigenvalues too) the regressor is built
+# by `_input_regression` and solved by QR. Above _REFINE_COND (condition of the scaled
+# Gram matrix) one step of iterative refinement with the exact residual follows.
+_MODAL_MAX_COND_V = 1e6
+_MODAL_MIN_EIG = 1e-14
+_REFINE_COND = 1e4
+
+
+def _modal_filter(mu, u):
+    r"""phi[k, 0, n] = mu_n^k and phi[k, 1 + s, n] = $\sum_{j<k} \mu_n^{k-1-j} u_{j,s}$ (the
+    modal state after k steps from a unit initial state, and driven by input s from rest):
+    the first-order recursion $\phi_{k+1} = \mu \phi_k + b_k$ as an associative scan of
+    the pairs (mu, b_k), O(log m) vector steps."""
+    m, r = u.shape
+    imp = jnp.zeros((m, 1)).at[0, 0].set(1.0)
+    b = jnp.concatenate([imp, jnp.concatenate([jnp.zeros((1, r)), u[:-1]])], axis=1)
+    b = b.astype(mu.dtype)[:, :, None] * jnp.ones_like(mu)[None, None, :]
+    a = jnp.broadcast_to(mu, b.shape)
+
+    def combine(x, z):
+        return x[0] * z[0], z[0] * x[1] + z[1]
+
+    return jax.lax.associative_scan(combine, (a, b), axis=0)[1]
+
+
+def _modal_regression(A, C, u, y, feedthrough: bool):
+    r"""The least-squares (g_0, B, D) of `_input_regression` without its m p x (N + Nr + pr)
+    regressor Z. With $A = V \mathrm{diag}(\mu) W$ ($W = V^{-1}$) and the eigenvalues in
+    conjugate pairs (the half with Im mu > 0 kept: $C_h = C V_h$, $W_h$ its rows of W),
+    $y_k = 2\,\mathrm{Re}\, C_h [\phi^0_k \odot W_h g_0 + \sum_s \phi^s_k \odot W_h b_s]
+    + D u_k$ with the scalar recursions `_modal_filter`. The normal equations then have the
+    Hadamard structure $Z^T Z = 2\,\mathrm{Re}(T^T[(C_h^T C_h) \odot \Phi^T\Phi] T + T^T
+    [(C_h^T \bar C_h) \odot \overline{\Phi^H \Phi}]\bar T)$ ($T$ = blocks of $W_h$), and
+    the cost is one m x 2N(1+r)/2 real product instead of a QR of the tall regressor.
+    Column-scaled Cholesky solve, one refinement step with the exact residual when the
+    scaled Gram matrix's condition exceeds `_REFINE_COND`. Returns the parameters, the
+    residual (m, p), the regressor rank and the relative residual norm; it falls back to
+    the regressor and its QR (`_lstsq.solve`) for real eigenvalues, ill-conditioned
+    eigenvectors or normal equations (`_linalg.lazy_cond`: under vmap only when some
+    record needs it)."""
+    N = A.shape[0]
+    m, r = u.shape
+    p = C.shape[0]
+    P = N * (1 + r) + (p * r if feedthrough else 0)
+    if N % 2:  # an odd order always has a real eigenvalue
+        return _qr_regression(A, C, u, y, feedthrough)
+    Nh = N // 2
+    mu, V = _linalg.eig_distinct(A)
+    W = _linalg.solve(V, jnp.eye(N, dtype=V.dtype))
+    half = jnp.argsort(-mu.imag)[:Nh]
+    mu_h, Wh = mu[half], W[half]
+    Ch = C.astype(V.dtype) @ V[:, half]
+    paired = jnp.min(mu_h.imag) > 1e-12 * jnp.max(jnp.abs(mu))
+    cond_v = jnp.linalg.norm(V) * jnp.linalg.norm(W)
+
+    phi = _modal_filter(mu_h, u)  # (m, 1 + r, Nh)
+    K = Nh * (1 + r)
+    Ph = phi.reshape(m, K)
+    Rr = jnp.concatenate([Ph.real, Ph.imag], axis=1)
+    RtR = Rr.T @ Rr
+    aa, bb, cc = RtR[:K, :K], RtR[:K, K:], RtR[K:, K:]
+    S2 = (aa - cc) + 1j * (bb + bb.T)  # Phi^T Phi
+    S1 = (aa + cc) + 1j * (bb - bb.T)  # Phi^H Phi
+    T = jnp.kron(jnp.eye(1 + r), Wh)  # (K, N(1 + r))
+    tile = lambda M: jnp.tile(M, (1 + r, 1 + r))
+    Gxx = (
+        2
+        * (
+            T.T @ (tile(Ch.T @ Ch) * S2) @ T
+            + T.T @ (tile(Ch.T @ jnp.conj(Ch)) * jnp.conj(S1)) @ jnp.conj(T)
+        ).real
+    )
+    if feedthrough:
+        Pu = (Ph.T @ u.astype(Ph.dtype)).reshape(1 + r, Nh, r)
+        GxD = 2 * jnp.einsum("cn,nj,bns->bjsc", Ch, Wh, Pu).real.reshape(N * (1 + r), r * p)
+        G = jnp.block([[Gxx, GxD], [GxD.T, jnp.kron(u.T @ u, jnp.eye(p))]])
+    else:
+        G = Gxx
+
+    def normal_rhs(res):  # Z^T res
+        bx = jnp.einsum("kbn,kn->bn", phi, res.astype(Ch.dtype) @ Ch)
+        x = 2 * (bx @ Wh).real.reshape(-1)
+        return jnp.concatenate([x, (u.T @ res).reshape(-1)]) if feedthrough else x
+
+    def residual(theta):  # res = y - Z theta
+        beta = theta[: N * (1 + r)].reshape(1 + r, N).astype(Wh.dtype) @ Wh.T
+        yh = 2 * (jnp.einsum("kbn,bn->kn", phi, beta) @ Ch.T).real
+        if feedthrough:
+            yh = yh + u @ theta[N * (1 + r) :].reshape(r, p)
+        return y - yh
+
+    d = jnp.sqrt(jnp.diag(G))
+    d = jnp.where(d > 0, d, 1.0)
+    Gs = G / d[:, None] / d[None, :]
+    e = _linalg.eigh(Gs)[0]
+    L = _linalg.cholesky(Gs)
+
+    def solve(v):
+        return _linalg.solve_upper_t(L, _linalg.solve_lower(L, v / d)) / d
+
+    theta = solve(normal_rhs(y))
+    res = residual(theta)
+
+    def refine(theta, res):
+        theta = theta + solve(normal_rhs(res))
+        return theta, residual(theta)
+
+    theta, res = jax.lax.cond(e[-1] > _REFINE_COND * e[0], refine, lambda *a: a, theta, res)
+    rank = jnp.asarray(P)
+    rel = _lstsq.norm(res) / jnp.where(_lstsq.norm(y) > 0, _lstsq.norm(y), 1.0)
+    fast = (theta, res, rank, rel)
+    ok = (
+        paired
+        & (cond_v < _MODAL_MAX_COND_V)
+        & (e[0] > _MODAL_MIN_EIG * e[-1])
+        & jnp.all(jnp.isfinite(theta))
+    )
+    return _linalg.lazy_cond(
+        ~ok,
+        lambda A, C, u, y, *_: _qr_regression(A, C, u, y, feedthrough),
+        lambda A, C, u, y, *f: f,
+        A,
+        C,
+        u,
+        y,
+        *fast,
+    )
+
+
+def _qr_regression(A, C, u, y, feedthrough: bool):
+    """`_modal_regression`'s outputs from the regressor of `_input_regression` and its QR."""
+    Z, Yv = _input_regression(A, C, u, y, feedthrough)
+    ls = _lstsq.solve(Z, Yv)
+    theta = ls.P[:, 0]
+    res = (Yv[:, 0] - Z @ theta).reshape(y.shape)
+    return theta, res, ls.rank, ls.residual_norm
+
+
 def _eigenvalues_of(us, ys, horizon: int, order: int, dt):
     A, _, _ = _po_moesp(us, ys, horizon, order)
     lam = jnp.log(_linalg.eigvals(A)) / dt
     return _sort_eigenvalues(lam)
 
 
-def _eigen_uncertainty(us, ys, horizon, order, dt, Z, Yv, ls, p):
+def _eigen_uncertainty(us, ys, horizon, order, dt, resid, unknowns, p):
     m = ys.shape[0]
-    resid = (Yv[:, 0] - Z @ ls.P[:, 0]).reshape(m, p)
-    dof = m - Z.shape[1] / p
+    dof = m - unknowns / p
     sigma2 = jnp.sum(resid**2, axis=0) / dof
 
     def parts(y):
@@ -463,17 +643,32 @@ class Subspace(AbstractIdentifier):
     Gram matrix is built without forming the data matrix: lag products of the whole record
     by FFT plus end corrections, $O(q^2 m \log m + i^2 q^2)$ for $q = r + p$ channels
     (instead of the $O(m i^2 q^2)$ QR of an $(m - 2i + 1) \times 2i q$ matrix); then a
-    Cholesky of $2iq \times 2iq$, a symmetric eigen-decomposition of $L_{32} L_{32}^T$
-    ($ip \times ip$) and the regression with $(N + Nr + pr)$ unknowns; no iteration. This
-    squares the conditioning, which costs nothing under noise (the statistical error is
-    larger by orders of magnitude) but would lose about half the digits of weakly excited
-    modes on noise-free data. So the record is first tested at the least horizon that holds
-    the order (2 ceil(N / p) + 2, or the given `horizon`; a Gram pass there is cheap):
-    when $s_{N+1} / s_1 < 10^{-6}$ (noise-free: the Gram path's floor there is about
-    $10^{-7}$) the realisation comes from a Householder QR of the Hankel data at that
-    horizon, which is exact to rounding, and the long horizon is never computed; otherwise from the Gram path at the long
-    horizon (under `vmap` each record takes its own path; the QR runs only when some
-    record needs it).
+    Cholesky of $2iq \times 2iq$ and a symmetric eigen-decomposition of $L_{32} L_{32}^T$
+    ($ip \times ip$); no iteration. This squares the conditioning, which costs nothing
+    under noise (the statistical error is larger by orders of magnitude) but would lose
+    about half the digits of weakly excited modes on noise-free data. So the record is
+    first tested at the least horizon that holds the order (2 ceil(N / p) + 2, or the
+    given `horizon`) by a Householder QR of its first samples (8 Hankel columns per row:
+    875 of the benchmark chain's 4800 samples): when there $s_{N+1} / s_1 < 10^{-10}$
+    with the order supported (noise-free; round-off gives about $10^{-15}$) the
+    realisation comes from that QR, exact to rounding, and nothing else of the Hankel
+    data is computed. Otherwise a Gram pass over the whole record at the least horizon
+    tests again ($s_{N+1} / s_1 < 10^{-6}$: noise-free but quiet at the start, or noise
+    below about 1e-6; the Gram path's floor there is about $10^{-7}$) and gives the QR of
+    the whole record at that horizon; else the Gram path at the long horizon (under
+    `vmap` each record takes its own path; a costlier path runs only when some record
+    needs it).
+
+    The regression for $(g_0, B, D)$, $(N + Nr + pr)$ unknowns over all $mp$ output
+    samples, is solved in the modal coordinates of $A$ (`_modal_regression`): each mode's
+    response to its initial state and to each input is a scalar first-order recursion
+    (an associative scan, $O(\log m)$ vector steps), and the normal equations have a
+    Hadamard structure, $(C_h^T C_h) \odot (\Phi^T \Phi)$, so they cost one $m \times
+    N(1 + r)$ product; a column-scaled Cholesky solve, refined once with the exact
+    residual when its condition exceeds $10^4$. That is the least-squares solution of the
+    tall regressor to rounding (1e-13 on the benchmark chain); real eigenvalues, an
+    ill-conditioned eigenvector matrix (cond above $10^6$) or a regressor condition
+    above $10^7$ use that regressor and its QR instead.
 
     **Continuous time.** Zero-order hold assumed (inputs constant between samples, as a
     DAC or `ZeroOrderHold()` gives; then the realisation is exact):
@@ -696,26 +891,29 @@ class Subspace(AbstractIdentifier):
         # the QR and the SVD rank decision independent of units.
         us, ys, su, sy = _unit_rms(u, y)
 
-        # Noise-free data first: the Gram matrix at the least horizon that holds the order
-        # (cheap) shows whether the record is noise-free (s[N+1] / s[1] below
-        # `_EXACT_GAP`); then the QR path at that horizon, exact to rounding there (the Gram
-        # path would lose half the digits of weakly excited modes), and the long horizon is
-        # never computed. Otherwise the fast path (Gram matrix, O(m i q^2 log m)) at the
-        # horizon `i` that averages the noise.
+        # Noise-free data first: a Householder QR of the first samples at the least
+        # horizon that holds the order (`_window_samples`: WINDOW_COLUMNS_PER_ROW Hankel
+        # columns per row, cheap) is exact to rounding there on a noise-free record, and
+        # its singular values show whether the record is one (s[N+1] / s[1] below
+        # `_WINDOW_GAP`, the order supported); then the long horizon is never computed.
+        # Otherwise the route before it: the Gram matrix of the whole record at the least
+        # horizon tests for noise-free data again (`_EXACT_GAP`: a quiet start, or noise
+        # below 1e-6) and gives the QR path of the whole record there, or else the fast
+        # path (Gram matrix, O(m i q^2 log m)) at the horizon `i` that averages the noise.
         i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
-        least = _po_moesp_gram(us, ys, i_exact, order)
-        s_least = least[2]
+        w = _window_samples(m, i_exact, r + p)
+        window = _po_moesp(us[:w], ys[:w], i_exact, order)
+        s_w = window[2]
+        window_exact = (s_w[order] < _WINDOW_GAP * s_w[0]) & (s_w[order - 1] > 1e-12 * s_w[0])
         A, Cs, s, support = _linalg.lazy_cond(
-            s_least[order] < _EXACT_GAP * s_least[0],
-            partial(_exact_path, horizon=i, exact_horizon=i_exact, order=order),
-            partial(_gram_path, horizon=i, exact_horizon=i_exact, order=order),
+            ~window_exact,
+            partial(_whole_record, horizon=i, exact_horizon=i_exact, order=order),
+            partial(_window_path, horizon=i, order=order),
             us,
             ys,
-            *least,
+            *window,
         )
-        Z, Yv = _input_regression(A, Cs, us, ys, feedthrough)
-        ls = _lstsq.solve(Z, Yv)
-        theta = ls.P[:, 0]
+        theta, resid, rank, resid_norm = _modal_regression(A, Cs, us, ys, feedthrough)
         N = order
         Bs = theta[N : N + N * r].reshape(r, N).T
         Ds = theta[N + N * r :].reshape(r, p).T if feedthrough else jnp.zeros((p, r))
@@ -764,7 +962,7 @@ class Subspace(AbstractIdentifier):
 
         uncertainty = None
         if self.standard_errors:
-            uncertainty = _eigen_uncertainty(us, ys, i, order, dt, Z, Yv, ls, p)
+            uncertainty = _eigen_uncertainty(us, ys, i, order, dt, resid, theta.shape[0], p)
 
         n_samples = jnp.asarray(m)
         finite = jnp.all(jnp.isfinite(u)) & jnp.all(jnp.isfinite(y))
@@ -773,7 +971,7 @@ class Subspace(AbstractIdentifier):
         result = RESULTS.where(
             finite,
             RESULTS.where(
-                ok_poles & supported & (ls.rank == Z.shape[1]),
+                ok_poles & supported & (rank == theta.shape[0]),
                 RESULTS.successful,
                 RESULTS.rank_deficient,
             ),
@@ -781,7 +979,7 @@ class Subspace(AbstractIdentifier):
         )
         stats = {
             "singular_values": s,
-            "residual_norm": ls.residual_norm,
+            "residual_norm": resid_norm,
             "n_samples": n_samples,
             "order": jnp.asarray(order),
             "frequencies": jnp.abs(lam)[::2],
