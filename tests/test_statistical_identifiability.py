@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import jaxvib as jv
+from jaxvib import _lstsq
 
 M = np.diag([1.0, 2, 1.5])
 K = np.array([[3.0, -1, 0], [-1, 2, -1], [0, -1, 1.5]])
@@ -59,11 +60,57 @@ def test_noise_hides_rank_deficiency(one_force):
 def test_noisy_duplicate_forces():
     m = jv.StructuralModel(M, 0.02 * K, K, B=np.eye(3))
     exc = jv.Multisine(jnp.ones((3, 3)), jnp.array([0.3, 0.9, 1.7]), jnp.zeros((3, 3)))
-    rec = jv.GaussianNoise(relative=1e-8)(jv.simulate(m, exc, TS), key=jax.random.key(0))
-    sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
-    assert _code(sol) == jv.RESULTS.dependent_excitations._value
+    clean = jv.simulate(m, exc, TS)
+    # The same verdict whether the noise hides the rank deficiency (1e-8, 1e-9: singular
+    # values above rcond, so the noise floor decides) or not (1e-10, 1e-12: the rank check).
+    # At 1e-8 the verdict used to rest on eigenvalues lost to round-off (it flipped to
+    # `successful`, M 84 % off, with XLA's legacy CPU fusion emitters).
+    for rel in (1e-8, 1e-9, 1e-10, 1e-12):
+        rec = jv.GaussianNoise(relative=rel)(clean, key=jax.random.key(0))
+        sol = jv.identify(rec, jv.ConfigurationSpace(), throw=False)
+        assert _code(sol) == jv.RESULTS.dependent_excitations._value, rel
+        if int(sol.stats["rank"]) == 9:
+            # Two directions of pure noise: far above `max_noise_to_signal` (2), and the
+            # estimated level near the true one.
+            assert float(sol.stats["noise_to_signal"]) > 10, rel
+            assert 0.5 < float(sol.stats["noise_level"]) / rel < 2, rel
+        assert int(sol.stats["statistical_rank"]) == 7, rel
+    rec = jv.GaussianNoise(relative=1e-8)(clean, key=jax.random.key(0))
     with pytest.raises(jv.IdentificationError, match="same waveform on force channels 1 and 2"):
         jv.identify(rec, jv.ConfigurationSpace())
+
+
+def test_noise_fractions_of_a_graded_regressor():
+    # A regressor with singular values 3 ... 1e-8 (a direction at the noise floor beside
+    # well-determined ones) and a diagonal noise energy: the noise fractions are the
+    # generalized eigenvalues of (N_zz, Z_s^T Z_s), i.e. 1 / mu_k^2 for the singular values
+    # mu_k of Z_s N_zz^(-1/2) (the reference, accurate to ~1e-8 even for the smallest). The
+    # ones near 1 carry the noise-level estimate; an eigensolver applied to the graded
+    # S^-1 V^T N_zz V S^-1 (norm 3e16) returned them with errors of ~1 (122 %).
+    rng = np.random.default_rng(5)
+    m, p = 200, 6
+    Q, _ = np.linalg.qr(rng.normal(size=(m, p)))
+    V, _ = np.linalg.qr(rng.normal(size=(p, p)))
+    Z = (Q * np.array([3.0, 2.0, 1.0, 0.5, 0.1, 1e-8])) @ V.T
+    U = Z @ rng.normal(size=(p, 2)) + 1e-9 * rng.normal(size=(m, 2))
+    norms = np.linalg.norm(Z, axis=0)
+    N, dN = np.zeros((p + 2, p + 2)), np.zeros((p + 2, p + 2))
+    N[:p, :p] = np.diag(norms**2)
+    dN[:p, :p] = np.diag(rng.uniform(0.5, 1.5, p) * norms**2)
+
+    def ref(t):
+        n_s = np.diag((N + t * dN)[:p, :p]) / norms**2
+        return np.sort(1 / np.linalg.svd(Z / norms / np.sqrt(n_s), compute_uv=False) ** 2)
+
+    def frac(t):
+        out = _lstsq.solve_noisy(Z, U, np.ones(m), N + t * dN, compensate=False, estimate=False)
+        return out.noise_fractions
+
+    np.testing.assert_allclose(np.asarray(frac(0.0)), ref(0.0), rtol=1e-6)
+    # Their derivatives (the symmetric eigenvalue derivative) against the reference's
+    # central difference (the largest, 2e16, is left out: its difference is rougher).
+    d = np.asarray(jax.jacfwd(frac)(0.0))
+    np.testing.assert_allclose(d[:-1], ((ref(1e-4) - ref(-1e-4)) / 2e-4)[:-1], rtol=1e-6)
 
 
 def test_noisy_unexcited_dof():

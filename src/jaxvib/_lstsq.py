@@ -440,15 +440,23 @@ def solve_noisy_blocked(
 
     Guu = (ub * ub) * us  # tr(U^T W U) = ||U||^2 (the noisy fit is on scaled data)
     out = _noisy_core(
-        R11, R12, R22, norms, Guu, wsum, noise, gram,
-        compensate=compensate, estimate=estimate, rcond=rcond,
+        R11,
+        R12,
+        R22,
+        norms,
+        Guu,
+        wsum,
+        noise,
+        gram,
+        compensate=compensate,
+        estimate=estimate,
+        rcond=rcond,
     )
     Ps_c = out.pop("_Ps_c")
     scale = jnp.where(norms > 0, norms, 1.0)
     Ps = out["lstsq"].P * scale[:, None]
     nblk = xs[1].shape[1]
-    k = (jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))[0].shape[0]
-         // nblk) * c
+    k = (jax.eval_shape(rows, jax.tree_util.tree_map(lambda a: a[0], xs))[0].shape[0] // nblk) * c
     n_lags = min(lags, w.shape[0] - 1) if lags > 0 else 0
 
     def scan_step(acc, x):
@@ -489,6 +497,38 @@ def solve_noisy_blocked(
     )
 
 
+def _graded_eigh(H, Nzz, Vt, sinv):
+    r"""Eigenvalues (ascending) and eigenvectors of $H = S^{-1} V^T N_{zz} V S^{-1}$, each
+    eigenvalue to about `eps / s_min` relative accuracy, not `eps * ||H||` absolute.
+
+    H is graded: with noise-level singular values (s ~ 1e-8, a rank deficiency hidden by
+    noise) its norm is ~1e16, and a symmetric eigensolver applied to H itself returns the
+    eigenvalues of the well-determined directions (~1) with absolute errors ~1: those
+    carry the plain residual's explanation in `schur`, so the estimated noise level, the
+    noise fractions and the verdict then depend on round-off (which XLA's fusion
+    emitters change). Instead $H = B^T B$ with $B = L V S^{-1}$, $L^T L = N_{zz}$ (from the
+    eigendecomposition of the well-scaled $N_{zz}$; noise-free columns exactly zero), and
+    the eigenvalues are the squared singular values of B, whose absolute error is
+    `eps * ||B||` ~ `eps / s_min`: every eigenvalue near 1 is then right to ~1e-8.
+
+    Derivatives: the eigenvalues follow $\dot\Lambda_k = x_k^T \dot H x_k$ (the symmetric
+    eigenvalue derivative, through H); the eigenvectors (used only to find the noise
+    level, whose derivative is not followed) are constants."""
+    N = jax.lax.stop_gradient((Nzz + Nzz.T) / 2)
+    d, Q = _linalg.eigh(N)
+    L = jnp.sqrt(jnp.clip(d, 0.0))[:, None] * Q.T
+    # A noise-free column (its row and column of N_zz exactly zero) stays exactly noise-free:
+    # the eigensolver's mixing at eps * ||N|| would otherwise leak into it.
+    L = jnp.where((jnp.diagonal(N) > 0)[None, :], L, 0.0)
+    B = (L @ jax.lax.stop_gradient(Vt).T) * jax.lax.stop_gradient(sinv)[None, :]
+    _, sb, XT = _linalg.svd(B)
+    Lam = sb[::-1] ** 2
+    X = XT[::-1].T
+    # The primal is exactly Lam (q - q = 0); the tangent is x_k^T dH x_k.
+    q = jnp.einsum("ik,ij,jk->k", X, H, X)
+    return Lam + (q - jax.lax.stop_gradient(q)), X
+
+
 def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, estimate, rcond):
     """`solve_noisy` from the triangle [R11 R12; 0 R22] of the column-scaled [Z_s U]
     (column norms `norms` of Z), tr(U^T W U) `Guu`, the total weight `wsum` and `gram(P)`,
@@ -504,8 +544,7 @@ def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, est
     Nzu = noise[:p, p:] / scale[:, None]
     Nuu = noise[p:, p:]
     H = sinv[:, None] * (Vt @ Nzz @ Vt.T) * sinv[None, :]
-    Lam, X = _linalg.eigh((H + H.T) / 2)
-    Lam = jnp.clip(Lam, 0.0)
+    Lam, X = _graded_eigh(H, Nzz, Vt, sinv)
     beta = X.T @ (Ur.T @ R12)  # X^T S^-1 V^T (Z_s^T W U)
     gamma = X.T @ (sinv[:, None] * (Vt @ Nzu))
 
