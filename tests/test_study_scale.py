@@ -1,4 +1,4 @@
-"""Studies at scale: one compiled program per device whatever the number of trials, the
+"""Studies at scale: one compiled program for all devices whatever the number of trials, the
 all-core default, and a two-process `jax.distributed` study equal to one process."""
 
 import json
@@ -44,7 +44,7 @@ def _summary_close(a, b, rtol=1e-9):
         np.testing.assert_allclose(ka[field], kb[field], rtol=1e-7, atol=0)
 
 
-def test_one_program_per_device_whatever_the_number_of_trials(monkeypatch):
+def test_one_program_whatever_the_number_of_trials(monkeypatch):
     monkeypatch.setattr(_trials, "_PROGRAMS", {})
     _compiles.clear()
     ndev = len(jax.devices())
@@ -52,8 +52,11 @@ def test_one_program_per_device_whatever_the_number_of_trials(monkeypatch):
         jv.monte_carlo(study(), trials=t, key=KEY, chunk_size=48, progress=False)
         for t in (5, 48, 333)  # a warm-up, one chunk, several chunks with a padded last one
     ]
-    assert len(_compiles) == ndev, _compiles  # counted by JAX's own compile events
-    assert [r.stats["programs_compiled"] for r in runs] == [ndev, 0, 0]
+    # One program for all of this process's devices (a shard_map over them), counted by
+    # JAX's own compile events.
+    assert len(_compiles) == 1, _compiles
+    assert [r.stats["programs_compiled"] for r in runs] == [1, 0, 0]
+    assert runs[0].stats["devices"] == ndev
     assert runs[0].stats["compile_seconds"] > 0 and runs[2].stats["compile_seconds"] == 0
     assert runs[2].stats["run_seconds"] > 0 and runs[2].trials == 333
     np.testing.assert_array_equal(runs[2].eigenvalues[:48], runs[1].eigenvalues)

@@ -375,7 +375,8 @@ def monte_carlo(
     of devices. Each trial is `identify(noisy_record, identifier, throw=False)`: a failed
     trial (rank deficient, too few samples, ...) is a result code, never an exception.
     Trials run `jax.vmap`ped in blocks of a fixed size per device (one compiled program
-    per device, whatever the number of trials: the last block is padded), every device
+    for all of a process's devices, whatever the number of trials: the last block is
+    padded), every device
     at once (on a CPU, one device per core by default: `JAXVIB_HOST_DEVICES`,
     `use_host_devices`). On a cluster
     (`jax.distributed.initialize()` in every process first) the blocks are split over the

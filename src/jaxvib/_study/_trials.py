@@ -21,13 +21,12 @@ r"""One Monte Carlo trial, three ways to draw it, and the sharded, vmapped chunk
 import dataclasses
 import functools
 import time
-from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import SingleDeviceSharding
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P, SingleDeviceSharding
 
 from .. import _linalg
 from .._identify import identify
@@ -163,24 +162,48 @@ class _Static:
         return isinstance(other, _Static) and self._key == other._key
 
 
-@functools.partial(jax.jit, static_argnames=("static", "method", "block"))
-def _local(dynamic, static: _Static, method: str, key, offset, block: int):
+def _block(dynamic, static: _Static, method: str, key, offset, block: int):
     point = eqx.combine(dynamic, jax.tree_util.tree_unflatten(static.treedef, static.leaves))
     idx = offset + jnp.arange(block)
     return jax.vmap(lambda i: trial(point, method, jax.random.fold_in(key, i)))(idx)
 
 
-# Compiled block programs of this process, by (settings, shapes, block, device): every
+_AXIS = "trials"
+
+
+@functools.partial(jax.jit, static_argnames=("static", "method", "block"))
+def _local(dynamic, static: _Static, method: str, key, offset, block: int):
+    return _block(dynamic, static, method, key, offset, block)
+
+
+@functools.partial(jax.jit, static_argnames=("static", "method", "block", "mesh"))
+def _local_devices(dynamic, static: _Static, method: str, key, offsets, block: int, mesh):
+    """`_local` on every device of `mesh` at once: one SPMD program (compiled once, not
+    once per device); device j runs the block of trials offsets[j], ..., offsets[j] +
+    block - 1, and the results are concatenated along the first axis."""
+
+    def body(dyn, k, off):
+        return _block(dyn, static, method, k, off[0], block)
+
+    # check_vma=False: lineax's structure checks reject shard_map's varying-axis types;
+    # nothing here communicates between devices.
+    return jax.shard_map(
+        body, mesh=mesh, in_specs=(P(), P(), P(_AXIS)), out_specs=P(_AXIS), check_vma=False
+    )(dynamic, key, offsets)
+
+
+# Compiled block programs of this process, by (settings, shapes, block, devices): every
 # study, warm-up or grid point with the same settings reuses them.
 _PROGRAMS: dict = {}
 
 
-def _spec(x, device):
-    return jax.ShapeDtypeStruct(jnp.shape(x), x.dtype, sharding=SingleDeviceSharding(device))
+def _spec(x, sharding):
+    return jax.ShapeDtypeStruct(jnp.shape(x), x.dtype, sharding=sharding)
 
 
 class Runner:
-    """Trials of one prepared Point: one compiled block program per device, dispatched.
+    """Trials of one prepared Point: one compiled block program for this process's
+    devices, dispatched.
 
     Trial i draws from `fold_in(key, i)`. A chunk of trials is cut into blocks of
     `block` consecutive trials; round r gives block `r * G + g` to the g-th of the G
@@ -188,13 +211,16 @@ class Runner:
     the devices work in parallel; the last round is padded (the extra trials are computed
     and dropped), so every call runs the same program whatever the number of trials.
     Each process runs the blocks of its own devices; with several processes
-    (`jax.distributed.initialize`) the results are gathered to every process
-    (`process_allgather`). Every trial's arithmetic is the same whatever the devices.
+    (`jax.distributed`) the results are gathered to every process (`process_allgather`).
+    Every trial's arithmetic is the same whatever the devices.
 
-    (One `shard_map` program over all devices would compile once instead of once per
-    device, but on CPU it can deadlock with the LAPACK calls inside, and lineax's
-    structure checks reject its varying-axis types; per-device programs need neither, and
-    are compiled concurrently, one thread per device.)"""
+    With several local devices (CPU host devices, several GPUs) the program is one
+    `shard_map` over them: compiled once for all of them (before session 14: once per
+    device, which doubled the compile time on two host devices; 16.6 s of CPU time
+    against 33.9 s for the reference study, load average ~15). Each device runs the
+    one-trial-per-LAPACK-call program of `_linalg`, so no batched LAPACK kernel splits its
+    work over XLA's thread pool (the stall `_runtime` describes); nothing in the program
+    communicates between devices."""
 
     def __init__(self, point: Point, method: str, key, block: int, devices):
         dynamic, static = eqx.partition(point, eqx.is_array)
@@ -205,54 +231,74 @@ class Runner:
         if not self.local:
             raise ValueError("`devices` holds none of this process's devices.")
         self.processes = len({d.process_index for d in self.devices})
+        self.mesh = Mesh(np.asarray(self.local), (_AXIS,)) if len(self.local) > 1 else None
         self._dynamic, self._key = dynamic, key
-        self._args: dict = {}
+        self._args = None
         self.compile_seconds = 0.0
         self.compiled = 0  # programs compiled by this Runner (not found in _PROGRAMS)
 
-    def _cache_key(self, device):
+    def _cache_key(self):
         leaves, treedef = jax.tree_util.tree_flatten(self._dynamic)
         avals = tuple((jnp.shape(x), str(x.dtype)) for x in leaves)
-        return (self.static, self.method, self.block, treedef, avals, str(self._key.dtype), device)
+        return (
+            self.static,
+            self.method,
+            self.block,
+            treedef,
+            avals,
+            str(self._key.dtype),
+            tuple(self.local),
+        )
+
+    def _shardings(self):
+        if self.mesh is None:
+            one = SingleDeviceSharding(self.local[0])
+            return one, one
+        return NamedSharding(self.mesh, P()), NamedSharding(self.mesh, P(_AXIS))
 
     def compile(self) -> None:
-        """Compile the block program for every local device not compiled yet (timed)."""
-        todo = [d for d in self.local if self._cache_key(d) not in _PROGRAMS]
-
-        def lower(d):
-            dyn = jax.tree_util.tree_map(lambda x: _spec(x, d), self._dynamic)
-            off = jax.ShapeDtypeStruct((), jnp.int64, sharding=SingleDeviceSharding(d))
-            return _local.lower(dyn, self.static, self.method, _spec(self._key, d), off, self.block)
-
-        if todo:
+        """Compile the block program of this process's devices unless compiled (timed)."""
+        ck = self._cache_key()
+        rep, split = self._shardings()
+        if ck not in _PROGRAMS:
             t0 = time.perf_counter()
-            lowered = [lower(d) for d in todo]  # traced once, lowered per device
-            with ThreadPoolExecutor(max_workers=len(todo)) as pool:
-                exes = list(pool.map(lambda low: low.compile(), lowered))
-            for d, exe in zip(todo, exes, strict=True):
-                _PROGRAMS[self._cache_key(d)] = exe
-            self.compiled += len(todo)
+            dyn = jax.tree_util.tree_map(lambda x: _spec(x, rep), self._dynamic)
+            key = _spec(self._key, rep)
+            if self.mesh is None:
+                off = jax.ShapeDtypeStruct((), jnp.int64, sharding=rep)
+                low = _local.lower(dyn, self.static, self.method, key, off, self.block)
+            else:
+                off = jax.ShapeDtypeStruct((len(self.local),), jnp.int64, sharding=split)
+                low = _local_devices.lower(
+                    dyn, self.static, self.method, key, off, self.block, self.mesh
+                )
+            _PROGRAMS[ck] = low.compile()
+            self.compiled += 1
             self.compile_seconds += time.perf_counter() - t0
-        for d in self.local:
-            if d not in self._args:
-                self._args[d] = (jax.device_put(self._dynamic, d), jax.device_put(self._key, d))
+        if self._args is None:
+            self._args = (jax.device_put(self._dynamic, rep), jax.device_put(self._key, rep))
 
     def run(self, start: int, n: int) -> dict:
         """Trials start, ..., start + n - 1, flattened to numpy arrays (host side)."""
         self.compile()
-        G, b = len(self.devices), self.block
+        G, b, L = len(self.devices), self.block, len(self.local)
         rounds = -(-n // (G * b))
-        pos = {d: self.devices.index(d) for d in self.local}
-        outs = {d: [] for d in self.local}
+        first = self.devices.index(self.local[0])  # this process's devices are contiguous
+        exe = _PROGRAMS[self._cache_key()]
+        dyn, key = self._args
+        _, split = self._shardings()
+        outs = []
         for r in range(rounds):
-            for d in self.local:
-                exe = _PROGRAMS[self._cache_key(d)]
-                dyn, key = self._args[d]
-                off = jax.device_put(np.int64(start + (r * G + pos[d]) * b), d)
-                outs[d].append(exe(dyn, key, off))
-        local = [jax.tree_util.tree_map(lambda *xs: np.stack(xs), *outs[d]) for d in self.local]
+            offs = start + (r * G + first + np.arange(L, dtype=np.int64)) * b
+            off = jax.device_put(offs[0] if self.mesh is None else offs, split)
+            outs.append(exe(dyn, key, off))  # dispatched; all rounds run before the copy
         # (rounds, local devices, block, ...) on each process
-        flat = jax.tree_util.tree_map(lambda *xs: np.stack(xs, axis=1), *local)
+        flat = jax.tree_util.tree_map(
+            lambda *xs: np.stack([np.asarray(x) for x in xs]).reshape(
+                rounds, L, b, *xs[0].shape[1:]
+            ),
+            *outs,
+        )
         if self.processes > 1:
             from jax.experimental import multihost_utils
 
