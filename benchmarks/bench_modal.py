@@ -7,7 +7,8 @@ Gaussian noise of 0%, 1% and 5% of each channel's RMS, fixed keys, 20 seeds per 
 - jaxvib `fit_damped_modes` (Gauss-Newton on optimistix, variable projection) and
   scipy `least_squares` (MINPACK Levenberg-Marquardt, analytic Jacobian, all 2k + 2kp
   unknowns of Eq. 58) start from the same ERA estimate.
-- jaxvib `era` vs mdof `realize.era` (Juang and Pappa), both at order 16; mdof's Hankel
+- jaxvib `era(method="gram")` (the Gram-route realisation fit_damped_modes starts from) vs
+  mdof `realize.era` (Juang and Pappa), both at order 16; mdof's Hankel
   size (`horizon` = `nc`) tuned on the first 1 % trials (best median worst-frequency error
   of MDOF_HORIZONS), the choice printed. scipy LM (seconds per fit) runs on the first
   SCIPY_TRIALS trials of each level only.
@@ -25,7 +26,13 @@ import sys
 import tempfile
 import time
 
-import numpy as np
+# One BLAS thread for both sides, set before numpy (and jaxlib's LAPACK, through scipy)
+# load OpenBLAS: with its default thread pool, each small LAPACK call of jaxvib (the QR of
+# every Gauss-Newton point) spun up threads that, on this loaded machine, cost 10-100x the
+# call's own CPU time (measured: a 4-step fit 0.71 s against 9 ms with one thread).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 DT, M_SAMPLES, ORDER = 0.25, 1200, 16
 # 300 was tied with 150 at 1 % in earlier runs (5.4e-2 both) at several times the cost.
@@ -36,12 +43,24 @@ REPS = 3  # timed runs per record (jaxvib and mdof alike); the least counts
 
 
 def _match(est_w, est_z, true_w, true_z):
-    # Nearest estimated mode for each true one: worst relative errors over the modes.
-    est_w, est_z = np.asarray(est_w), np.asarray(est_z)
-    idx = [int(np.argmin(np.abs(est_w - w))) for w in true_w]
-    ew = np.max(np.abs(est_w[idx] - true_w) / true_w)
-    ez = np.max(np.abs(est_z[idx] - true_z) / true_z)
-    return float(ew), float(ez)
+    # One-to-one: each true mode gets its own estimated mode (the assignment minimising
+    # the summed relative frequency errors, scipy's linear_sum_assignment), so one
+    # estimate cannot stand for two true modes; a true mode left without an estimate
+    # (fewer estimated modes than true ones) counts as a 100 % error. The same rule for
+    # every method. Worst relative errors over the modes.
+    from scipy.optimize import linear_sum_assignment
+
+    est_w, est_z = np.asarray(est_w, dtype=float), np.asarray(est_z, dtype=float)
+    true_w, true_z = np.asarray(true_w, dtype=float), np.asarray(true_z, dtype=float)
+    cost = np.abs(est_w[None, :] - true_w[:, None]) / true_w[:, None]
+    cost = np.where(np.isfinite(cost), cost, 1e300)
+    rows, cols = linear_sum_assignment(cost)
+    ew = np.ones(true_w.shape[0])
+    ez = np.ones(true_w.shape[0])
+    ew[rows] = np.abs(est_w[cols] - true_w[rows]) / true_w[rows]
+    ez[rows] = np.abs(est_z[cols] - true_z[rows]) / true_z[rows]
+    ew, ez = np.where(np.isfinite(ew), ew, 1.0), np.where(np.isfinite(ez), ez, 1.0)
+    return float(np.max(ew)), float(np.max(ez))
 
 
 # ---------------------------------------------------------------- numpy baselines
@@ -164,7 +183,10 @@ def main(quick: bool = False) -> str:
     @eqx.filter_jit
     def era_one(x):
         # throw=False: a failed realisation (non-finite poles) is counted, not raised.
-        return jv.era(jv.TimeRecord(ts, x=x), order=ORDER, stabilisation=0, throw=False).value
+        # The cheap Gram-route ERA (`method="gram"`): the start fit_damped_modes takes
+        # with `n_modes` given.
+        rec = jv.TimeRecord(ts, x=x)
+        return jv.era(rec, order=ORDER, stabilisation=0, method="gram", throw=False).value
 
     @eqx.filter_jit
     def fit_one(x, a0, w0):
@@ -262,7 +284,9 @@ def main(quick: bool = False) -> str:
         "",
         f"8-DOF chain, c = 9 N s/m (zeta {true_z.min():.3f}-{true_z.max():.3f}), impulse on every mass, "
         f"{M_SAMPLES} samples at dt = {DT} s, 8 channels; {trials} noise trials per level "
-        "(one at 0%). Errors: worst relative error over the 8 modes, median over trials. "
+        "(one at 0%). Errors: worst relative error over the 8 modes (estimated modes matched "
+        "to true ones one-to-one, minimum summed frequency error; an unmatched true mode "
+        "counts 100 %), median over trials. "
         f"scipy LM on the first {SCIPY_TRIALS} trials per level only. mdof ERA: order {ORDER}, "
         f"horizon = nc = {base['horizon']} (tuned over {MDOF_HORIZONS}: median worst-frequency "
         f"error at 1 % {', '.join(f'{h}: {e:.1e}' for h, e in base['score'].items())}). "
@@ -275,7 +299,8 @@ def main(quick: bool = False) -> str:
     timing = [
         "",
         "Time per fit (process CPU seconds, warm, least of 3 runs per record, median over "
-        "trials; numpy baselines single-threaded, jaxvib on one XLA thread) and ratios (baseline / jaxvib):",
+        "trials; numpy baselines single-threaded, jaxvib on one XLA thread and one OpenBLAS "
+        "thread for its LAPACK calls) and ratios (baseline / jaxvib):",
         "",
         "| noise | jaxvib GN one | jaxvib GN batched (vmap) | scipy LM | scipy / jaxvib one | scipy / jaxvib batched | jaxvib ERA | mdof ERA | mdof / jaxvib ERA | jaxvib ERA + GN | mdof ERA / (ERA + GN) | jaxvib GN iterations (median, max) | scipy LM nfev |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
@@ -334,8 +359,8 @@ def main(quick: bool = False) -> str:
         "trials, per fit: its while loop runs until the slowest trial stops (100 steps when "
         "one does not converge), so on CPU it wins only when all trials converge alike. "
         "scipy is the mean over the same trials. jaxvib GN is `fit_damped_modes`' default "
-        "iteration (Kaufman variable-projection Jacobian, truncated-SVD step, noise-floor "
-        "stop); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
+        "iteration (Kaufman variable-projection Jacobian by the Gram route, truncated "
+        "normal-equation step, noise-floor stop, re-seeding); 'ERA + GN' is the whole jaxvib pipeline (its ERA start plus the fit) against "
         "mdof's ERA alone. A jaxvib ERA start with non-finite poles (`era(..., throw=False)` "
         "failing) is counted in the last column and its trial left out of the jaxvib "
         "medians; mdof's medians are over all trials.",

@@ -323,3 +323,55 @@ def test_reseeding_recovers_the_mode_the_era_start_loses():
     assert len(set(idx)) == 8  # one fitted mode per true mode
     w_std = np.asarray(sol.stats["omega_std"])[idx]
     assert np.all(np.abs(np.asarray(sol.value.omega)[idx] - lam.imag) < 4 * w_std)
+
+
+def test_gram_route_normal_equations_match_the_explicit_jacobian(example2_records):
+    # The default iteration never forms Kaufman's Jacobian -P_perp (dPhi/dy) coef; its
+    # J^T J and J^T r (and the re-seeding candidates' costs, from one Gram matrix) must
+    # equal those of the explicit (m p) x n Jacobian built here with jax.jacfwd of the
+    # basis and a numpy QR projector.
+    from jaxvib._modal import fit as F
+    from jaxvib._modal._basis import basis
+
+    _, free, _ = example2_records
+    tau, X = free.t - free.t[0], free.x
+    sw = jnp.ones(tau.shape[0])
+    alpha, omega = jnp.array([0.03, 0.2]), jnp.array([0.55, 2.5])  # off the optimum
+    scale, xnorm = 2.5, float(jnp.linalg.norm(X))
+    y = jnp.concatenate([alpha, omega]) / scale
+    pt = F._point(tau, X, sw, y, scale, True, xnorm)
+    Phi = np.asarray(basis(tau, alpha, omega))
+    coef = np.linalg.lstsq(Phi, np.asarray(X), rcond=None)[0]  # (2k, p)
+    dPhi = np.asarray(jax.jacfwd(lambda v: basis(tau, v[:2], v[2:]))(y * scale))  # (m, 2k, n)
+    Q = np.linalg.qr(Phi)[0]
+    D = np.einsum("mcn,cp->mpn", dPhi, coef)
+    D = D - np.einsum("mi,inp->mpn", Q, np.einsum("mi,mpn->inp", Q, D))
+    J = (-D * scale / xnorm).reshape(-1, 4)
+    r = (np.asarray(X) - Phi @ coef).reshape(-1) / xnorm
+    np.testing.assert_allclose(np.asarray(pt.A), J.T @ J, rtol=1e-10)
+    np.testing.assert_allclose(
+        np.asarray(pt.g), J.T @ r, rtol=1e-9, atol=1e-14 * np.abs(J.T @ r).max()
+    )
+    np.testing.assert_allclose(float(pt.cost), r @ r, rtol=1e-12)
+    # Re-seeding candidates: mode 1 moved next to each mode in turn.
+    ja, jw = jnp.concatenate([alpha, alpha]), jnp.array([0.5, 2.4, 0.6, 2.6])
+    got = np.asarray(F._candidate_costs(tau, X, sw, alpha, omega, ja, jw, 1))
+    for c in range(4):
+        a, w = np.array(alpha), np.array(omega)
+        a[1], w[1] = ja[c], jw[c]
+        B = np.asarray(basis(tau, jnp.asarray(a), jnp.asarray(w)))
+        res = np.asarray(X) - B @ np.linalg.lstsq(B, np.asarray(X), rcond=None)[0]
+        np.testing.assert_allclose(got[c], np.sum(res**2), rtol=1e-8)
+
+
+def test_era_gram_route_matches_the_svd(example2_records):
+    model, free, _ = example2_records
+    noisy = jv.GaussianNoise(relative=0.01, on=("x",))(free, key=jax.random.key(2))
+    for rec, tol in ((free, EIGHT_DIGITS), (noisy, 1e-9)):
+        svd = jv.era(rec, order=4).value
+        gram = jv.era(rec, order=4, method="gram").value
+        np.testing.assert_allclose(gram.omega, svd.omega, rtol=tol)
+        np.testing.assert_allclose(gram.alpha, svd.alpha, rtol=tol)
+    assert max(_freq_err(jv.era(free, order=4, method="gram").value, model)) < EIGHT_DIGITS
+    with pytest.raises(ValueError, match="method"):
+        jv.era(free, order=4, method="qr")

@@ -27,11 +27,12 @@ def _hankel(Y, rows: int, cols: int, shift: int):
     return blocks.transpose(0, 2, 1, 3).reshape(rows * p, cols * r)
 
 
-def _poles(U, s, Vt, H1, order: int, dt):
-    # Realization of order N: A = S^-1/2 U^T H1 V S^-1/2 (Juang and Pappa, Eq. 10).
-    Un, Vn = U[:, :order], Vt[:order].T
-    isq = 1 / jnp.sqrt(s[:order])
-    A = isq[:, None] * (Un.T @ H1 @ Vn) * isq[None, :]
+def _poles(s, L, H, Rt, order: int, dt):
+    # Realization of order N: A = S^-1/2 U^T H1 V S^-1/2 (Juang and Pappa, Eq. 10), with
+    # U^T H1 V = L_N^T H R_N (`_factor`).
+    sn = s[:order]
+    isq = jnp.where(sn > 0, 1 / jnp.sqrt(jnp.where(sn > 0, sn, 1.0)), 0.0)
+    A = isq[:, None] * (L[:, :order].T @ H @ Rt[:, :order]) * isq[None, :]
     z = _linalg.eigvals(A)
     lam = jnp.log(z) / dt
     # Keep one of each conjugate pair: the half with the largest imaginary parts.
@@ -41,20 +42,41 @@ def _poles(U, s, Vt, H1, order: int, dt):
 
 
 @eqx.filter_jit
-def _factor(Y, rows: int, cols: int):
-    U, s, Vt = _linalg.svd(_hankel(Y, rows, cols, 0))
-    return U, s, Vt, _hankel(Y, rows, cols, 1)
+def _factor(Y, rows: int, cols: int, method: str = "svd"):
+    """Singular values s of H(0) and (L, H, R) with U^T H(1) V = L^T H R. "svd": an SVD of
+    H(0) (L = U, H = H(1), R = V). "gram": the eigendecomposition of the small Gram matrix
+    H(0) H(0)^T (rows p x rows p), with V = H(0)^T U S^-1, so U^T H(1) V =
+    U^T (H(1) H(0)^T) U S^-1: one matrix product and one
+    small symmetric eigenproblem instead of the SVD of the wide Hankel matrix (about 10x
+    cheaper for 1200 x 8 records), at the cost of squaring its condition: singular values
+    below ~1e-8 of the largest drown in round-off, so the realization is good to ~1e-8
+    relative rather than round-off (a start for `fit_damped_modes`, which refines it)."""
+    H0, H1 = _hankel(Y, rows, cols, 0), _hankel(Y, rows, cols, 1)
+    if method == "svd":
+        U, s, Vt = _linalg.svd(H0)
+        return s, U, H1, Vt.T
+    G = jnp.concatenate([H0, H1], axis=0) @ H0.T
+    n = H0.shape[0]
+    ev, U = _linalg.eigh((G[:n] + G[:n].T) / 2)
+    ev, U = ev[::-1], U[:, ::-1]
+    # Round-off leaves the Gram eigenvalues of a rank-deficient H(0) at +-eps s_0^2: floor
+    # the singular values at eps s_0, where the SVD's lie, so that an order beyond the
+    # rank realizes finite (if meaningless) poles as it does by SVD.
+    s = jnp.sqrt(jnp.maximum(ev, 0.0))
+    s = jnp.maximum(s, jnp.finfo(s.dtype).eps * s[0])
+    inv = jnp.where(s > 0, 1 / jnp.where(s > 0, s, 1.0), 0.0)
+    return s, U, G[n:], U * inv[None, :]
 
 
 @eqx.filter_jit
-def _realize(U, s, Vt, H1, order: int, step, stabilisation: int):
-    alpha, omega = _poles(U, s, Vt, H1, order, step)
+def _realize(s, L, H, Rt, order: int, step, stabilisation: int):
+    alpha, omega = _poles(s, L, H, Rt, order, step)
     stable = jnp.ones(order // 2, dtype=bool)
     for extra in range(1, stabilisation + 1):
         o2 = order + 2 * extra
         if o2 > s.shape[0]:
             break
-        a2, w2 = _poles(U, s, Vt, H1, o2, step)
+        a2, w2 = _poles(s, L, H, Rt, o2, step)
         z1 = alpha / jnp.hypot(alpha, omega)
         z2 = a2 / jnp.hypot(a2, w2)
         dw = jnp.abs(omega[:, None] - w2[None, :]) / jnp.maximum(omega[:, None], 1e-300)
@@ -99,6 +121,7 @@ def era(
     rows: int | None = None,
     quantity: str | None = None,
     stabilisation: int = 2,
+    method: str = "svd",
     throw: bool = True,
 ) -> ModalFit:
     r"""Modal parameters by the Eigensystem Realization Algorithm (Juang and Pappa, Ref. 5).
@@ -121,6 +144,12 @@ def era(
     - `quantity`: which measured quantity of a record (`"x"` default, `"v"`, `"a"`).
     - `stabilisation`: also realize orders N + 2, ..., N + 2 `stabilisation` and mark the
       modes whose frequency (1%) and damping ratio (5% relative) persist at every one.
+    - `method`: `"svd"` (default) factors $H(0)$ by SVD; `"gram"` takes $U$ and
+      $\Sigma$ from the eigendecomposition of the small Gram matrix $H(0)H(0)^T$ and
+      $V = H(0)^T U \Sigma^{-1}$ (one matrix product and a (rows p)-square symmetric
+      eigenproblem: about 10x cheaper on long records, but singular values below ~1e-8 of
+      the largest are lost in round-off, so noise-free poles are good to ~1e-8 rather
+      than round-off; `fit_damped_modes` starts from it and refines).
     - `throw`: raise on failure (`IdentificationError` outside jit, an equinox runtime
       error inside); with `throw=False` the code is in `result` (`nonfinite_data`,
       `realization_failed`).
@@ -157,6 +186,8 @@ def era(
         if Y.ndim != 3:
             raise ValueError(f"Markov parameters must be (m, p) or (m, p, r), got shape {Y.shape}.")
         step = jnp.asarray(dt, dtype=jnp.float64)
+    if method not in ("svd", "gram"):
+        raise ValueError(f"`method` must be 'svd' or 'gram', got {method!r}.")
     m, p, r = Y.shape
     if rows is None:
         rows = max(2, min(m // 3, math.ceil(100 / p)))
@@ -167,7 +198,7 @@ def era(
             "columns; at least 2 singular values are needed): record at least "
             f"{rows + 1 + -(-2 // r)} samples, or pass a smaller `rows`."
         )
-    U, s, Vt, H1 = _factor(Y, rows, cols)
+    s, L, H, Rt = _factor(Y, rows, cols, method)
     if order is None:
         if not concrete(s):
             raise ValueError(
@@ -182,7 +213,7 @@ def era(
             f"`order` must be even, >= 2 and at most rows*p = {s.shape[0]}; got {order}. "
             "Increase `rows` for higher orders."
         )
-    alpha, omega, stable = _realize(U, s, Vt, H1, order, step, stabilisation)
+    alpha, omega, stable = _realize(s, L, H, Rt, order, step, stabilisation)
     stats = {
         "singular_values": s / s[0],
         "order": jnp.asarray(order),

@@ -1,12 +1,15 @@
 """Gauss-Newton fit of damped modes to a free response, Eqs. (46), (57)-(58), by variable
 projection on optimistix."""
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
 import numpy as np
 import optimistix as optx
+from jaxtyping import Array
 
 from .. import _linalg
 from .._checks import concrete
@@ -43,8 +46,16 @@ def _unpack(y, scale, damped):
 
 def _initial(record, initial, n_modes, damped, quantity):
     if initial is None or (isinstance(initial, str) and initial == "era"):
+        # The SVD route: over-specified orders on noise-free data (`n_modes` above the
+        # modes present) realize round-off directions, which the Gram route makes worse
+        # starts for the refits of `_keep_resolved`. A caller who knows the data are noisy
+        # can start from `era(..., method="gram")` (several times cheaper).
         sol = era(
-            record, order=None if n_modes is None else 2 * n_modes, quantity=quantity, throw=False
+            record,
+            order=None if n_modes is None else 2 * n_modes,
+            quantity=quantity,
+            stabilisation=0,
+            throw=False,
         )
         return sol.value.alpha, sol.value.omega
     if isinstance(initial, str) and initial == "fft":
@@ -122,8 +133,11 @@ def fit_damped_modes(
       `result` (use this under `jax.vmap`).
 
     **Default iteration.** Gauss-Newton on the 2k nonlinear unknowns with Kaufman's
-    variable-projection Jacobian (assembled in closed form: each unknown moves two basis
-    columns), unit-norm Jacobian columns and a truncated normal-equation step from one
+    variable-projection Jacobian, never formed: each unknown moves its mode's two basis
+    columns, so its Jacobian column is $-P_\perp (t\Phi) E_j$ with $E_j$ that mode's
+    amplitudes, and $J^TJ = E^T (Z^TZ) E$, $J^Tr = -E^T Z^T r$ with
+    $Z = P_\perp(t\Phi)$ (one QR of the basis, one projection and 2k x 2k contractions
+    per point). Unit-norm Jacobian columns and a truncated normal-equation step from one
     small (2k x 2k) eigendecomposition per iteration (a mode carrying no signal, or a
     direction two merged modes leave undetermined, gets no step). When the Gauss-Newton
     step does not lower the cost, Levenberg-Marquardt damping is added (from the same
@@ -134,17 +148,20 @@ def fit_damped_modes(
     only move within the noise; on noise-free data, when the step is below 1e-10 of the
     unknowns. A step that cannot decrease the cost ends the iteration as not converged.
 
-    **Re-seeding** (`reseed` passes, default 2, damped model): a noisy start (ERA spends an
-    order on noise, merges a close heavily damped pair, or leaves a pole at the Nyquist
-    frequency) converges to a local minimum with one mode fitting noise while two true
-    modes share another. Each pass restarts the least resolved mode as the partner of each
-    fitted mode in turn (that mode split 3 % apart), refits the candidate with the
-    lowest cost, and keeps it when its cost is lower by more than the (2 + 2p) s^2 that
+    **Re-seeding** (`reseed` passes at most, default 2, damped model): a noisy start (ERA
+    spends an order on noise, merges a close heavily damped pair, or leaves a pole at the
+    Nyquist frequency) converges to a local minimum with one mode fitting noise while two
+    true modes share another. Each pass restarts the least resolved mode as the partner of
+    each fitted mode in turn (that mode split 3 % apart), refits the candidate with the
+    lowest cost (the 2k candidates ranked from one Gram matrix of all their basis
+    columns), and keeps it when its cost is lower by more than the (2 + 2p) s^2 that
     fitting noise with a mode's unknowns would give, and never once the relative residual
-    is below 1e-10 (the better local minimum of the likelihood, not round-off). Fixed shapes: jit- and vmap-able; a pass costs 2k cost evaluations and
-    one refit, and is skipped when every mode resolves. `reseed=0` turns it off. A
-    converged fit may still hold modes the data do not resolve (they wander within their
-    large standard errors): read `stats["resolved"]`.
+    is below 1e-10 (the better local minimum of the likelihood, not round-off). The passes
+    are one `lax.while_loop` (one copy of the refit in the program): they run only while
+    a mode is unresolved and the previous pass kept its refit. Fixed shapes: jit- and
+    vmap-able. `reseed=0` turns it off. A converged fit may still hold modes the data do
+    not resolve (they wander within their large standard errors): read
+    `stats["resolved"]`.
 
     **Returns:** a [`jaxvib.ModalFit`][]: `value` (a [`jaxvib.DampedModes`][], modes sorted by
     omega), `result` (`RESULTS.fit_not_converged` if the iteration did not converge, or two
@@ -278,47 +295,80 @@ _SPLIT = 0.03
 _RESEED_FLOOR = 1e-20
 
 
-def _vp(tau, X, sw, y, scale, damped, xnorm):
-    alpha, omega = _unpack(y, scale, damped)
-    Q, R, norms, QtX, Xw = project(tau, X, sw, alpha, omega)
-    r = (Xw - Q @ QtX) / xnorm
-    return jnp.sum(r**2), r, Q, R, norms, QtX
+class _Point(NamedTuple):
+    """The variable-projection state at one point y: everything an iteration, its
+    stopping rule and the final assessment read; all small (no sample-sized arrays)."""
+
+    cost: Array  # ||P_perp X||^2 / ||X||^2 (weighted)
+    A: Array  # J^T J of Kaufman's Jacobian (n x n, n unknowns)
+    g: Array  # J^T r
+    R: Array  # R of the QR of the column-normalised basis (2k x 2k)
+    coef: Array  # amplitudes in the basis of Eq. (58) (2k x p): C rows, then S rows
 
 
-def _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX):
-    """Kaufman's variable-projection Jacobian of the residual, -P_perp (dPhi/dy) coef: each
-    parameter moves only its mode's two basis columns, so it is assembled in closed form.
-    Returned as (m, p, 2k): residual rows (sample, channel), one column per unknown."""
+def _cost(tau, X, sw, y, scale, damped, xnorm):
+    """The variable-projection cost at y, from one Householder QR of the column-normalised
+    weighted basis, and the pieces the Jacobian reuses."""
     alpha, omega = _unpack(y, scale, damped)
-    k = omega.shape[0]
     Phi = basis(tau, alpha, omega) * sw[:, None]
-    coef = _linalg.solve_upper(R, QtX) / norms[:, None]  # (2k, p)
+    norms = jnp.linalg.norm(Phi, axis=0)
+    norms = jnp.where(norms > 0, norms, 1.0)
+    Q, R = _linalg.qr(Phi / norms[None, :])
+    Xw = X * sw[:, None]
+    QtX = Q.T @ Xw
+    res = Xw - Q @ QtX
+    return jnp.sum(res**2) / xnorm**2, Phi, Q, R, norms, QtX, res
+
+
+def _moves(coef, damped):
+    """How each unknown moves the fitted signal, as coefficients on the time-weighted basis
+    t Phi: d(Phi coef)/d alpha_i = -t (Phi_ci C_i + Phi_si S_i) and d/d omega_i =
+    t (Phi_si C_i - Phi_ci S_i), so column j of the Jacobian is t Phi E_j, with E (n, 2k,
+    p) nonzero in mode i's two rows only."""
+    k = coef.shape[0] // 2
     C, S = coef[:k][None], coef[k:][None]
-    Pc, Ps = Phi[:, :k, None], Phi[:, k:, None]
-    t = tau[:, None, None]
-    D = t * (Ps * C - Pc * S)  # d/d omega, (m, k, p)
-    if damped:
-        D = jnp.concatenate([-t * (Pc * C + Ps * S), D], axis=1)  # d/d alpha first
-    D = D - jnp.einsum("mi,inp->mnp", Q, jnp.einsum("mi,mnp->inp", Q, D))
-    return (-D * (scale / xnorm)).transpose(0, 2, 1)
+    eye = jnp.eye(k)[:, :, None]
+    w_moves = jnp.concatenate([-eye * S, eye * C], axis=1)
+    if not damped:
+        return w_moves
+    a_moves = -jnp.concatenate([eye * C, eye * S], axis=1)
+    return jnp.concatenate([a_moves, w_moves], axis=0)
 
 
-def _normal_equations(J, r):
-    """Unit-column normal matrix of J (m, p, n) as an eigendecomposition, and the gradient
-    in its eigenbasis: every step below (GN, LM, covariance) reuses it. A column below
+def _point(tau, X, sw, y, scale, damped, xnorm) -> _Point:
+    """Cost and normal equations of Kaufman's variable-projection Jacobian
+    J_j = -P_perp (dPhi/dy_j) coef at y, without forming J ((m p) x n): column j is
+    -P_perp t Phi E_j (`_moves`), so with Z = P_perp (t Phi) (m x 2k, one projection)
+    J^T J = E^T (Z^T Z) E and J^T r = -E^T (Z^T r), contractions of 2k x 2k and 2k x p
+    matrices. Z^T Z is the Gram matrix of the projected columns (no cancellation between
+    unprojected terms), the same numbers the (m, p, n) Jacobian's products would give."""
+    cost, Phi, Q, R, norms, QtX, res = _cost(tau, X, sw, y, scale, damped, xnorm)
+    coef = _linalg.solve_upper(R, QtX) / norms[:, None]
+    n2 = Phi.shape[1]
+    tPhi = tau[:, None] * Phi
+    Z = tPhi - Q @ (Q.T @ tPhi)
+    G = Z.T @ jnp.concatenate([Z, res], axis=1)
+    E = _moves(coef, damped)
+    c = scale / xnorm
+    A = c**2 * jnp.einsum("jup,uv,lvp->jl", E, G[:, :n2], E)
+    g = -(c / xnorm) * jnp.einsum("jup,up->j", E, G[:, n2:])
+    return _Point(cost, (A + A.T) / 2, g, R, coef)
+
+
+def _normal_equations(A, g):
+    """Unit-column normal matrix J^T J as an eigendecomposition, and the gradient in its
+    eigenbasis: every step below (GN, LM, covariance) reuses it. A column below
     _DEAD_COLUMN (J is dimensionless: relative residual per relative change of an
     unknown; not relative to the largest column, which a mode at the Nyquist frequency
-    with a huge amplitude can make enormous) belongs to a mode that carries no signal (its unknowns are
-    undetermined): it gets no step, nor do directions below _EIG_RCOND (merged modes).
-    Forming J^T J (n x n) costs a fraction of an SVD of the (m p) x n Jacobian; it loses
-    no accuracy that matters here, since the iteration refines its own steps and the
-    directions it cannot resolve are truncated."""
-    A = jnp.einsum("mpi,mpj->ij", J, J)
-    d = jnp.sqrt(jnp.diag(A))
+    with a huge amplitude can make enormous) belongs to a mode that carries no signal (its
+    unknowns are undetermined): it gets no step, nor do directions below _EIG_RCOND
+    (merged modes). The n x n normal matrix loses no accuracy that matters here: the
+    iteration refines its own steps and the directions it cannot resolve are truncated."""
+    d = jnp.sqrt(jnp.maximum(jnp.diag(A), 0.0))
     live = d > _DEAD_COLUMN
     d = jnp.where(live, d, 1.0)
     A = jnp.where(live[:, None] & live[None, :], A / d[:, None] / d[None, :], 0.0)
-    g = jnp.where(live, jnp.einsum("mpi,mp->i", J, r) / d, 0.0)
+    g = jnp.where(live, g / d, 0.0)
     ev, V = _linalg.eigh(A)
     keep = ev > _EIG_RCOND * ev[-1]
     h = jnp.where(keep, V.T @ g, 0.0)
@@ -328,22 +378,25 @@ def _normal_equations(J, r):
 def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
     """Gauss-Newton on the variable-projection residual (Kaufman Jacobian, unit columns,
     truncated normal-equation step) with a Levenberg-Marquardt fallback when a step does
-    not lower the cost, and the noise-floor stopping rule above. Returns (y, steps,
-    converged, ev) with ev the variable-projection state at y."""
+    not lower the cost, and the noise-floor stopping rule above. One evaluation (`_point`:
+    one QR, one projection, small contractions) per trial point; the loop carries only
+    small arrays. Returns (y, steps, converged, point at y)."""
     m, p = X.shape
     npar = y0.shape[0]
     n_lin = 2 * npar * p // (2 if damped else 1)
     dof = jnp.maximum(m * p - npar - n_lin, 1)
+
+    def point(y):
+        return _point(tau, X, sw, y, scale, damped, xnorm)
 
     def cond(state):
         i, _, _, _, done, _ = state
         return (i < max_steps) & ~done
 
     def body(state):
-        i, y, ev, lm, _, _ = state
-        cost, r = ev[0], ev[1]
-        J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, *ev[1:])
-        eig, V, h, keep, d = _normal_equations(J, r.reshape(m, p))
+        i, y, pt, lm, _, _ = state
+        cost = pt.cost
+        eig, V, h, keep, d = _normal_equations(pt.A, pt.g)
         safe = jnp.where(keep, eig, 1.0)
         pred = jnp.sum(jnp.where(keep, h**2 / safe, 0.0))  # ||J step||^2 of the GN step
         gn_step = -(V @ jnp.where(keep, h / safe, 0.0)) / d
@@ -357,30 +410,25 @@ def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
         def retry(ls):
             j, mu, _ = ls
             mu = jnp.maximum(mu * _LM_GROW, _LM_START * eig[-1])
-            return j + 1, mu, _vp(tau, X, sw, y + step(mu), scale, damped, xnorm)
+            return j + 1, mu, point(y + step(mu))
 
         def worse(ls):
             j, _, e = ls
-            return (~jnp.isfinite(e[0]) | (e[0] > cost)) & (j < _LM_TRIES)
+            return (~jnp.isfinite(e.cost) | (e.cost > cost)) & (j < _LM_TRIES)
 
         mu0 = jnp.where(lm > 0, lm / _LM_GROW, 0.0)
         mu0 = jnp.where(mu0 < _LM_START * eig[-1], 0.0, mu0)
-        _, mu, new = jax.lax.while_loop(
-            worse,
-            retry,
-            (jnp.asarray(0), mu0, _vp(tau, X, sw, y + step(mu0), scale, damped, xnorm)),
-        )
-        better = jnp.isfinite(new[0]) & (new[0] <= cost)
+        _, mu, new = jax.lax.while_loop(worse, retry, (jnp.asarray(0), mu0, point(y + step(mu0))))
+        better = jnp.isfinite(new.cost) & (new.cost <= cost)
         y = jnp.where(better, y + step(mu), y)
-        ev = jax.tree.map(lambda a, b: jnp.where(better, a, b), new, ev)
+        pt = jax.tree.map(lambda a, b: jnp.where(better, a, b), new, pt)
         ok = jnp.isfinite(pred) & small
-        return i + 1, y, ev, mu, ok | ~better, ok
+        return i + 1, y, pt, mu, ok | ~better, ok
 
-    ev0 = _vp(tau, X, sw, y0, scale, damped, xnorm)
     zero = jnp.asarray(0.0)
-    state = (jnp.asarray(0), y0, ev0, zero, jnp.asarray(False), jnp.asarray(False))
-    steps, y, ev, _, _, converged = jax.lax.while_loop(cond, body, state)
-    return y, steps, converged, ev
+    state = (jnp.asarray(0), y0, point(y0), zero, jnp.asarray(False), jnp.asarray(False))
+    steps, y, pt, _, _, converged = jax.lax.while_loop(cond, body, state)
+    return y, steps, converged, pt
 
 
 @eqx.filter_jit
@@ -392,104 +440,115 @@ def _fit(tau, X, w, alpha0, omega0, solver, max_steps, damped, reseed=0):
     xnorm = jnp.linalg.norm(X * sw[:, None])
     xnorm = jnp.where(xnorm > 0, xnorm, 1.0)
     if solver is None:
-        y, steps, converged, ev = _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps)
-        sol = _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged)
-        for _ in range(reseed if damped else 0):
-            sol = _reseed(tau, X, w, sol, scale, xnorm, max_steps)
+        y, steps, converged, pt = _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps)
+        sol = _assess(tau, X, w, y, pt, scale, damped, xnorm, steps, converged)
+        if damped and reseed > 0:
+            sol = _reseed(tau, X, w, sol, scale, xnorm, max_steps, reseed)
         return sol
-    else:
-        args = (tau, X, sw, scale, damped, xnorm)
-        res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
-        y, steps = res.value, res.stats["num_steps"]
-        converged = res.result == optx.RESULTS.successful
-        ev = _vp(tau, X, sw, y, scale, damped, xnorm)
-    return _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged)
+    args = (tau, X, sw, scale, damped, xnorm)
+    res = optx.least_squares(_residual, solver, y0, args, max_steps=max_steps, throw=False)
+    y, steps = res.value, res.stats["num_steps"]
+    converged = res.result == optx.RESULTS.successful
+    pt = _point(tau, X, sw, y, scale, damped, xnorm)
+    return _assess(tau, X, w, y, pt, scale, damped, xnorm, steps, converged)
 
 
-def _reseed(tau, X, w, sol, scale, xnorm, max_steps):
+def _reseed(tau, X, w, sol, scale, xnorm, max_steps, passes):
+    """Up to `passes` re-seeding passes (`_reseed_pass`) in one `lax.while_loop` (one copy
+    of the refit in the program, not one per pass): a pass runs only while some mode is
+    unresolved and the previous pass kept its refit (a pass that keeps nothing would
+    repeat itself exactly)."""
+
+    def cond(c):
+        j, sol, go = c
+        return (j < passes) & go & ~jnp.all(sol.stats["resolved"])
+
+    def body(c):
+        j, sol, _ = c
+        sol, take = _reseed_pass(tau, X, w, sol, scale, xnorm, max_steps)
+        return j + 1, sol, take
+
+    _, sol, _ = jax.lax.while_loop(cond, body, (jnp.asarray(0), sol, jnp.asarray(True)))
+    return sol
+
+
+def _reseed_pass(tau, X, w, sol, scale, xnorm, max_steps):
     """One pass of re-seeding: when a fitted mode does not resolve, the fit may sit at a
     local minimum where two true modes share one fitted mode and the spare one fits noise
     (ERA spends an order on noise, or merges a close, heavily damped pair). The least
     resolved mode restarts as the partner of each fitted mode in turn (that mode split
     into two, omega_j -+ max(3 % of omega_j, pi / T)), the candidate with the lowest
     variable-projection cost is refitted, and the refit is kept when its cost is lower by
-    more than noise alone would give (the better local minimum of the likelihood). Fixed shapes and a data-dependent
-    branch: jit- and vmap-able."""
-    flags = sol.stats["resolved"]
-    k = sol.value.omega.shape[0]
-
-    # Everything the branch reads is an operand: `lazy_cond` under `vmap` cannot close
-    # over batched values.
-    def again(a, wv, flags, steps, a_std, w_std, resid, tau, X, w, scale, xnorm):
-        sw = jnp.sqrt(w)
-        lam = jnp.hypot(a, wv)
-        score = w_std / lam + a_std / lam
-        # Undetermined modes first (the highest of them: where ERA puts its noise modes).
-        score = jnp.where(jnp.isfinite(score), score, 1e300 + lam)
-        u = jnp.argmax(jnp.where(flags, -1.0, score))
-        T = tau[-1] - tau[0]
-        half = jnp.maximum(_SPLIT * wv, jnp.pi / T)
-        ja = jnp.concatenate([a, a])
-        jw = jnp.concatenate([wv - half, wv + half])
-        cand_a = jnp.where(jnp.arange(k)[None, :] == u, ja[:, None], a[None, :])
-        cand_w = jnp.where(jnp.arange(k)[None, :] == u, jw[:, None], wv[None, :])
-        ys = jnp.concatenate([cand_a, cand_w], axis=1) / scale
-
-        def cost(y):
-            c = _vp(tau, X, sw, y, scale, True, xnorm)[0]
-            return jnp.where(jnp.isfinite(c), c, jnp.inf)
-
-        # The unresolved mode split from itself is no new start.
-        itself = jnp.concatenate([jnp.arange(k), jnp.arange(k)]) == u
-        best = ys[jnp.argmin(jnp.where(itself, jnp.inf, jax.vmap(cost)(ys)))]
-        y, n, converged, ev = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
-        y0 = jnp.concatenate([a, wv]) / scale
-        # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would
-        # take from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off
-        # or noise is no new mode.
-        m, p = X.shape
-        dof = jnp.maximum(m * p - 2 * k - 2 * k * p, 1)
-        # A fit already at round-off (relative residual 1e-10) has nothing left to find.
-        noise = jnp.maximum((2 + 2 * p) * resid**2 / dof, _RESEED_FLOOR)
-        take = jnp.isfinite(ev[0]) & (resid**2 - ev[0] > noise)
-        return jnp.where(take, y, y0), take, converged, steps + n
-
-    def skip(a, wv, flags, steps, a_std, w_std, resid, tau, X, w, scale, xnorm):
-        return jnp.concatenate([a, wv]) / scale, jnp.asarray(False), jnp.asarray(False), steps
-
+    more than noise alone would give (the better local minimum of the likelihood). Fixed
+    shapes: jit- and vmap-able. Returns the (possibly) new fit and whether it was kept."""
     st = sol.stats
-    y, take, converged, steps = _linalg.lazy_cond(
-        ~jnp.all(flags),
-        again,
-        skip,
-        sol.value.alpha,
-        sol.value.omega,
-        flags,
-        st["iterations"],
-        st["alpha_std"],
-        st["omega_std"],
-        st["residual_norm"],
-        tau,
-        X,
-        w,
-        scale,
-        xnorm,
-    )
-    ev = _vp(tau, X, jnp.sqrt(w), y, scale, True, xnorm)
-    new = _assess(tau, X, w, y, ev, scale, True, xnorm, steps, converged)
+    a, wv, flags = sol.value.alpha, sol.value.omega, st["resolved"]
+    k = wv.shape[0]
+    sw = jnp.sqrt(w)
+    lam = jnp.hypot(a, wv)
+    score = st["omega_std"] / lam + st["alpha_std"] / lam
+    # Undetermined modes first (the highest of them: where ERA puts its noise modes).
+    score = jnp.where(jnp.isfinite(score), score, 1e300 + lam)
+    u = jnp.argmax(jnp.where(flags, -1.0, score))
+    T = tau[-1] - tau[0]
+    half = jnp.maximum(_SPLIT * wv, jnp.pi / T)
+    ja = jnp.concatenate([a, a])
+    jw = jnp.concatenate([wv - half, wv + half])
+    cand_a = jnp.where(jnp.arange(k)[None, :] == u, ja[:, None], a[None, :])
+    cand_w = jnp.where(jnp.arange(k)[None, :] == u, jw[:, None], wv[None, :])
+    ys = jnp.concatenate([cand_a, cand_w], axis=1) / scale
+    # The unresolved mode split from itself is no new start.
+    itself = jnp.concatenate([jnp.arange(k), jnp.arange(k)]) == u
+    costs = _candidate_costs(tau, X, sw, a, wv, ja, jw, u)
+    best = ys[jnp.argmin(jnp.where(itself, jnp.inf, costs))]
+    y, n, converged, pt = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
+    # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would take
+    # from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off or noise is
+    # no new mode. A fit already at round-off (relative residual 1e-10) has nothing left
+    # to find.
+    m, p = X.shape
+    dof = jnp.maximum(m * p - 2 * k - 2 * k * p, 1)
+    resid = st["residual_norm"]
+    noise = jnp.maximum((2 + 2 * p) * resid**2 / dof, _RESEED_FLOOR)
+    take = jnp.isfinite(pt.cost) & (resid**2 - pt.cost > noise)
+    steps = st["iterations"] + n
+    new = _assess(tau, X, w, y, pt, scale, True, xnorm, steps, converged)
     out = jax.tree.map(lambda n, o: jnp.where(take, n, o), new, sol)
     out.stats["iterations"] = steps
-    return out
+    return out, take
 
 
-def _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged):
+def _candidate_costs(tau, X, sw, a, wv, ja, jw, u):
+    """Variable-projection costs (unnormalised) of the 2k re-seeding candidates, candidate
+    c being the current modes with mode u moved to (ja[c], jw[c]), from one Gram matrix of
+    the union of all their basis columns (current and moved modes, 6k columns): each cost
+    is ||X||^2 minus a 2k x 2k Cholesky projection. Forming the Gram squares the basis
+    condition, which only ranks the candidates (the chosen one is refitted and judged by
+    the QR-based cost); a candidate whose Gram is not positive definite gets inf."""
+    k = a.shape[0]
+    Phi = basis(tau, jnp.concatenate([a, ja]), jnp.concatenate([wv, jw])) * sw[:, None]
+    norms = jnp.linalg.norm(Phi, axis=0)
+    Phi = Phi / jnp.where(norms > 0, norms, 1.0)[None, :]
+    Xw = X * sw[:, None]
+    G = Phi.T @ jnp.concatenate([Phi, Xw], axis=1)
+    modes = jnp.where(jnp.arange(k)[None, :] == u, k + jnp.arange(2 * k)[:, None], jnp.arange(k))
+    cols = jnp.concatenate([modes, modes + 3 * k], axis=1)  # (2k candidates, 2k columns)
+
+    def one(ix):
+        L = _linalg.cholesky(G[ix][:, ix])
+        z = _linalg.solve_lower(L, G[ix, 6 * k :])
+        c = jnp.sum(Xw**2) - jnp.sum(z**2)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    return jax.vmap(one)(cols)
+
+
+def _assess(tau, X, w, y, pt, scale, damped, xnorm, steps, converged):
     """The fitted modes (sorted by omega) with amplitudes, result code and the quality
-    statistics, from the variable-projection state `ev` at the solution `y`."""
-    sw = jnp.sqrt(w)
-    cost, r, Q, R, norms, QtX = ev
+    statistics, from the variable-projection state `pt` at the solution `y`."""
+    cost, A, g, R, coef = pt
     alpha, omega = _unpack(y, scale, damped)
     k = omega.shape[0]
-    coef = _linalg.solve_upper(R, QtX) / norms[:, None]  # (2k, p): C rows, then S rows
     # A negative fitted frequency is the same mode with S of opposite sign.
     C, S = coef[:k].T, coef[k:].T * jnp.sign(jnp.where(omega == 0, 1.0, omega))[None, :]
     omega = jnp.abs(omega)
@@ -514,10 +573,9 @@ def _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged):
     )
     # First-order standard errors of (alpha, omega) from the variable-projection Jacobian
     # (Kaufman's form of Golub-Pereyra's): cov = s^2 (J^T J)^-1, s^2 the residual variance.
-    J = _kaufman_jacobian(tau, sw, y, scale, damped, xnorm, r, Q, R, norms, QtX)
     npar = y.shape[0]
-    eig, V, _, keep, d = _normal_equations(J, r.reshape(X.shape))
-    dof = jnp.maximum(r.shape[0] - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
+    eig, V, _, keep, d = _normal_equations(A, g)
+    dof = jnp.maximum(X.size - npar - 2 * npar * X.shape[1] // (2 if damped else 1), 1)
     s2 = cost / dof
     # A wider inverse than the steps' (singular-value ratio 1e-10): a nearly undetermined
     # direction gives its unknowns a large variance; a dead column (no signal), an
@@ -525,7 +583,7 @@ def _assess(tau, X, w, y, ev, scale, damped, xnorm, steps, converged):
     wide = eig > 1e-20 * eig[-1]
     inv = jnp.where(wide, 1.0 / jnp.where(wide, eig, 1.0), 0.0)
     var_y = jnp.sum(V**2 * inv[None, :], axis=1) / d**2
-    live = jnp.sqrt(jnp.einsum("mpi,mpi->i", J, J)) > _DEAD_COLUMN
+    live = jnp.sqrt(jnp.maximum(jnp.diag(A), 0.0)) > _DEAD_COLUMN
     std_y = jnp.where(live, jnp.sqrt(s2 * var_y), jnp.inf)
     std_y = std_y * scale
     if damped:
