@@ -700,19 +700,26 @@ class OutputError(AbstractIdentifier):
             w = 1 / sig**2
             z, (_, lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
         else:
-            w1 = 1 / sig_signal**2
-            root1, (z1, lin1, steps1, nlin1, ok1) = _solve_pass(
-                prob, z0, lin0, w1, 0.5 * jnp.dot(w1, y2)
-            )
-            # The residual-weighted pass starts from the first pass's last linearisation:
-            # its first step is a re-weighted step (no new Jacobian), and where the weights
-            # are unchanged it stops at once.
-            rms1 = jnp.sqrt(jnp.sum(prob.errors(root1) ** 2, axis=0) / n_used)
-            sig, need = _reweight(rms1, sig_signal)
-            sig = jnp.where(need, sig, sig_signal)
-            w = 1 / sig**2
-            z, (_, lin, steps2, nlin2, ok2) = _solve_pass(prob, z1, lin1, w, 0.5 * jnp.dot(w, y2))
-            steps, ok, nlin = steps1 + steps2, ok1 & ok2, nlin1 + nlin2
+            # The two passes (signal-RMS weights, then residual-RMS weights) are one traced
+            # `_solve_pass` in a scan over the passes, the weights its data: half the
+            # compile of two traced passes, the same arithmetic. The residual-weighted pass
+            # starts from the first pass's last linearisation: its first step is a
+            # re-weighted step (no new Jacobian), and where the weights are unchanged it
+            # stops at once.
+            def one_pass(carry, _):
+                z, lin, sig, steps, nlin, ok, _root = carry
+                w = 1 / sig**2
+                root, (z, lin, s, nl, okp) = _solve_pass(prob, z, lin, w, 0.5 * jnp.dot(w, y2))
+                # The next pass's weights (after the last pass: unused, one simulation).
+                rms = jnp.sqrt(jnp.sum(prob.errors(root) ** 2, axis=0) / n_used)
+                new, need = _reweight(rms, sig_signal)
+                new = jnp.where(need, new, sig_signal)
+                return (z, lin, new, steps + s, nlin + nl, ok & okp, root), sig
+
+            zero = jnp.zeros((), jnp.int32)
+            init = (z0, lin0, sig_signal, zero, zero, jnp.array(True), z0)
+            (_, lin, _, steps, nlin, ok, z), sigs = jax.lax.scan(one_pass, init, length=2)
+            sig = sigs[1]
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
         return z, sig, steps, result, lin, 1 + nlin, lin0  # + the start's linearisation
 
