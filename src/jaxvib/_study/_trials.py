@@ -216,8 +216,9 @@ class Runner:
 
     With several local devices (CPU host devices, several GPUs) the program is one
     `shard_map` over them: compiled once for all of them (before session 14: once per
-    device, which doubled the compile time on two host devices; 16.6 s of CPU time
-    against 33.9 s for the reference study, load average ~15). Each device runs the
+    device, which doubled the compile time on two host devices: for the reference study's
+    Wishart program, blocks of 128, 16.6 s of CPU time against 33.9 s for the two
+    per-device programs, same process, load average ~15). Each device runs the
     one-trial-per-LAPACK-call program of `_linalg`, so no batched LAPACK kernel splits its
     work over XLA's thread pool (the stall `_runtime` describes); nothing in the program
     communicates between devices."""
