@@ -275,35 +275,33 @@ def _discrete_record(eigs, m=300, seed=0):
 
 def test_modal_regression_matches_the_qr_of_the_regressor():
     # (g0, B, D) from the modal normal equations equal the truth (exact data) and the QR of
-    # the tall regressor (noisy outputs) to rounding, with the same residual; a realisation
-    # with a real eigenvalue takes the QR route itself, also per record under vmap.
+    # the tall regressor (noisy outputs) to rounding, with the same residual, with and
+    # without feedthrough; a realisation with a real eigenvalue takes the QR route itself,
+    # per record in one vmapped batch (one compilation for all).
     from jaxvib._identify import subspace as S
 
     pairs = [0.9 * np.exp(0.3j), 0.7 * np.exp(1.1j), 0.95 * np.exp(2.0j)]
-    A, C, u, y, theta = _discrete_record(pairs)
-    fast = jax.jit(S._modal_regression, static_argnums=4)
-    est, res, rank, rel = fast(A, C, u, y, True)
-    assert float(jnp.max(jnp.abs(est - theta)) / jnp.max(jnp.abs(theta))) < 1e-10
-    assert float(rel) < 1e-12 and int(rank) == theta.shape[0]
+    systems = [_discrete_record(pairs), _discrete_record([0.8, 0.5, *pairs[:2]], seed=1)]
+    A, C, u, y, theta = (jnp.stack(xs) for xs in zip(*systems, strict=True))
+
+    def both(A, C, u, y):
+        return tuple(
+            (S._modal_regression(A, C, u, y, ft), S._qr_regression(A, C, u, y, ft))
+            for ft in (True, False)
+        )
+
+    run = jax.jit(jax.vmap(both))
+    rel = lambda a, b: float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
+    (fast, ref), _ = run(A, C, u, y)
+    for k in range(2):
+        assert rel(fast[0][k], theta[k]) < 1e-10 and rel(ref[0][k], theta[k]) < 1e-10
+        assert float(fast[3][k]) < 1e-12 and int(fast[2][k]) == theta.shape[1]
     noisy = y + 0.05 * jnp.std(y) * jax.random.normal(jax.random.key(0), y.shape)
-    est, res, rank, rel = fast(A, C, u, noisy, True)
-    ref = S._qr_regression(A, C, u, noisy, True)
-    assert float(jnp.max(jnp.abs(est - ref[0])) / jnp.max(jnp.abs(ref[0]))) < 1e-10
-    np.testing.assert_allclose(res, ref[1], atol=1e-10 * float(jnp.max(jnp.abs(noisy))))
-    np.testing.assert_allclose(rel, ref[3], rtol=1e-10)
-    # Without feedthrough (D = 0 estimated as absent).
-    est0, *_ = fast(A, C, u, noisy, False)
-    ref0 = S._qr_regression(A, C, u, noisy, False)
-    assert float(jnp.max(jnp.abs(est0 - ref0[0])) / jnp.max(jnp.abs(ref0[0]))) < 1e-10
-    # A real eigenvalue: the QR route, exact as well; a vmapped batch mixing both kinds.
-    Ar, Cr, ur, yr, thr = _discrete_record([0.8, 0.5, *pairs[:2]], seed=1)
-    est, *_ = fast(Ar, Cr, ur, yr, True)
-    assert float(jnp.max(jnp.abs(est - thr)) / jnp.max(jnp.abs(thr))) < 1e-10
-    both = jax.jit(jax.vmap(lambda *a: S._modal_regression(*a, True)))(
-        *(jnp.stack([x, xr]) for x, xr in ((A, Ar), (C, Cr), (u, ur), (y, yr)))
-    )
-    for k, t in enumerate((theta, thr)):
-        assert float(jnp.max(jnp.abs(both[0][k] - t)) / jnp.max(jnp.abs(t))) < 1e-10
+    for fast, ref in run(A, C, u, noisy):
+        for k in range(2):
+            assert rel(fast[0][k], ref[0][k]) < 1e-10
+            np.testing.assert_allclose(fast[1][k], ref[1][k], atol=1e-10 * float(jnp.max(y)))
+            np.testing.assert_allclose(fast[3][k], ref[3][k], rtol=1e-10)
 
 
 def test_noise_free_record_with_a_quiet_start():

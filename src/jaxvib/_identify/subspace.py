@@ -142,9 +142,11 @@ _EXACT_GAP = 1e-6
 # of WINDOW_COLUMNS_PER_ROW x (its rows) columns; a record is noise-free there when
 # s[N+1] / s[1] is below _WINDOW_GAP (round-off: about 1e-15 on the benchmark chain, and
 # s[N+1] / s[1] ~ the relative noise otherwise), and the realisation then comes from it
-# (exact to rounding: median worst frequency error 1e-14 on the chain, against 5e-15 from
-# the whole record; measured in benchmarks/bench_subspace.py's records).
-WINDOW_COLUMNS_PER_ROW = 8
+# (exact to rounding: on the 20 noise-free records of benchmarks/bench_subspace.py, median
+# worst frequency / damping errors 1.7e-14 / 7.6e-15 at 4 columns per row, 1.1e-14 / 7.9e-15
+# at 8, 6.6e-15 / 9.8e-15 from the whole record, at 5.5, 9.4 and 14 ms CPU for the whole
+# identification, load 17 on 2 cores).
+WINDOW_COLUMNS_PER_ROW = 4
 _WINDOW_GAP = 1e-10
 
 
@@ -237,10 +239,10 @@ def _exact_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
     return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
 
 
-def _window_path(us, ys, A, C, s, horizon: int, order: int):
+def _window_path(us, ys, A, C, s, noisy, horizon: int, order: int):
     """Noise-free data: the realisation of the QR of the first samples (`A`, `C`, `s`),
     its singular values padded with zeros to the length of the Gram path's."""
-    del us
+    del us, noisy
     pad = horizon * ys.shape[1] - s.shape[0]
     return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
 
@@ -260,6 +262,29 @@ def _whole_record(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int)
         ys,
         *least,
     )
+
+
+def _not_noise_free(us, ys, A, C, s, noisy, horizon: int, exact_horizon: int, order: int):
+    """The first samples are not noise-free: noisy there (`noisy`, s[N+1] / s[1] above
+    `_EXACT_GAP` with the order supported) gives the Gram path at `horizon` at once; else
+    (a quiet start, or noise between `_WINDOW_GAP` and `_EXACT_GAP`) `_whole_record`."""
+    return _linalg.lazy_cond(
+        ~noisy,
+        partial(_whole_record, horizon=horizon, exact_horizon=exact_horizon, order=order),
+        partial(_long_path, horizon=horizon, order=order),
+        us,
+        ys,
+        A,
+        C,
+        s,
+    )
+
+
+def _long_path(us, ys, A, C, s, horizon: int, order: int):
+    """Noisy data: the Gram path at `horizon` on the whole record."""
+    del A, C, s
+    A, C, s = _po_moesp_gram(us, ys, horizon, order)
+    return A, C, s, s[order - 1] / s[0]
 
 
 def _window_samples(m: int, horizon: int, q: int) -> int:
@@ -647,9 +672,9 @@ class Subspace(AbstractIdentifier):
     ($ip \times ip$); no iteration. This squares the conditioning, which costs nothing
     under noise (the statistical error is larger by orders of magnitude) but would lose
     about half the digits of weakly excited modes on noise-free data. So the record is
-    first tested at the least horizon that holds the order (2 ceil(N / p) + 2, or the
-    given `horizon`) by a Householder QR of its first samples (8 Hankel columns per row:
-    875 of the benchmark chain's 4800 samples): when there $s_{N+1} / s_1 < 10^{-10}$
+    first tested at the least horizon that holds the order (2 ceil(N / p) + 2, or a
+    shorter given `horizon`) by a Householder QR of its first samples (4 Hankel columns per row:
+    443 of the benchmark chain's 4800 samples): when there $s_{N+1} / s_1 < 10^{-10}$
     with the order supported (noise-free; round-off gives about $10^{-15}$) the
     realisation comes from that QR, exact to rounding, and nothing else of the Hankel
     data is computed. Otherwise a Gram pass over the whole record at the least horizon
@@ -896,22 +921,28 @@ class Subspace(AbstractIdentifier):
         # columns per row, cheap) is exact to rounding there on a noise-free record, and
         # its singular values show whether the record is one (s[N+1] / s[1] below
         # `_WINDOW_GAP`, the order supported); then the long horizon is never computed.
-        # Otherwise the route before it: the Gram matrix of the whole record at the least
-        # horizon tests for noise-free data again (`_EXACT_GAP`: a quiet start, or noise
-        # below 1e-6) and gives the QR path of the whole record there, or else the fast
-        # path (Gram matrix, O(m i q^2 log m)) at the horizon `i` that averages the noise.
+        # Clearly noisy there (above `_EXACT_GAP`): the fast path (Gram matrix,
+        # O(m i q^2 log m)) at the horizon `i` that averages the noise. Neither (a quiet
+        # start, or noise between the two): the Gram matrix of the whole record at the
+        # least horizon decides between the QR of the whole record there and the fast path.
         i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
-        w = _window_samples(m, i_exact, r + p)
-        window = _po_moesp(us[:w], ys[:w], i_exact, order)
+        # Noise-free records at the least horizon also when a longer one is given (exact
+        # at any horizon; a QR at 40 block rows would cost more than the whole Gram path).
+        i_win = min(i_exact, self._horizon(order, p))
+        w = _window_samples(m, i_win, r + p)
+        window = _po_moesp(us[:w], ys[:w], i_win, order)
         s_w = window[2]
-        window_exact = (s_w[order] < _WINDOW_GAP * s_w[0]) & (s_w[order - 1] > 1e-12 * s_w[0])
+        window_holds = s_w[order - 1] > 1e-12 * s_w[0]
+        window_exact = (s_w[order] < _WINDOW_GAP * s_w[0]) & window_holds
+        window_noisy = (s_w[order] >= _EXACT_GAP * s_w[0]) & window_holds
         A, Cs, s, support = _linalg.lazy_cond(
             ~window_exact,
-            partial(_whole_record, horizon=i, exact_horizon=i_exact, order=order),
+            partial(_not_noise_free, horizon=i, exact_horizon=i_win, order=order),
             partial(_window_path, horizon=i, order=order),
             us,
             ys,
             *window,
+            window_noisy,
         )
         theta, resid, rank, resid_norm = _modal_regression(A, Cs, us, ys, feedthrough)
         N = order
