@@ -13,6 +13,12 @@ os.environ.pop("JAX_COMPILATION_CACHE_DIR", None)
 os.environ.pop("JAXVIB_CACHE", None)
 os.environ.pop("JAXVIB_CACHE_DIR", None)
 os.environ.setdefault("JAXVIB_HOST_DEVICES", "1")
+# One OpenBLAS thread per test process (jaxlib's CPU LAPACK kernels run on scipy's
+# OpenBLAS): xdist already runs one process per core, and OpenBLAS's own thread pool on
+# the small matrices of the tests only adds spinning threads that compete with the other
+# worker (a 4-step damped-modal fit: 0.71 s of CPU with the default pool on a loaded
+# machine, 9 ms with one thread). Set before scipy loads; a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # --- one persistent compilation cache per test run (suite time) ---
 # The run's first process (the xdist controller, or the only process) makes a temporary
