@@ -263,7 +263,9 @@ def solve_blocked(make, arrays, w, rcond: float | None = None, block: int | None
 
 # --- Least squares under noise: compensation, noise floor, covariance --------------------
 
-BISECTION_STEPS = 80
+# The noise-level root search (`_noisy_core`): rounds of a 256-ary search over a log span.
+SEARCH_ROUNDS = 5
+SEARCH_SPAN = 92.0
 
 
 class NoisySolution(eqx.Module):
@@ -347,8 +349,9 @@ def solve_noisy(
     $(Z^T W Z - \lambda N_{zz}) P = Z^T W U - \lambda N_{zu}$ (bias-compensated least
     squares). With `estimate`, $\lambda$ is the root of the trace of the Schur complement of
     $[Z\ U]^T W [Z\ U] - \lambda N$ (the residual energy equals what noise of level
-    $\lambda$ explains; bias-eliminating least squares), found by bisection below the
-    first $\lambda$ that makes the compensated matrix singular; otherwise $\lambda = 1$.
+    $\lambda$ explains; bias-eliminating least squares), found by a log-scale 256-ary search
+    below the first $\lambda$ that makes the compensated matrix singular; otherwise
+    $\lambda = 1$.
 
     Numerics: one QR of the column-scaled $[Z_s\ U]$ and the SVD $R_{11} = U_r S V^T$; the
     compensated matrix is $V S (I - \lambda H) S V^T$ with
@@ -378,15 +381,17 @@ def solve_noisy(
         R22 = jnp.zeros((1, c))
 
     def gram(P):
-        r = Uw - Zs @ P
-        return r.T @ r
+        # From the triangle, ||Z_s P - U||^2 = ||R11 P - R12||^2 + ||R22||^2 (an identity of
+        # the QR, no cancellation): p x c work, not another pass over the m rows.
+        top = R11 @ P - R12
+        return top.T @ top + R22.T @ R22
 
     out = _noisy_core(
         R11,
         R12,
         R22,
         norms,
-        jnp.trace(Uw.T @ Uw),
+        jnp.sum(Uw**2),
         jnp.sum(w),
         noise,
         gram,
@@ -396,7 +401,14 @@ def solve_noisy(
     )
     Ps_c = out.pop("_Ps_c")
     samples = m if samples is None else samples
-    r_e, u_e, G = _equation_sums(Zs, Uw, out["lstsq"].P * scale[:, None], samples)
+    if samples == m:
+        # One row per sample: each equation is an output column, and its sums are the
+        # diagonals of the triangle's Gram matrices (no pass over the rows).
+        r_e = jnp.diagonal(out["residual_gram"])
+        u_e = jnp.sum(R12**2, axis=0) + jnp.sum(R22**2, axis=0)
+        G = jnp.sum(R11**2, axis=0)[None, :]
+    else:
+        r_e, u_e, G = _equation_sums(Zs, Uw, out["lstsq"].P * scale[:, None], samples)
     eq = equation_residual(r_e, u_e, G, c, jnp.sum(w) * samples / m)
     return NoisySolution(
         **out,
@@ -564,14 +576,35 @@ def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, est
     lam_max = 1.0 / jnp.where(Lam[-1] > 0, Lam[-1], jnp.finfo(Lam.dtype).tiny)
     if estimate:
         hi0 = jnp.minimum(lam_max, 1.0)
+        # The root by a 256-ary search on a log scale: each round evaluates the
+        # (decreasing) function at 255 log-spaced interior points of the bracket at once
+        # and keeps the bracket between the last positive and the first non-positive one.
+        # SEARCH_ROUNDS = 5 rounds from [hi e^-92, hi] (levels from 1e-40 of the largest
+        # admissible one up) leave a bracket 92 / 256^5 = 8e-11 wide in log(level): every
+        # level to ~1e-10 relative, small ones too (linear bisection resolved a level of
+        # 1e-17 to only 1e-7 relative after 80 steps), in 5 vectorised rounds instead of
+        # 80 sequential steps (a loop of tiny steps cost a tenth of a record's fit).
+        b2 = jnp.sum(beta**2, axis=1)
+        bg = jnp.sum(beta * gamma, axis=1)
+        g2 = jnp.sum(gamma**2, axis=1)
+        tnuu = jnp.trace(Nuu)
 
-        def step(_, lohi):
-            lo, hi = lohi
-            mid = 0.5 * (lo + hi)
-            pos = schur(mid) > 0
-            return jnp.where(pos, mid, lo), jnp.where(pos, hi, mid)
+        def schur_many(lam):
+            lam = lam[:, None]
+            extra = lam * Lam * b2 - 2 * lam * bg + lam**2 * g2
+            return ols - lam[:, 0] * tnuu - jnp.sum(extra / (1.0 - lam * Lam), axis=1)
 
-        lo, hi = jax.lax.fori_loop(0, BISECTION_STEPS, step, (jnp.zeros(()), hi0 * (1 - 1e-12)))
+        k = 255
+        ticks = jnp.arange(1, k + 1) / (k + 1)
+        lo, hi = jnp.zeros(()), hi0 * (1 - 1e-12)
+        for _ in range(SEARCH_ROUNDS):
+            base = jnp.where(lo > 0, lo, hi * jnp.exp(-SEARCH_SPAN))
+            pts = base * (hi / base) ** ticks
+            npos = jnp.sum(schur_many(pts) > 0)
+            lo, hi = (
+                jnp.where(npos > 0, pts[jnp.maximum(npos - 1, 0)], lo),
+                jnp.where(npos < k, pts[jnp.minimum(npos, k - 1)], hi),
+            )
         level = jnp.where(schur(jnp.zeros(())) > 0, 0.5 * (lo + hi), 0.0)
     else:
         level = jnp.ones(())

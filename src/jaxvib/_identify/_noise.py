@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _lstsq
+from .. import _linalg, _lstsq
 from .._measure import GaussianNoise
 from .._record import SteadyStateRecord, TimeRecord
 from .._solution import RESULTS
@@ -44,8 +44,8 @@ class EstimatedNoise(eqx.Module):
     at which the residual energy of the bias-compensated fit equals the energy the noise
     explains (the root of the trace of the Schur complement of
     $[Z\ U]^T W [Z\ U] - \lambda N$, a monotone function of $\lambda = \rho^2/(1+\rho^2)$,
-    found by bisection), and the fit is compensated with it. The estimate is reported as
-    `stats["noise_level"]`. It assumes the model structure is right; a wrong structure
+    found by a log-scale search), and the fit is compensated with it. The estimate is
+    reported as `stats["noise_level"]`. It assumes the model structure is right; a wrong structure
     inflates the estimated level.
 
     With repeated records of one test, the noise level can also be measured directly
@@ -238,6 +238,11 @@ def augmented_noise(regression, rows: Rows, energies: jax.Array) -> jax.Array:
     return jnp.einsum("k,kip,kiq->pq", energies, A, A)
 
 
+# Residuals with up to this many elements times lags have their lags computed at once;
+# above, one lag at a time (long records: the lagged copies would all be live at once).
+UNROLLED_LAGS_UP_TO = 2**21
+
+
 def autocorrelation(resid: jax.Array, n_samples_axis: int, lags: int) -> jax.Array:
     """Largest |normalized autocorrelation| over lags 1..lags of the residual columns
     (rows are time samples, in order)."""
@@ -247,6 +252,14 @@ def autocorrelation(resid: jax.Array, n_samples_axis: int, lags: int) -> jax.Arr
     n_lags = min(lags, n_samples_axis - 1)
     if n_lags < 1:
         return jnp.zeros(())
+    if r.size * n_lags <= UNROLLED_LAGS_UP_TO:
+        # Short records: every lag at once (one fused computation; a loop of 10 tiny steps
+        # costs more than the products).
+        pad = jnp.concatenate([r, jnp.zeros((n_lags, r.shape[1]), r.dtype)])
+        lagged = jnp.stack([pad[k : k + n_samples_axis] for k in range(1, n_lags + 1)])
+        S = jnp.sum(r[None] * lagged, axis=1)
+        rho = jnp.abs(S) / jnp.where(big, e, 1.0)[None, :]
+        return jnp.max(jnp.where(big[None, :], rho, 0.0))
     # One lag at a time against a zero-padded copy (sum_i r_i r_{i+k}): slices r[k:],
     # r[:-k] for every lag would all be live at once (lags x the residual: 2.5 GB for a
     # 2,000,000 x 8 record).
@@ -347,7 +360,14 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
         ac = jnp.zeros(())
     forces_ok = None
     if rows.f is not None:
-        forces_ok = _lstsq.force_rank(rows.f, rows.w, identifier.rcond) == rows.f.shape[1]
+        # Only a poorly determined fit asks whether the forces are dependent: the QR and
+        # SVD of the force channels run only then (also under vmap, `_linalg.lazy_cond`).
+        def independent(f, w):
+            return _lstsq.force_rank(f, w, identifier.rcond) == f.shape[1]
+
+        forces_ok = _linalg.lazy_cond(
+            poorly, independent, lambda f, w: jnp.array(True), rows.f, rows.w
+        )
     poor = RESULTS.poorly_determined
     if forces_ok is not None:
         poor = RESULTS.where(forces_ok, poor, RESULTS.dependent_excitations)
