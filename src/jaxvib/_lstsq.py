@@ -590,9 +590,9 @@ def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, est
         tnuu = jnp.trace(Nuu)
 
         def schur_many(lam):
-            lam = lam[:, None]
-            extra = lam * Lam * b2 - 2 * lam * bg + lam**2 * g2
-            return ols - lam[:, 0] * tnuu - jnp.sum(extra / (1.0 - lam * Lam), axis=1)
+            col, row = lam[:, None], Lam[None, :]
+            extra = col * row * b2[None, :] - 2 * col * bg[None, :] + col**2 * g2[None, :]
+            return ols - lam * tnuu - jnp.sum(extra / (1.0 - col * row), axis=1)
 
         k = 255
         ticks = jnp.arange(1, k + 1) / (k + 1)
