@@ -33,14 +33,13 @@ _NUMPY_LOOP = textwrap.dedent(
         P = np.linalg.lstsq(Z, f[i], rcond=None)[0]
         return P
     fit(0)
-    t0 = time.perf_counter()
-    Ps = [fit(i) for i in range(x.shape[0])]
-    batch = time.perf_counter() - t0
-    lat = []
-    for _ in range(20):
-        t1 = time.perf_counter(); fit(0); lat.append(time.perf_counter() - t1)
+    batch = float("inf")
+    for _ in range(3):
+        t0 = time.process_time()
+        Ps = [fit(i) for i in range(x.shape[0])]
+        batch = min(batch, time.process_time() - t0)
     np.save(sys.argv[2], np.stack([P[16:].T for P in Ps]))
-    print(json.dumps({"batch": batch, "latency": float(np.min(lat))}))
+    print(json.dumps({"batch": batch}))
     """
 )
 
@@ -64,17 +63,66 @@ def _records(B: int, seed: int = 0):
 
 
 def _time(fn, *args, repeat=3):
+    # CPU seconds (the process runs on one CPU): wall time on a loaded machine counts the
+    # other processes' turns.
     jax.block_until_ready(fn(*args))  # warm-up (compile)
     best = np.inf
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, time.process_time() - t0)
     return best
 
 
 def _rel(K, K0):
     return float(np.max(np.linalg.norm(K - K0[None], axis=(1, 2)) / np.linalg.norm(K0)))
+
+
+def _interleaved_latency(rec, reps: int) -> dict:
+    """CPU seconds (minimum over `reps` rounds) of one warm call of each variant on one
+    record, the variants interleaved in this process in a random order per round (so each
+    sees the same load): numpy
+    `lstsq` of the same Z = [a v x], U = f, and jaxvib jitted with growing outputs, and
+    the user's `identify(record, ConfigurationSpace())` (host-side checks included)."""
+    x, v, a, f = (np.asarray(getattr(rec, q)) for q in ("x", "v", "a", "f"))
+    cs = jv.ConfigurationSpace()
+
+    def np_fit():
+        return np.linalg.lstsq(np.hstack([a, v, x]), f, rcond=None)[0]
+
+    def rank_cond(r):
+        sol = jv.identify(r, cs, throw=False)
+        return sol.model.K, sol.stats["rank"], sol.stats["condition_number"]
+
+    def with_code(r):
+        sol = jv.identify(r, cs, throw=False)
+        return sol.model.K, sol.result, sol.stats["rank"], sol.stats["condition_number"]
+
+    jitted = {
+        "K": jax.jit(lambda r: jv.identify(r, cs, throw=False).model.K),
+        "K_rank_cond": jax.jit(rank_cond),
+        "K_code_rank_cond": jax.jit(with_code),
+        "full": jax.jit(lambda r: jv.identify(r, cs, throw=False)),
+    }
+    calls = {"numpy": np_fit}
+    for k, fn in jitted.items():
+        calls[k] = lambda fn=fn: jax.block_until_ready(fn(rec))
+    calls["identify"] = lambda: jax.block_until_ready(jv.identify(rec, cs))
+    for fn in calls.values():  # compile and warm up
+        fn()
+        fn()
+    best = dict.fromkeys(calls, np.inf)
+    order = list(calls)
+    rng = np.random.default_rng(0)
+    for _ in range(reps):
+        # A new order every round: a call right after numpy's (which evicts the caches)
+        # would otherwise always pay for it.
+        for k in rng.permutation(order):
+            fn = calls[k]
+            c0 = time.process_time()
+            fn()
+            best[k] = min(best[k], time.process_time() - c0)
+    return best
 
 
 def _jax_child(B: int, path: str) -> None:
@@ -88,31 +136,14 @@ def _jax_child(B: int, path: str) -> None:
     batched = jax.jit(
         jax.vmap(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False).model.K)
     )
-    single = jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False).model.K)
-
-    def diagnosed(r):  # K with the result code, rank and condition number (kept, not DCE'd)
-        sol = jv.identify(r, jv.ConfigurationSpace(), throw=False)
-        return sol.model.K, sol.result, sol.stats["rank"], sol.stats["condition_number"]
-
     t_batch = _time(batched, recs)
     err = _rel(np.asarray(batched(recs)), np.asarray(model.K))
     one = jax.tree.map(lambda x: x[0], recs)
-    t_one = _time(single, one, repeat=20)
-    t_diag = _time(jax.jit(diagnosed), one, repeat=20)
-    t_full = _time(
-        jax.jit(lambda r: jv.identify(r, jv.ConfigurationSpace(), throw=False)), one, repeat=20
-    )
-    print(
-        json.dumps(
-            {
-                "batch": t_batch,
-                "latency": t_one,
-                "latency_diagnosed": t_diag,
-                "latency_full": t_full,
-                "error": err,
-            }
-        )
-    )
+    lat = _interleaved_latency(one, reps=LATENCY_REPS)
+    print(json.dumps({"batch": t_batch, "error": err, "latency": lat}))
+
+
+LATENCY_REPS = 300
 
 
 def _run(code_or_args, env_extra, *argv):
@@ -125,22 +156,32 @@ def _run(code_or_args, env_extra, *argv):
         capture_output=True,
         text=True,
         check=True,
+        preexec_fn=_one_cpu,
     )
     return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 ONE_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 # XLA on one thread too: on this shared 2-core machine XLA's thread pool otherwise
-# stalls behind other processes, and one thread is the like-for-like comparison.
-XLA_ONE_THREAD = {
-    "XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
-    **ONE_THREAD,
-}
+# stalls behind other processes, and one thread is the like-for-like comparison. XLA has
+# no flag for its intra-op pool: the old `intra_op_parallelism_threads=1` (a TensorFlow
+# session option) lacked its `--`, and XLA skips such a token silently (alone it is read as
+# a flag file name; with `--` jaxlib 0.10 aborts on an unknown flag). The pool is sized
+# from the CPUs the process may run on, so each child is pinned to one CPU (`_one_cpu`)
+# and Eigen's own threading is off.
+XLA_ONE_THREAD = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", **ONE_THREAD}
+
+
+def _one_cpu():
+    # In the child before exec: one schedulable CPU (the last allowed), for both sides.
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
 
 
 def main(quick: bool = False) -> str:
     sizes = (10, 100) if quick else (100, 1000)
     rows, latency = [], None
+    load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     with tempfile.TemporaryDirectory() as d:
         for B in sizes:
             data, out = os.path.join(d, f"recs{B}.npz"), os.path.join(d, f"K{B}.npy")
@@ -149,22 +190,17 @@ def main(quick: bool = False) -> str:
             K0 = np.load(data)["K"]
             rows.append((B, jx["batch"], npr["batch"], jx["error"], _rel(np.load(out), K0)))
             if latency is None:
-                latency = (
-                    jx["latency"],
-                    npr["latency"],
-                    jx["latency_diagnosed"],
-                    jx["latency_full"],
-                )
+                latency = jx["latency"]
+    load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     out = [
         "## Batched transient identification (configuration space)",
         "",
         f"Spring-mass chain (n = 8), {M_SAMPLES} samples per record, Z is {M_SAMPLES} x 24. "
-        "jaxvib: `jit(vmap(identify))` (one Householder QR of the raw [Z U], the singular "
-        "values of the column-scaled triangle for rank and condition number, a triangular "
-        "solve; the SVD solve only when rank deficient). numpy: a Python loop of "
-        "`numpy.linalg.lstsq` (LAPACK gelsd). Both in subprocesses on one thread (XLA "
-        "intra-op and BLAS); best of 3 after warm-up, same records; single-record latency "
-        "best of 20 calls each.",
+        "jaxvib: `jit(vmap(identify))` (one Householder QR of the column-scaled [Z U], the "
+        "SVD of its 24 x 24 triangle for the solve, rank and condition number). numpy: a "
+        "Python loop of `numpy.linalg.lstsq` (LAPACK gelsd). Both in subprocesses pinned to "
+        "one CPU (XLA's intra-op pool is sized from it; Eigen and BLAS single-threaded); "
+        "CPU time, best of 3 after warm-up, same records.",
         "",
         "| records B | jaxvib (s) | numpy loop (s) | numpy / jaxvib | max rel. error K: jaxvib "
         "| numpy |",
@@ -172,16 +208,28 @@ def main(quick: bool = False) -> str:
     ]
     for B, tj, tn, ej, en in rows:
         out.append(f"| {B} | {tj:.3f} | {tn:.3f} | {tn / tj:.2f} | {ej:.1e} | {en:.1e} |")
-    tj, tn, td, tf = latency
+    tn = latency["numpy"]
+    names = {
+        "K": "jaxvib, jitted, K only",
+        "K_rank_cond": "jaxvib, jitted, K + rank + condition number",
+        "K_code_rank_cond": "jaxvib, jitted, K + result code + rank + condition number",
+        "full": "jaxvib, jitted, the whole `Identification`",
+        "identify": "`identify(record, ConfigurationSpace())` (not jitted by the caller)",
+    }
     out += [
         "",
-        f"Single-record latency (best of 20, after compilation): jaxvib (jitted, K only) "
-        f"{tj * 1e3:.2f} ms, numpy lstsq {tn * 1e3:.2f} ms (numpy / jaxvib = {tn / tj:.2f}); "
-        f"jaxvib returning K with the result code, rank and condition number "
-        f"{td * 1e3:.2f} ms ({tn / td:.2f}); the whole `Identification` (noise-floor, "
-        f"whiteness and identifiability checks, standard errors) {tf * 1e3:.2f} ms "
-        f"({tn / tf:.2f}).",
+        f"Single-record latency: CPU time of one warm call, minimum over {LATENCY_REPS} "
+        "rounds in which the variants alternate in one process in a random order (same load "
+        "for all), one "
+        f"CPU; load average (1 min) {load0:.1f} at the start, {load1:.1f} at the end, on "
+        f"{os.cpu_count()} logical cores.",
+        "",
+        "| variant | CPU time (ms) | numpy / variant |",
+        "|---|---:|---:|",
+        f"| numpy `lstsq` (`hstack` + gelsd) | {tn * 1e3:.3f} | 1.00 |",
     ]
+    for k, label in names.items():
+        out.append(f"| {label} | {latency[k] * 1e3:.3f} | {tn / latency[k]:.2f} |")
     return "\n".join(out)
 
 

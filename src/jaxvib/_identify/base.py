@@ -142,10 +142,11 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
         # name the record and field. Inside the fit they are a result code instead.
         check_values(data, identifier.stacks_records)
         identifier.check_data(data)
-    sol = eqx.filter_jit(_fit)(data, identifier)
+    sol = _fit_jit(data, identifier)
     if throw:
         if concrete(sol.result):
-            if not bool(np.all(np.asarray(sol.result == RESULTS.successful))):
+            # The code compared on the host: no eager device operation per call.
+            if not bool(np.all(np.asarray(sol.result._value) == RESULTS.successful._value)):
                 raise IdentificationError(identifier.explain(data, sol))
         else:
             sol = error_if_failed(sol, sol.result)
@@ -156,6 +157,10 @@ def _fit(data, identifier):
     sol = identifier.fit(data)
     ok = values_ok(data, identifier.stacks_records) & identifier.settings_ok()
     return eqx.tree_at(lambda s: s.result, sol, RESULTS.where(ok, sol.result, RESULTS.invalid_data))
+
+
+# One jit wrapper for every call (built per call it was part of each call's overhead).
+_fit_jit = eqx.filter_jit(_fit)
 
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):
