@@ -592,9 +592,8 @@ class OutputError(AbstractIdentifier):
             return jnp.sqrt(jnp.sum(E**2, axis=0) / n_used)
 
         z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
-        lin_final = None
         if self.solver is None:
-            zfinal, sig, steps, result, lin_final, jacobians, lin_start = self._default_passes(
+            zfinal, sig, steps, result, lin_final, jacobians, n_start = self._default_passes(
                 prob, d, z0, sig_signal, n_used
             )
         else:
@@ -602,7 +601,9 @@ class OutputError(AbstractIdentifier):
                 scaled, z0, sig_signal, channel_rms, to_params
             )
             jacobians = steps + 1  # optimistix: one per step, + the Fisher information
-            lin_start = None
+            lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
+            lin_start = jax.lax.stop_gradient(prob.linearise(jax.lax.stop_gradient(z0)))
+            n_start = jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2])
         params = to_params(zfinal)
         theta = params[:P]
         E_final = prob.errors_params(params)  # one simulation for the statistics below
@@ -619,8 +620,6 @@ class OutputError(AbstractIdentifier):
         )
         # The uncertainty is not differentiated (grad flows through the estimate only):
         # its delta-method Jacobians would need second derivatives of eigenvectors.
-        if lin_final is None:
-            lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
         lin_final = jax.lax.stop_gradient(lin_final)
         ns = jax.lax.stop_gradient(noise_std)
         # lin_final is in the solver's coordinates z; the map z -> params is elementwise
@@ -634,11 +633,8 @@ class OutputError(AbstractIdentifier):
         w = _linalg.eigh(Fs)[0]
         cond = w[-1] / jnp.maximum(w[0], jnp.finfo(w.dtype).tiny)
         rank = jnp.sum(w > 1e-14 * w[-1])
-        if lin_start is None:
-            lin_start = prob.linearise(jax.lax.stop_gradient(z0))
-        lin_start = jax.lax.stop_gradient(lin_start)
         # Rank at the start (column-scaled: the coordinates' diagonal Jacobian drops out).
-        _, start_rank = _rank(jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2]))
+        _, start_rank = _rank(jax.lax.stop_gradient(n_start))
         # Rank is judged at a converged estimate only: after a failed fit the sensitivities
         # at wherever the iteration stopped say nothing about the data. A rank lost on the
         # way (full at the start, deficient at the end) is the fit's fault too: it ended
@@ -693,12 +689,21 @@ class OutputError(AbstractIdentifier):
         """Gauss-Newton (Levenberg-Marquardt damped when a step fails to lower the cost)
         on per-channel normal equations: one Jacobian per accepted step, none for the
         re-weighting or the final Fisher information (the last linearisation is reused)."""
-        lin0 = jax.lax.stop_gradient(prob.linearise(z0))
+        # The start's linearisation is the first pass's first iteration (one traced
+        # `linearise`); its Gram matrix at the signal-RMS weights gives the start's rank.
+        lin0 = jax.tree_util.tree_map(
+            lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(prob.linearise, z0)
+        )
+        Q = z0.shape[0]
+        w_start = 1 / sig_signal**2
+        n0 = jnp.zeros((Q, Q), z0.dtype)
         y2 = sum(jnp.sum(yk**2, axis=0) for yk in d.Y)
         if self.noise is not None:
             sig = jnp.broadcast_to(jnp.asarray(self.noise, dtype=jnp.float64), sig_signal.shape)
             w = 1 / sig**2
-            z, (_, lin, steps, nlin, ok) = _solve_pass(prob, z0, lin0, w, 0.5 * jnp.dot(w, y2))
+            z, (_, lin, steps, nlin, ok, n_start) = _solve_pass(
+                prob, z0, lin0, jnp.array(False), w, 0.5 * jnp.dot(w, y2), w_start, n0
+            )
         else:
             # The two passes (signal-RMS weights, then residual-RMS weights) are one traced
             # `_solve_pass` in a scan over the passes, the weights its data: half the
@@ -707,21 +712,36 @@ class OutputError(AbstractIdentifier):
             # re-weighted step (no new Jacobian), and where the weights are unchanged it
             # stops at once.
             def one_pass(carry, _):
-                z, lin, sig, steps, nlin, ok, _root = carry
+                z, lin, started, sig, steps, nlin, ok, _root, n_start = carry
                 w = 1 / sig**2
-                root, (z, lin, s, nl, okp) = _solve_pass(prob, z, lin, w, 0.5 * jnp.dot(w, y2))
+                root, (z, lin, s, nl, okp, n_start) = _solve_pass(
+                    prob, z, lin, started, w, 0.5 * jnp.dot(w, y2), w_start, n_start
+                )
                 # The next pass's weights (after the last pass: unused, one simulation).
                 rms = jnp.sqrt(jnp.sum(prob.errors(root) ** 2, axis=0) / n_used)
                 new, need = _reweight(rms, sig_signal)
                 new = jnp.where(need, new, sig_signal)
-                return (z, lin, new, steps + s, nlin + nl, ok & okp, root), sig
+                carry = (
+                    z,
+                    lin,
+                    jnp.array(True),
+                    new,
+                    steps + s,
+                    nlin + nl,
+                    ok & okp,
+                    root,
+                    n_start,
+                )
+                return carry, sig
 
             zero = jnp.zeros((), jnp.int32)
-            init = (z0, lin0, sig_signal, zero, zero, jnp.array(True), z0)
-            (_, lin, _, steps, nlin, ok, z), sigs = jax.lax.scan(one_pass, init, length=2)
+            init = (z0, lin0, jnp.array(False), sig_signal, zero, zero, jnp.array(True), z0, n0)
+            (_, lin, _, _, steps, nlin, ok, z, n_start), sigs = jax.lax.scan(
+                one_pass, init, length=2
+            )
             sig = sigs[1]
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
-        return z, sig, steps, result, lin, 1 + nlin, lin0  # + the start's linearisation
+        return z, sig, steps, result, lin, 1 + nlin, n_start  # + the start's linearisation
 
     def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, to_params):
         """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
@@ -1090,7 +1110,8 @@ def _steps(N, g):
 
 
 def _gauss_newton(inputs):
-    """One pass at fixed channel weights w from z0 (linearised there as lin0).
+    """One pass at fixed channel weights w from z0 (linearised there as lin0 when
+    `started`; else the pass's first iteration linearises at z0).
 
     Each iteration, from one linearisation, tries the Gauss-Newton step, fractions of it
     (a line search) and Levenberg-Marquardt steps of increasing damping, and takes the one
@@ -1099,8 +1120,14 @@ def _gauss_newton(inputs):
     flat directions) costs little, and the cost never increases (no divergence). The pass
     fails when no candidate lowers the cost before the convergence tests pass, or after
     `max_steps`. Returns (estimate, (last linearised z, its linearisation, steps,
-    linearisations, converged)); the estimate is that z plus its final Gauss-Newton step."""
-    prob, z0, lin0, w, signal = inputs
+    linearisations, converged, the Gram matrix at the start weighted by w_start); the
+    estimate is that z plus its final Gauss-Newton step.
+
+    `prob.linearise` is traced once, in the loop (the start's linearisation is the first
+    iteration's, when not `started`): a second traced copy for the start made the fit's
+    program about 16 % larger (4902 against 4122 StableHLO lines, x, v, a of a 3-DOF
+    chain), all of it compile time."""
+    prob, z0, lin0, started0, w, signal, w_start, n_start0 = inputs
     total = sum(jnp.sum(mk) for mk in prob.d.mask)
     Q = z0.shape[0]
     dof = jnp.maximum(total - Q, 1.0)
@@ -1121,42 +1148,47 @@ def _gauss_newton(inputs):
         return small | fisher | exact, dgn, cands, cost
 
     def cond(state):
-        z, lin, steps, nlin, done, ok = state
-        return ~done & (steps < prob.max_steps)
+        z, lin, started, steps, nlin, done, ok, n_start = state
+        return ~done & ((steps < prob.max_steps) | ~started)
 
     def body(state):
-        z, lin, steps, nlin, done, ok = state
+        # Not `started`: lin is a placeholder; this iteration only linearises at z.
+        z, lin, started, steps, nlin, done, ok, n_start = state
         conv, _, cands, cost = check(z, lin)
+        conv = started & conv
         trial = jax.vmap(cost_at)(z[None, :] + cands)
         trial = jnp.where(jnp.isfinite(trial), trial, jnp.inf)
         best = jnp.argmin(trial)
-        accept = ~conv & (trial[best] < cost)
+        accept = started & ~conv & (trial[best] < cost)
         znew = jnp.where(accept, z + cands[best], z)
-        lin = jax.lax.cond(accept, lambda zz: prob.linearise(zz), lambda _: lin, znew)
+        lin = jax.lax.cond(accept | ~started, lambda zz: prob.linearise(zz), lambda _: lin, znew)
+        n_start = jnp.where(started, n_start, jnp.einsum("c,cqs->qs", w_start, lin[2]))
         return (
             znew,
             lin,
-            steps + jnp.where(conv, 0, 1),
+            jnp.array(True),
+            steps + jnp.where(started & ~conv, 1, 0),
             nlin + accept.astype(jnp.int32),
-            conv | ~accept,
+            started & (conv | ~accept),
             conv,
+            n_start,
         )
 
     zero = jnp.zeros((), jnp.int32)
-    state = (z0, lin0, zero, zero, jnp.array(False), jnp.array(False))
-    z, lin, steps, nlin, done, ok = jax.lax.while_loop(cond, body, state)
+    state = (z0, lin0, started0, zero, zero, jnp.array(False), jnp.array(False), n_start0)
+    z, lin, _, steps, nlin, done, ok, n_start = jax.lax.while_loop(cond, body, state)
     # max_steps reached: converged only if the last linearisation passes the test.
     conv, dgn, _, _ = check(z, lin)
     ok = ok | (~done & conv)
     # The converged state's own Gauss-Newton step (negligible by the tests) is taken.
     root = z + jnp.where(ok, dgn, 0.0)
-    return root, (z, lin, steps, nlin, ok)
+    return root, (z, lin, steps, nlin, ok, n_start)
 
 
 def _stationarity(root, _, inputs):
     # The fixed point's condition (gradient of the weighted cost), for the implicit
     # function theorem: the estimate is differentiated through it, not through the steps.
-    prob, _z0, _lin0, w, _signal = inputs
+    prob, w = inputs[0], inputs[4]
     if prob.sim is not None:
         # Diffrax: the gradient J^T W e by forward mode (diffrax.ForwardMode), so that the
         # implicit function theorem's Jacobian-vector products of it are forward over
@@ -1168,13 +1200,13 @@ def _stationarity(root, _, inputs):
     return jax.grad(lambda z: 0.5 * jnp.dot(w, jnp.sum(prob.errors(z) ** 2, axis=0)))(root)
 
 
-def _solve_pass(prob, z0, lin0, w, signal):
+def _solve_pass(prob, z0, lin0, started, w, signal, w_start, n_start):
     """`_gauss_newton`, differentiable in the data and weights by the implicit function
     theorem (as optimistix's own solvers)."""
     z, aux = optx.internal.implicit_jvp(
         _gauss_newton,
         _stationarity,
-        (prob, z0, lin0, w, signal),
+        (prob, z0, lin0, started, w, signal, w_start, n_start),
         frozenset(),
         lx.AutoLinearSolver(well_posed=None),
     )
