@@ -160,6 +160,82 @@ def modal_fields(derived, theta, covariance) -> dict:
     )
 
 
+def least_squares_fields(matrices, state_matrix, theta, covariance) -> dict:
+    r"""`modal_fields` of a least-squares estimate, in closed form (no `jax.jacfwd`).
+
+    `matrices(theta) -> dict` must be linear in `theta` (the identified matrices, as
+    `to_matrices` of the least-squares identifiers); `state_matrix(theta)` is the state
+    matrix A of Eqs. (10)-(12) of the model at `theta`. The eigenvalue derivatives are the
+    nondegenerate perturbation formula $d\lambda_k = w_k^H\,dA\,v_k$ ($w_k^H$ the rows of
+    $V^{-1}$, so $w_k^H v_k = 1$): one pullback of A per real and imaginary part of each
+    $w_k v_k^T$ (2 x 2n reverse passes through A, instead of one forward pass per
+    parameter and the eigenvalue problem differentiated), then the frequencies
+    $|\lambda|$ and damping ratios $-\mathrm{Re}\,\lambda/|\lambda|$ by the chain rule. The
+    matrices' standard errors come from the diagonal of the covariance where each entry is
+    one parameter times a constant (every least-squares identifier here), else from the
+    full product. The values agree with `modal_fields` to rounding."""
+    theta = jax.lax.stop_gradient(theta)
+    covariance = jax.lax.stop_gradient(covariance)
+    std = jnp.sqrt(jnp.clip(jnp.diag(covariance), 0.0))
+    mats = matrices(theta)
+    mat_std = _selection_std(matrices, theta, covariance, std)
+    A, pullback = jax.vjp(state_matrix, theta)
+    lam, V = _linalg.eig(A)
+    # The order of `StructuralModel.eigenvalues()` (`_model._sort_eigenvalues`): ascending
+    # |imag|, conjugates adjacent (negative imaginary part first), then by real part.
+    order = jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
+    lam, V = lam[order], V[:, order]
+    Wh = _linalg.solve(V, jnp.eye(V.shape[0], dtype=V.dtype))
+    E = Wh[:, :, None] * V.T[:, None, :]  # E[k, i, j] = (w_k^H)_i (v_k)_j
+    Jr = jax.vmap(pullback)(E.real.astype(A.dtype))[0]
+    Ji = jax.vmap(pullback)(E.imag.astype(A.dtype))[0]
+    up, Jr_up, Ji_up = lam[1::2], Jr[1::2], Ji[1::2]
+    w = jnp.abs(up)
+    z = -up.real / w
+    Jw = (up.real[:, None] * Jr_up + up.imag[:, None] * Ji_up) / w[:, None]
+    Jz = -Jr_up / w[:, None] + (up.real / w**2)[:, None] * Jw
+    J = jnp.concatenate([Jr, Ji, Jw, Jz])
+    var = jnp.sum((J @ covariance) * J, axis=1)
+    s = jnp.sqrt(jnp.clip(var, 0.0))
+    k, h = lam.shape[0], up.shape[0]
+    return dict(
+        matrices=mats,
+        matrix_std=mat_std,
+        eigenvalues=lam,
+        eigenvalue_std=s[:k] + 1j * s[k : 2 * k],
+        frequencies=w,
+        frequency_std=s[2 * k : 2 * k + h],
+        damping_ratios=z,
+        damping_std=s[2 * k + h :],
+    )
+
+
+def _selection_std(matrices, theta, covariance, std):
+    """Standard errors of the entries of the linear `matrices(theta)`: where every entry is
+    one parameter times a constant (its Jacobian, concrete at trace time, has at most one
+    nonzero per row) a gather of `std`, else the first-order product."""
+    with jax.ensure_compile_time_eval():
+        jac = jax.jacfwd(matrices)(jnp.zeros(theta.shape, theta.dtype))
+    leaves, treedef = jax.tree_util.tree_flatten(jac)
+    out = []
+    for J in leaves:
+        if isinstance(J, jax.core.Tracer):
+            J2 = J.reshape(-1, theta.shape[0])
+            var = jnp.einsum("ip,pq,iq->i", J2, covariance, J2)
+            out.append(jnp.sqrt(jnp.clip(var, 0.0)).reshape(J.shape[:-1]))
+            continue
+        J2 = np.asarray(J).reshape(-1, theta.shape[0])
+        nz = np.count_nonzero(J2, axis=1)
+        if np.all(nz <= 1):
+            idx = np.argmax(J2 != 0, axis=1)
+            coef = np.abs(J2[np.arange(J2.shape[0]), idx])
+            out.append((coef * std[idx]).reshape(J.shape[:-1]))
+        else:
+            var = jnp.einsum("ip,pq,iq->i", J2, covariance, J2)
+            out.append(jnp.sqrt(jnp.clip(var, 0.0)).reshape(J.shape[:-1]))
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
 def state_names(n: int, records: int) -> tuple[str, ...]:
     out = []
     for k in range(records):

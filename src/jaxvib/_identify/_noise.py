@@ -404,10 +404,11 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
 
 def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
     """The [`jaxvib.Uncertainty`][] of a least-squares estimate P (parameters: the entries of
-    P, columns stacked): standard errors of the matrices (`to_matrices(P)`) and, by
-    first-order propagation with `jax.jacfwd`, of the eigenvalues, modal frequencies and
-    damping ratios of `to_model(P)`."""
-    from .._uncertainty import Uncertainty, modal_fields
+    P, columns stacked): standard errors of the matrices (`to_matrices(P)`, linear in P)
+    and, by first-order propagation in closed form (`least_squares_fields`: eigenvalue
+    derivatives from the eigenvectors of the state matrix), of the eigenvalues, modal
+    frequencies and damping ratios of `to_model(P)`."""
+    from .._uncertainty import Uncertainty, least_squares_fields
 
     shape = P.shape
     # Standard errors are reported, not differentiated (second derivatives of eigenvalues
@@ -418,19 +419,18 @@ def uncertainty(names, P, cov, biased, to_model, to_matrices, noise_std):
     def unvec(t):
         return t.reshape(shape[1], shape[0]).T
 
-    def derived(th):
-        lam = to_model(unvec(th)).eigenvalues()
-        up = lam[1::2]  # conjugates adjacent, negative imaginary part first
-        w = jnp.abs(up)
-        return to_matrices(unvec(th)), lam, w, -up.real / w
-
     return Uncertainty(
         names=tuple(names),
         theta=theta,
         fisher=None,
         covariance=cov,
         std=jnp.sqrt(jnp.clip(jnp.diag(cov), 0.0)),
-        **modal_fields(derived, theta, cov),
+        **least_squares_fields(
+            lambda th: to_matrices(unvec(th)),
+            lambda th: to_model(unvec(th)).state_space()[0],
+            theta,
+            cov,
+        ),
         noise_std=noise_std,
         biased=biased,
     )

@@ -1,8 +1,10 @@
 import abc
+import functools
 import inspect
 from typing import TYPE_CHECKING, ClassVar
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
@@ -145,8 +147,11 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
     sol = _fit_jit(data, identifier)
     if throw:
         if concrete(sol.result):
-            # The code compared on the host: no eager device operation per call.
-            if not bool(np.all(np.asarray(sol.result._value) == RESULTS.successful._value)):
+            # The code compared on the host: no eager device operation per call. Waiting
+            # for it with `block_until_ready` first: reading an array that is still being
+            # computed (`np.asarray`) waits by spinning, which cost up to 0.5 ms of CPU.
+            code = np.asarray(jax.block_until_ready(sol.result._value))
+            if not bool(np.all(code == RESULTS.successful._value)):
                 raise IdentificationError(identifier.explain(data, sol))
         else:
             sol = error_if_failed(sol, sol.result)
@@ -159,8 +164,51 @@ def _fit(data, identifier):
     return eqx.tree_at(lambda s: s.result, sol, RESULTS.where(ok, sol.result, RESULTS.invalid_data))
 
 
-# One jit wrapper for every call (built per call it was part of each call's overhead).
-_fit_jit = eqx.filter_jit(_fit)
+class _NotArrays(Exception):
+    """A fit returned leaves that are not arrays (then `eqx.filter_jit` carries them)."""
+
+
+@functools.lru_cache(maxsize=64)
+def _compiled(treedef, static):
+    """`jax.jit` of `_fit` for one structure of `(data, identifier)`: `static` holds the
+    non-array leaves (`_DYNAMIC` where a leaf is an array), as `eqx.filter_jit` would treat them."""
+
+    def run(dynamic):
+        it = iter(dynamic)
+        leaves = [next(it) if s is _DYNAMIC else s for s in static]
+        out = _fit(*jax.tree_util.tree_unflatten(treedef, leaves))
+        if not all(eqx.is_array(x) for x in jax.tree_util.tree_leaves(out)):
+            raise _NotArrays
+        return out
+
+    return jax.jit(run)
+
+
+_DYNAMIC = object()
+_filter_fit = eqx.filter_jit(_fit)
+
+
+def _fit_jit(data, identifier):
+    """`eqx.filter_jit(_fit)(data, identifier)` with less work per call: one flatten of the
+    arguments and a cached `jax.jit` (`eqx.filter_jit` partitions and recombines the
+    arguments and the result on every call, a tenth of a millisecond on this path)."""
+    leaves, treedef = jax.tree_util.tree_flatten((data, identifier))
+    static = tuple(_DYNAMIC if eqx.is_array(x) else x for x in leaves)
+    try:
+        if (treedef, static) in _FILTERED:
+            return _filter_fit(data, identifier)
+        fn = _compiled(treedef, static)
+    except TypeError:  # an unhashable non-array leaf: as before
+        return _filter_fit(data, identifier)
+    try:
+        return fn([x for x in leaves if eqx.is_array(x)])
+    except _NotArrays:
+        _FILTERED.add((treedef, static))
+        return _filter_fit(data, identifier)
+
+
+# Structures whose fit returns non-array leaves (traced once, then `eqx.filter_jit`).
+_FILTERED: set = set()
 
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):
