@@ -499,18 +499,26 @@ def _reseed_pass(tau, X, w, sol, scale, xnorm, max_steps):
     ys = jnp.concatenate([cand_a, cand_w], axis=1) / scale
     # The unresolved mode split from itself is no new start.
     itself = jnp.concatenate([jnp.arange(k), jnp.arange(k)]) == u
-    costs = _candidate_costs(tau, X, sw, a, wv, ja, jw, u)
-    best = ys[jnp.argmin(jnp.where(itself, jnp.inf, costs))]
-    y, n, converged, pt = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
+    costs = jnp.where(itself, jnp.inf, _candidate_costs(tau, X, sw, a, wv, ja, jw, u))
+    best = ys[jnp.argmin(costs)]
+    resid = st["residual_norm"]
+    # Refitted only when the candidate, before any refinement (its amplitudes refitted
+    # only), already explains the data better than the fit, or the fit did not converge:
+    # on the 1 % and 5 % records of bench_modal.py every refit that was kept started so,
+    # and the pass after a kept one (the spare mode back on noise) almost never does. A
+    # refit that is not promising gets no steps (not computed and discarded).
+    ok = (sol.result == RESULTS.successful) | (sol.result == RESULTS.spurious_modes)
+    promising = ~ok | (jnp.min(costs) < resid**2 * xnorm**2)
+    steps_left = jnp.where(promising, max_steps, 0)
+    y, n, converged, pt = _gauss_newton(tau, X, sw, best, scale, True, xnorm, steps_left)
     # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would take
     # from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off or noise is
     # no new mode. A fit already at round-off (relative residual 1e-10) has nothing left
     # to find.
     m, p = X.shape
     dof = jnp.maximum(m * p - 2 * k - 2 * k * p, 1)
-    resid = st["residual_norm"]
     noise = jnp.maximum((2 + 2 * p) * resid**2 / dof, _RESEED_FLOOR)
-    take = jnp.isfinite(pt.cost) & (resid**2 - pt.cost > noise)
+    take = promising & jnp.isfinite(pt.cost) & (resid**2 - pt.cost > noise)
     steps = st["iterations"] + n
     new = _assess(tau, X, w, y, pt, scale, True, xnorm, steps, converged)
     out = jax.tree.map(lambda n, o: jnp.where(take, n, o), new, sol)
