@@ -242,6 +242,13 @@ def test_noise_free_records_skip_the_long_horizon():
     eigs = jax.vmap(lambda mdl: mdl.eigenvalues())(both.model)
     np.testing.assert_allclose(eigs[0], one[1].model.eigenvalues(), rtol=1e-10)
     np.testing.assert_allclose(eigs[1], one[0].model.eigenvalues(), rtol=1e-10)
+    # The default horizon (7) given explicitly: the same paths and estimates (the
+    # noise-free test still at the least horizon, 6, not at the given one).
+    given = jax.jit(lambda r: jv.identify(r, jv.Subspace(physical=False, horizon=7), throw=False))
+    for rec, ref in zip((exact, noisy), one, strict=True):
+        sol = given(rec)
+        np.testing.assert_array_equal(sol.stats["singular_values"], ref.stats["singular_values"])
+        np.testing.assert_array_equal(sol.model.eigenvalues(), ref.model.eigenvalues())
 
 
 def _discrete_record(eigs, m=300, seed=0):
@@ -321,3 +328,35 @@ def test_noise_free_record_with_a_quiet_start():
     sol = jv.identify(rec, jv.Subspace())
     assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS
     assert max(state_space_errors(sol.model, model).values()) <= EIGHT_DIGITS
+
+
+def test_pole_step_converges_quadratically_and_noise_free_fits_use_it():
+    # One Gauss-Newton step of the poles on exact data takes a 1e-7 relative error to
+    # rounding (a wrong Jacobian would give a linear rate at best), with and without
+    # feedthrough; a step larger than _POLE_STEP is refused. A noise-free identification
+    # returns its realisation in the refined real modal form (A block diagonal).
+    from jaxvib._identify import subspace as S
+
+    pairs = np.array([0.9 * np.exp(0.3j), 0.7 * np.exp(1.1j), 0.95 * np.exp(2.0j)])
+    A, C, u, y, theta = _discrete_record(pairs, m=400)
+    rng = np.random.default_rng(0)
+    start = pairs * (1 + 1e-7 * (rng.normal(size=3) + 1j * rng.normal(size=3)))
+    step = jax.jit(S._pole_step, static_argnums=(3,))
+    new, ok = step(jnp.asarray(start), u, y, True)
+    assert bool(ok)
+    assert np.max(np.abs(np.asarray(new) - pairs) / np.abs(pairs)) < 1e-13
+    no_d = y - u @ theta[-6:].reshape(2, 3)  # the same response without feedthrough
+    new, ok = step(jnp.asarray(start), u, no_d, False)
+    assert bool(ok) and np.max(np.abs(np.asarray(new) - pairs) / np.abs(pairs)) < 1e-13
+    far = pairs * (1 + 1e-2j)
+    new, ok = step(jnp.asarray(far), u, y, True)
+    assert not bool(ok) and np.all(np.asarray(new) == far)
+
+    model = CHAINS["non_proportional"]()
+    sol = jv.identify(random_force_record(model), jv.Subspace())
+    Ad = np.asarray(sol.stats["A"])
+    off = Ad.copy()
+    for j in range(8):
+        off[2 * j : 2 * j + 2, 2 * j : 2 * j + 2] = 0.0
+    assert np.all(off == 0.0) and np.allclose(Ad[0::2, 0::2], Ad[1::2, 1::2], rtol=0)
+    assert eig_err(sol.model.eigenvalues(), model.eigenvalues()) <= EIGHT_DIGITS

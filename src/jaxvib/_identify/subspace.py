@@ -40,12 +40,21 @@ def _sort_order(lam):
     return jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
 
 
+def _discrete_to_continuous(mu, dt):
+    """lambda = log(mu) / dt (principal branch) with the real part from
+    0.5 log1p(|mu|^2 - 1), |mu|^2 - 1 = (Re mu - 1)(Re mu + 1) + Im(mu)^2: accurate to
+    rounding for |mu| near 1 (lightly damped, finely sampled modes), where log|mu| of a
+    rounded |mu| loses digits of the decay rate."""
+    a, b = mu.real, mu.imag
+    return (0.5 * jnp.log1p((a - 1) * (a + 1) + b * b) + 1j * jnp.arctan2(b, a)) / dt
+
+
 def _modal(A, B, C, dt):
     """Eigen-decomposition of the discrete realisation: continuous eigenvalues (ZOH:
     lambda = log(mu) / dt, principal branch), output and continuous input matrices in
     modal coordinates, all sorted as `AbstractModel.eigenvalues()`."""
     mu, V = _linalg.eig_distinct(A)
-    lam = jnp.log(mu) / dt
+    lam = _discrete_to_continuous(mu, dt)
     order = _sort_order(lam)
     mu, lam, V = mu[order], lam[order], V[:, order]
     Cm = C.astype(V.dtype) @ V
@@ -94,6 +103,13 @@ class RealisationModel(AbstractModel):
         lam, V, _, Bcm = self.continuous()
         Ac = _linalg.solve(V.T, (V * lam[None, :]).T).T
         return Ac.real, (V @ Bcm).real
+
+    @eqx.filter_jit
+    def eigenvalues(self) -> Complex[Array, " N"]:
+        """Continuous eigenvalues log(mu) / dt of the discrete ones mu (sorted as
+        `AbstractModel.eigenvalues()`), straight from the eigen-decomposition of A (not
+        through `state_space()`, whose A_c would be decomposed a second time)."""
+        return _sort_eigenvalues(self.continuous()[0])
 
     @eqx.filter_jit
     def natural_frequencies(self) -> Float[Array, " n"]:
@@ -148,6 +164,13 @@ _EXACT_GAP = 1e-6
 # identification, load 17 on 2 cores).
 WINDOW_COLUMNS_PER_ROW = 4
 _WINDOW_GAP = 1e-10
+# Noise-free records: the Gauss-Newton step of the poles (`_refined_realisation`) runs on
+# the first STEP_WINDOWS x (the noise-free test's samples) of the record (or all of it).
+# On the 20 noise-free records of benchmarks/bench_subspace.py (1329 of 4800 samples),
+# median worst frequency / damping errors of the step's poles 2.1e-15 / 1.6e-15 on 800
+# samples, 1.7e-15 / 1.2e-15 on 1200 and 2400, 1.7e-15 / 1.1e-15 on all 4800 (the
+# benchmark's float64 reference frequencies differ from 40-digit ones by up to 1.8e-15).
+STEP_WINDOWS = 3
 
 
 def _po_moesp_gram(u, y, horizon: int, order: int):
@@ -236,7 +259,7 @@ def _exact_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
     del A, C, s
     A, C, s = _po_moesp(us, ys, exact_horizon, order)
     pad = horizon * ys.shape[1] - s.shape[0]
-    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
+    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0], jnp.asarray(True)
 
 
 def _window_path(us, ys, A, C, s, noisy, horizon: int, order: int):
@@ -244,7 +267,7 @@ def _window_path(us, ys, A, C, s, noisy, horizon: int, order: int):
     its singular values padded with zeros to the length of the Gram path's."""
     del us, noisy
     pad = horizon * ys.shape[1] - s.shape[0]
-    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0]
+    return A, C, jnp.pad(s, (0, pad)), s[order - 1] / s[0], jnp.asarray(True)
 
 
 def _whole_record(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
@@ -284,7 +307,7 @@ def _long_path(us, ys, A, C, s, horizon: int, order: int):
     """Noisy data: the Gram path at `horizon` on the whole record."""
     del A, C, s
     A, C, s = _po_moesp_gram(us, ys, horizon, order)
-    return A, C, s, s[order - 1] / s[0]
+    return A, C, s, s[order - 1] / s[0], jnp.asarray(False)
 
 
 def _window_samples(m: int, horizon: int, q: int) -> int:
@@ -299,7 +322,7 @@ def _gram_path(us, ys, A, C, s, horizon: int, exact_horizon: int, order: int):
     reused when the two are equal)."""
     if horizon != exact_horizon:
         A, C, s = _po_moesp_gram(us, ys, horizon, order)
-    return A, C, s, s[order - 1] / s[0]
+    return A, C, s, s[order - 1] / s[0], jnp.asarray(False)
 
 
 def _fast_length(n: int) -> int:
@@ -460,6 +483,121 @@ def _input_regression(A, C, u, y, feedthrough: bool):
 _MODAL_MAX_COND_V = 1e6
 _MODAL_MIN_EIG = 1e-14
 _REFINE_COND = 1e4
+
+
+def _first_order(mu, b):
+    """x_k = mu x_{k-1} + b_k (x_{-1} = 0) along axis 0 for each mode (last axis): an
+    associative scan of the pairs (mu, b_k), O(log m) vector steps."""
+    a = jnp.broadcast_to(mu, b.shape)
+
+    def combine(x, z):
+        return x[0] * z[0], z[0] * x[1] + z[1]
+
+    return jax.lax.associative_scan(combine, (a, b), axis=0)[1]
+
+
+# Noise-free records: the Gauss-Newton step of the poles (`_pole_step`) is taken when it
+# moves each discrete eigenvalue by less than _POLE_STEP x |mu - 1| (about that relative
+# change of the continuous eigenvalue; noise-free steps are about 1e-14 of it).
+_POLE_STEP = 1e-4
+
+
+def _pole_step(mu_h, u, y, feedthrough: bool):
+    r"""One Gauss-Newton (variable projection) step of the poles on the output residual
+    of the whole record. With the poles fixed, each output channel c is linear in its own
+    modal coefficients, $y_c = 2\,\mathrm{Re} \sum_{b,n} \phi^b_n(\mu_n)\, \alpha_{c,b,n}
+    + D_c u$ (`_modal_filter`: the modal responses to the initial state and to each
+    input), so the least-squares residual is a function of the poles alone, zero at the
+    exact poles on noise-free data. Kaufman's Jacobian: the derivatives of the modal
+    responses, $d\phi_k/d\mu = \mu\, d\phi_{k-1}/d\mu + \phi_{k-1}$ (`_first_order`),
+    times the coefficients, off the span of the regressor. Everything comes from the
+    Gram matrix of one m x (2N(1 + r) + r) real matrix (the responses and their
+    derivatives) and its product with the outputs. Returns the poles (the Im > 0 half)
+    after the step and whether it was taken (finite, below `_POLE_STEP`)."""
+    m, r = u.shape
+    Nh = mu_h.shape[0]
+    K = Nh * (1 + r)
+    phi = _modal_filter(mu_h, u)  # (m, 1 + r, Nh)
+    dphi = _first_order(mu_h, jnp.concatenate([jnp.zeros_like(phi[:1]), phi[:-1]]))
+    Ph, Dh = phi.reshape(m, K), dphi.reshape(m, K)
+    lin = [Ph.real, Ph.imag] + ([u] if feedthrough else [])
+    X = jnp.concatenate([*lin, Dh.real, Dh.imag], axis=1)
+    nr = 2 * K + (r if feedthrough else 0)
+    d = jnp.sqrt(jnp.sum(X**2, axis=0))
+    d = jnp.where(d > 0, d, 1.0)
+    Xs = X / d[None, :]
+    G, Xy = Xs.T @ Xs, Xs.T @ y
+    L = _linalg.cholesky(G[:nr, :nr])
+    Z = _linalg.solve_lower(L, G[:nr, nr:])
+    schur = G[nr:, nr:] - Z.T @ Z  # the derivatives' Gram matrix off the regressor's span
+    ths = _linalg.solve_upper_t(L, _linalg.solve_lower(L, Xy[:nr]))  # (nr, p), scaled
+    th = ths / d[:nr, None]
+    alpha = (th[:K] - 1j * th[K : 2 * K]) / 2  # y_c = 2 Re(Ph alpha_c) + D_c u
+    ar, ai = alpha.real[:, None, :], alpha.imag[:, None, :]
+    sel = jnp.tile(jnp.eye(Nh), (1 + r, 1))[:, :, None]  # row (b, n) -> mode n
+    # J_c = [Re Dh, Im Dh] E_c: columns d/dRe(mu_n), d/dIm(mu_n) of 2 Re(dphi_n alpha_c).
+    E = jnp.concatenate(
+        [
+            jnp.concatenate([2 * ar * sel, -2 * ai * sel], axis=1),
+            jnp.concatenate([-2 * ai * sel, -2 * ar * sel], axis=1),
+        ]
+    )  # (2K, N, p)
+    Es = d[nr:, None, None] * E
+    H = jnp.einsum("inc,ij,jkc->nk", Es, schur, Es)
+    # The gradient from the residual itself (not from the Gram matrix, whose rounding
+    # would swamp it), projected off the regressor's span to first order.
+    Xr = jnp.concatenate(lin, axis=1)
+    bres = Xs.T @ (y - Xr @ th)
+    g = jnp.einsum("inc,ic->n", Es, bres[nr:] - Z.T @ _linalg.solve_lower(L, bres[:nr]))
+    h = jnp.sqrt(jnp.diag(H))
+    h = jnp.where(h > 0, h, 1.0)
+    delta = _linalg.solve(H / h[:, None] / h[None, :], g / h) / h
+    step = delta[:Nh] + 1j * delta[Nh:]
+    ok = jnp.all(jnp.isfinite(step)) & jnp.all(jnp.abs(step) < _POLE_STEP * jnp.abs(mu_h - 1))
+    return mu_h + jnp.where(ok, step, 0.0), ok
+
+
+def _refined_realisation(A, C, u, y, feedthrough: bool):
+    """Noise-free records: the realisation of the first samples (A, C) with its poles
+    refined by `_pole_step` on the whole record, in real modal form (A block diagonal,
+    blocks [[Re mu, Im mu], [-Im mu, Re mu]], C in that basis, so that its
+    eigen-decomposition is exact to rounding). The shift invariance at the least horizon
+    leaves errors of several 1e-16 / (omega dt) relative in the frequencies (about 1e-14
+    for the benchmark chain's lowest mode, omega dt = 0.05); the step on the whole record
+    takes them to the rounding of the data. (A, C) unchanged for an odd order, real
+    eigenvalues or a step not taken."""
+    N = A.shape[0]
+    if N % 2:
+        return A, C
+    Nh = N // 2
+    mu, V = _linalg.eig_distinct(A)
+    half = jnp.argsort(-mu.imag)[:Nh]
+    mu_h, Vh = mu[half], V[:, half]
+    paired = jnp.min(mu_h.imag) > 1e-12 * jnp.max(jnp.abs(mu))
+    new, ok = _pole_step(mu_h, u, y, feedthrough)
+    T = jnp.stack([Vh.real, Vh.imag], axis=2).reshape(N, N)  # columns Re v_1, Im v_1, ...
+    a, b = new.real, new.imag
+    blocks = jnp.stack([jnp.stack([a, b], -1), jnp.stack([-b, a], -1)], -2)  # (Nh, 2, 2)
+    A_modal = jax.scipy.linalg.block_diag(*[blocks[j] for j in range(Nh)])
+    use = paired & ok
+    return jnp.where(use, A_modal, A), jnp.where(use, C @ T, C)
+
+
+def _plain_fit(A, C, u, y, feedthrough: bool):
+    """The realisation and its modal regression (`_modal_regression`)."""
+    return (A, C, *_modal_regression(A, C, u, y, feedthrough))
+
+
+def _noise_free_fit(A, C, u, y, samples: int, feedthrough: bool):
+    """`_plain_fit` of the realisation with its poles refined on the first `samples`
+    (`_refined_realisation`) when that lowers the relative output residual of the whole
+    record's modal regression, else of the realisation as it is (the refinement keeps the
+    output matrix of the first samples: on heavily damped modes, whose responses die out
+    within a few samples, the refined poles can fit it worse)."""
+    A2, C2 = _refined_realisation(A, C, u[:samples], y[:samples], feedthrough)
+    old, new = _plain_fit(A, C, u, y, feedthrough), _plain_fit(A2, C2, u, y, feedthrough)
+    better = new[-1] < old[-1]
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), new, old)
 
 
 def _modal_filter(mu, u):
@@ -683,6 +821,21 @@ class Subspace(AbstractIdentifier):
     the whole record at that horizon; else the Gram path at the long horizon (under
     `vmap` each record takes its own path; a costlier path runs only when some record
     needs it).
+
+    **Noise-free poles.** The shift invariance at the least horizon spans a few samples,
+    so the discrete eigenvalues of slow modes carry several ulps of error, $10^{-16} /
+    (\omega \Delta t)$ relative in the frequency (1-2e-14 on the benchmark chain, whose
+    lowest mode has $\omega \Delta t = 0.05$). On a noise-free record the poles then
+    take one Gauss-Newton (variable projection) step on the output residual of the first
+    `STEP_WINDOWS` x the test's samples (`_pole_step`: per-channel modal coefficients,
+    Kaufman's Jacobian from the recursion of the modal responses' derivatives), the
+    realisation goes to real modal form (A block diagonal, its eigen-decomposition exact)
+    and the step is kept when it lowers the output residual of the whole record's
+    regression below. On the benchmark's 20 noise-free records the median worst relative
+    frequency error falls from 1.7e-14 to 1.6e-15 (the float64 reference frequencies
+    themselves differ from 40-digit ones by up to 1.8e-15) and the damping error from
+    7.6e-15 to 1.3e-15. The continuous eigenvalues are $\log(\mu)/\Delta t$ with the real
+    part from $\tfrac12 \mathrm{log1p}(|\mu|^2 - 1)$ (accurate for $|\mu|$ near 1).
 
     The regression for $(g_0, B, D)$, $(N + Nr + pr)$ unknowns over all $mp$ output
     samples, is solved in the modal coordinates of $A$ (`_modal_regression`): each mode's
@@ -925,17 +1078,18 @@ class Subspace(AbstractIdentifier):
         # O(m i q^2 log m)) at the horizon `i` that averages the noise. Neither (a quiet
         # start, or noise between the two): the Gram matrix of the whole record at the
         # least horizon decides between the QR of the whole record there and the fast path.
-        i_exact = self.horizon if self.horizon is not None else self._horizon(order, p)
-        # Noise-free records at the least horizon also when a longer one is given (exact
-        # at any horizon; a QR at 40 block rows would cost more than the whole Gram path).
-        i_win = min(i_exact, self._horizon(order, p))
+        # Noise-free records at the least horizon that holds the order also when a longer
+        # one is given (exact at any horizon; a QR at 40 block rows would cost more than
+        # the whole Gram path: `_horizon(order, p)` is the given horizon itself then, and
+        # using it here made an explicit `horizon=40` 5-7x slower than the default 40).
+        i_win = min(i, 2 * math.ceil(order / p) + 2)
         w = _window_samples(m, i_win, r + p)
         window = _po_moesp(us[:w], ys[:w], i_win, order)
         s_w = window[2]
         window_holds = s_w[order - 1] > 1e-12 * s_w[0]
         window_exact = (s_w[order] < _WINDOW_GAP * s_w[0]) & window_holds
         window_noisy = (s_w[order] >= _EXACT_GAP * s_w[0]) & window_holds
-        A, Cs, s, support = _linalg.lazy_cond(
+        A, Cs, s, support, exact = _linalg.lazy_cond(
             ~window_exact,
             partial(_not_noise_free, horizon=i, exact_horizon=i_win, order=order),
             partial(_window_path, horizon=i, order=order),
@@ -944,7 +1098,17 @@ class Subspace(AbstractIdentifier):
             *window,
             window_noisy,
         )
-        theta, resid, rank, resid_norm = _modal_regression(A, Cs, us, ys, feedthrough)
+        # B, D, g0 by the modal regression; noise-free, with the poles refined first
+        # (`_noise_free_fit`).
+        A, Cs, theta, resid, rank, resid_norm = _linalg.lazy_cond(
+            exact,
+            partial(_noise_free_fit, samples=min(m, STEP_WINDOWS * w), feedthrough=feedthrough),
+            partial(_plain_fit, feedthrough=feedthrough),
+            A,
+            Cs,
+            us,
+            ys,
+        )
         N = order
         Bs = theta[N : N + N * r].reshape(r, N).T
         Ds = theta[N + N * r :].reshape(r, p).T if feedthrough else jnp.zeros((p, r))
