@@ -909,7 +909,8 @@ class Subspace(AbstractIdentifier):
     `participation` (N x r modal participation of the inputs, matching the shapes),
     `physical_residual` (how far $\Phi\Lambda\Phi^{-1}$ is from the second-order
     structure; NaN when not physical), and the discrete realisation `A`, `B`, `C`, `D`,
-    `dt` (`RealisationModel.from_stats(stats)`).
+    `dt` (`RealisationModel.from_stats(stats)`; in real modal form, A block diagonal, when
+    the noise-free pole step was kept).
 
     **Example:**
 
