@@ -19,6 +19,11 @@ os.environ.setdefault("JAXVIB_HOST_DEVICES", "1")
 # worker (a 4-step damped-modal fit: 0.71 s of CPU with the default pool on a loaded
 # machine, 9 ms with one thread). Set before scipy loads; a user's own setting wins.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+# The notebooks run as tests (nbmake; the kernels inherit this environment) with fewer
+# Monte Carlo trials: the same cells and figures, a fraction of the run time (notebook 07
+# was the suite's longest item). The stored outputs and a reader's run use the full
+# counts (tools/execute_notebooks.py clears this). JAXVIB_NOTEBOOK_QUICK=0 runs them full.
+os.environ.setdefault("JAXVIB_NOTEBOOK_QUICK", "1")
 
 # --- one persistent compilation cache per test run (suite time) ---
 # The run's first process (the xdist controller, or the only process) makes a temporary

@@ -73,8 +73,11 @@ class _Chain(eqx.Module):
 
     def model(self, th):
         return jv.StructuralModel(
-            M=jnp.diag(jnp.asarray(M_DIAG)), K=_tri(th[:3]), C=_tri(th[3:]),
-            B=jnp.eye(3)[:, 2:], check=False,
+            M=jnp.diag(jnp.asarray(M_DIAG)),
+            K=_tri(th[:3]),
+            C=_tri(th[3:]),
+            B=jnp.eye(3)[:, 2:],
+            check=False,
         )
 
 
@@ -113,8 +116,9 @@ def test_structural_structure_with_known_mass_and_two_records_with_dropouts():
         a = np.array(r.a)
         a[np.random.default_rng(key).random(a.shape) < 0.05] = np.nan  # 5 % dropouts
         recs.append(jv.TimeRecord(t=r.t, a=a, f=r.f, B=r.B, missing="allow"))
-    oe = jv.OutputError(structure="structural", known_mass=np.diag(M_DIAG),
-                        initial=_perturbed(model))
+    oe = jv.OutputError(
+        structure="structural", known_mass=np.diag(M_DIAG), initial=_perturbed(model)
+    )
     sol = jv.identify(recs, oe)
     assert rel_err(sol.model.K, model.K) < EIGHT_DIGITS
     assert rel_err(sol.model.C, model.C) < EIGHT_DIGITS
@@ -179,8 +183,12 @@ def test_monte_carlo_unbiased_where_least_squares_is_not_and_bound_is_reported()
         rec = noise(clean, key=key)
         oe = jv.identify(rec, jv.OutputError(), throw=False)
         ls = jv.identify(rec, jv.StateSpace(), throw=False)
-        return (oe.result._value, oe.model.MinvK, ls.model.MinvK,
-                oe.uncertainty.matrix_std["MinvK"])
+        return (
+            oe.result._value,
+            oe.model.MinvK,
+            ls.model.MinvK,
+            oe.uncertainty.matrix_std["MinvK"],
+        )
 
     codes, K_oe, K_ls, std_oe = run(jax.random.split(jax.random.key(8), trials))
     assert np.all(np.asarray(codes) == jv.RESULTS.successful._value)
@@ -200,8 +208,9 @@ def test_monte_carlo_unbiased_where_least_squares_is_not_and_bound_is_reported()
     u = clean.f
     crb = jv.cramer_rao(model, u, clean.t, noise=noise, quantities=("x", "v", "a"))
     crb_std = np.asarray(crb.matrix_std["MinvK"])[idx]
-    np.testing.assert_allclose(np.asarray(std_oe)[:, idx[0], idx[1]].mean(axis=0), crb_std,
-                               rtol=0.1)
+    np.testing.assert_allclose(
+        np.asarray(std_oe)[:, idx[0], idx[1]].mean(axis=0), crb_std, rtol=0.1
+    )
 
 
 def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
@@ -210,7 +219,10 @@ def test_cli_output_error_writes_standard_errors(tmp_path, capsys):
     from jaxvib._cli import main
 
     model = _chain(B=np.eye(3)[:, 2:])
-    rec = _white_record(model, m=300, key=9)
+    # 400 samples, accelerations and the force: the record (and so the compiled fit) of
+    # test_exact_accelerations_only_one_white_force's default start, which the run's
+    # compilation cache then serves.
+    rec = _white_record(model, key=9)
     path = tmp_path / "acc.npz"
     np.savez(path, t=rec.t, a=rec.a, f=rec.f, B=rec.B)
     out_json = tmp_path / "out.json"
@@ -273,10 +285,14 @@ def test_structured_sensitivities_match_forward_mode_jacobian():
     ]
     a = np.array(recs[1].a)
     a[np.random.default_rng(0).random(a.shape) < 0.1] = np.nan
-    recs[1] = jv.TimeRecord(t=recs[1].t, x=recs[1].x, a=a, f=recs[1].f, B=recs[1].B,
-                            missing="allow")
-    for kw in ({}, {"structure": "structural", "known_mass": np.diag(M_DIAG)},
-               {"initial_state": "zero"}):
+    recs[1] = jv.TimeRecord(
+        t=recs[1].t, x=recs[1].x, a=a, f=recs[1].f, B=recs[1].B, missing="allow"
+    )
+    for kw in (
+        {},
+        {"structure": "structural", "known_mass": np.diag(M_DIAG)},
+        {"initial_state": "zero"},
+    ):
         ident = jv.OutputError(**kw)
         S, sensors, q = ident._setup(recs)
         d = ident._data(recs, q, S.r)

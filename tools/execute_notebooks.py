@@ -105,6 +105,9 @@ def main(argv=None) -> int:
         [str(ROOT / "src"), *filter(None, [os.environ.get("PYTHONPATH")])]
     )
     os.environ.setdefault("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+    # The stored outputs are the reader's: full Monte Carlo counts, never the test suite's
+    # quick ones (tests/conftest.py sets JAXVIB_NOTEBOOK_QUICK=1 for nbmake).
+    os.environ.pop("JAXVIB_NOTEBOOK_QUICK", None)
     for path in paths:
         dt = execute(path, dpi=args.dpi, timeout=args.timeout)
         kib = path.stat().st_size / 1024

@@ -593,8 +593,8 @@ class OutputError(AbstractIdentifier):
 
         z0 = jnp.concatenate([S.to_unknowns(theta0), jnp.zeros(Q - P)]) / scale
         if self.solver is None:
-            zfinal, sig, steps, result, lin_final, jacobians, n_start = self._default_passes(
-                prob, d, z0, sig_signal, n_used
+            zfinal, sig, steps, result, lin_final, jacobians, n_start, E_final = (
+                self._default_passes(prob, d, z0, sig_signal, n_used)
             )
         else:
             zfinal, sig, steps, result = self._optimistix_passes(
@@ -604,9 +604,10 @@ class OutputError(AbstractIdentifier):
             lin_final = prob.linearise(jax.lax.stop_gradient(zfinal))
             lin_start = jax.lax.stop_gradient(prob.linearise(jax.lax.stop_gradient(z0)))
             n_start = jnp.einsum("c,cqs->qs", 1 / sig_signal**2, lin_start[2])
+            E_final = prob.errors_params(to_params(zfinal))
         params = to_params(zfinal)
         theta = params[:P]
-        E_final = prob.errors_params(params)  # one simulation for the statistics below
+        # E_final: the errors at the estimate, one simulation, for the statistics below
         rms = channel_rms(params, E_final)
         total = jnp.sum(count)
         # Noise std: residual RMS with the degrees of freedom of the fit removed.
@@ -704,6 +705,7 @@ class OutputError(AbstractIdentifier):
             z, (_, lin, steps, nlin, ok, n_start) = _solve_pass(
                 prob, z0, lin0, jnp.array(False), w, 0.5 * jnp.dot(w, y2), w_start, n0
             )
+            E = prob.errors(z)
         else:
             # The two passes (signal-RMS weights, then residual-RMS weights) are one traced
             # `_solve_pass` in a scan over the passes, the weights its data: half the
@@ -717,8 +719,10 @@ class OutputError(AbstractIdentifier):
                 root, (z, lin, s, nl, okp, n_start) = _solve_pass(
                     prob, z, lin, started, w, 0.5 * jnp.dot(w, y2), w_start, n_start
                 )
-                # The next pass's weights (after the last pass: unused, one simulation).
-                rms = jnp.sqrt(jnp.sum(prob.errors(root) ** 2, axis=0) / n_used)
+                # The next pass's weights (after the last pass: unused), and the errors at
+                # the estimate (the last pass's: the fit's statistics; one traced simulation).
+                E = prob.errors(root)
+                rms = jnp.sqrt(jnp.sum(E**2, axis=0) / n_used)
                 new, need = _reweight(rms, sig_signal)
                 new = jnp.where(need, new, sig_signal)
                 carry = (
@@ -732,16 +736,17 @@ class OutputError(AbstractIdentifier):
                     root,
                     n_start,
                 )
-                return carry, sig
+                return carry, (sig, E)
 
             zero = jnp.zeros((), jnp.int32)
             init = (z0, lin0, jnp.array(False), sig_signal, zero, zero, jnp.array(True), z0, n0)
-            (_, lin, _, _, steps, nlin, ok, z, n_start), sigs = jax.lax.scan(
+            (_, lin, _, _, steps, nlin, ok, z, n_start), (sigs, Es) = jax.lax.scan(
                 one_pass, init, length=2
             )
-            sig = sigs[1]
+            sig, E = sigs[1], Es[1]
         result = RESULTS.where(ok, RESULTS.successful, RESULTS.fit_not_converged)
-        return z, sig, steps, result, lin, 1 + nlin, n_start  # + the start's linearisation
+        # + the start's linearisation in the count
+        return z, sig, steps, result, lin, 1 + nlin, n_start, E
 
     def _optimistix_passes(self, scaled, z0, sig_signal, channel_rms, to_params):
         """The two passes with a user-given optimistix solver (e.g. Levenberg-Marquardt)."""
