@@ -93,6 +93,54 @@ def test_symmetric_beats_unconstrained_under_noise():
     assert 1e-4 < e_sym < e_free, (e_sym, e_free)
 
 
+@pytest.mark.parametrize("variant", ["plain", "symmetric", "known_mass"])
+def test_standard_errors_match_the_delta_method_by_jacfwd(variant):
+    # The closed-form eigenvalue derivatives (w^H dA v) and the gathered matrix standard
+    # errors equal first-order propagation by jax.jacfwd through the eigenvalue problem.
+    from jaxvib._identify._regression import symmetric_unpack
+    from jaxvib._uncertainty import propagate
+
+    model, rec = _record("spring_mass_chain")
+    rec = jv.TimeRecord(rec.t[:400], rec.x[:400], rec.v[:400], rec.a[:400], rec.f[:400], rec.B)
+    rec = jv.GaussianNoise(relative=0.01)(rec, key=jax.random.key(3))
+    known = model.M if variant == "known_mass" else None
+    sol = jv.identify(
+        rec,
+        jv.ConfigurationSpace(symmetric=variant == "symmetric", known_mass=known),
+        throw=False,
+    )
+    u, n = sol.uncertainty, model.n
+    names = ("M", "C", "K") if known is None else ("C", "K")
+    nb, npar = len(names), n * (n + 1) // 2
+
+    def derived(th):
+        if variant == "symmetric":
+            mats = {
+                k: symmetric_unpack(th[b * npar : (b + 1) * npar], n) for b, k in enumerate(names)
+            }
+        else:
+            P = th.reshape(n, nb * n).T
+            mats = {k: P[b * n : (b + 1) * n].T for b, k in enumerate(names)}
+        M = mats["M"] if known is None else known
+        lam = jv.StructuralModel(M=M, C=mats["C"], K=mats["K"], B=rec.B, check=False).eigenvalues()
+        up = lam[1::2]
+        return mats, lam.real, lam.imag, jnp.abs(up), -up.real / jnp.abs(up)
+
+    sm, sr, si, sw, sz = propagate(derived, u.theta, u.covariance)
+
+    def close(a, b):  # to rounding, relative to the largest (real modes: imag std ~ 0)
+        np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * float(np.max(np.abs(b))))
+
+    for k in names:
+        close(u.matrix_std[k], sm[k])
+    close(u.eigenvalue_std.real, sr)
+    close(u.eigenvalue_std.imag, si)
+    close(u.frequency_std, sw)
+    close(u.damping_std, sz)
+    np.testing.assert_allclose(u.eigenvalues, sol.model.eigenvalues(), rtol=1e-12)
+    assert float(jnp.min(u.frequency_std)) > 0
+
+
 def test_known_mass_with_fewer_forces():
     base = STRUCTURES["spring_mass_chain"]()
     rec = drive_only(

@@ -274,15 +274,15 @@ class NoisySolution(eqx.Module):
     `noise_fractions[i]` is the fraction of the regressor's energy that is noise along its
     i-th principal direction (the generalized eigenvalues of the regressor noise energy
     against $Z^T W Z$, ascending); `level` is the multiplier of the noise pattern that was
-    used (1 for a given noise model, estimated otherwise). Scaled quantities refer to the
-    unit-norm columns of Z."""
+    used (1 for a given noise model, estimated otherwise). `covariance` is that of vec(P)
+    (columns of P stacked), in the units of P."""
 
     lstsq: LstsqSolution
     level: Float[Array, ""]
     noise_fractions: Float[Array, " p"]
     residual_gram: Float[Array, "c c"]
     expected_residual: Float[Array, ""]
-    covariance_scaled: Float[Array, "pc pc"]
+    covariance: Float[Array, "pc pc"]
     relative_std: Float[Array, " c"]
     direction_std: Float[Array, " p"]
     compensated_residual: Float[Array, "m c"] | None
@@ -640,12 +640,16 @@ def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, est
     rse = jnp.sqrt((jnp.diag(Sr_c) * a_k[-1] + jnp.sum(Bg**2, axis=0) / W) / pn2)
     rse = jnp.where(jnp.max(fractions) < 1, rse, jnp.inf)
     rse_dir = jnp.sqrt(a_k * jnp.max(jnp.diag(Sr_c) / pn2))
+    # The covariance of the unscaled P (column scaling undone on the p x p and p x c
+    # factors, not on the (p c) x (p c) product).
     if compensate:
         Ps = Ps_c
-        cov = jnp.kron(Sr_c, A) + jnp.einsum("ic,jd->cidj", Bg, Bg).reshape(p * c, p * c) / W
+        As = A / (scale[:, None] * scale[None, :])
+        Bs = Bg / scale[:, None]
+        cov = jnp.kron(Sr_c, As) + jnp.einsum("ic,jd->cidj", Bs, Bs).reshape(p * c, p * c) / W
     else:
         Ps = Vt.T @ (sinv[:, None] * (Ur.T @ R12))
-        T0 = Vt.T * sinv[None, :]
+        T0 = (Vt.T * sinv[None, :]) / scale[:, None]
         cov = jnp.kron(gram(Ps) / dof, T0 @ T0.T)
     P = Ps / scale[:, None]
     Rr = gram(Ps)
@@ -666,7 +670,7 @@ def _noisy_core(R11, R12, R22, norms, Guu, wsum, noise, gram, *, compensate, est
         noise_fractions=fractions,
         residual_gram=Rr,
         expected_residual=expected,
-        covariance_scaled=cov,
+        covariance=cov,
         relative_std=rse,
         direction_std=rse_dir,
         compensated=compensate,

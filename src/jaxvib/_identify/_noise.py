@@ -388,10 +388,7 @@ def fit(identifier, data, rows: Rows, regression, base_code, blocked=None):
         "noise_level": level,
         "equation_residual": eq_rel,
     }
-    scale = jnp.where(lst.column_norms > 0, lst.column_norms, 1.0)
-    c = sol.residual_gram.shape[0]
-    s_vec = jnp.tile(scale, c)
-    cov = sol.covariance_scaled / (s_vec[:, None] * s_vec[None, :])
+    cov = sol.covariance
     # Plain least squares on noisy regressors is biased (errors in variables); "noisy"
     # means the level estimated from the residual is above 1e-7 (round-off and
     # simulation error stay below).

@@ -81,6 +81,17 @@ def check_values(data, stacked: bool = True) -> None:
     the field. [`jaxvib.identify`][] runs these before its jitted fit (inside which the
     values are not known); `values_ok` is the traced counterpart."""
     recs = _records(data)
+    if len(recs) == 1 and isinstance(recs[0], TimeRecord):
+        # One time record (the common call): only its times and weights to check.
+        rec = recs[0]
+        t = np.asarray(rec.t)
+        weights = rec.weights
+        if not bool(np.all(t[1:] > t[:-1])) or (
+            weights is not None and not bool(np.all(np.asarray(weights) >= 0))
+        ):
+            recs = [rec]  # the messages below
+        else:
+            return
     for i, rec in enumerate(recs):
         where = f"record {i}: " if len(recs) > 1 else ""
         if isinstance(rec, TimeRecord):

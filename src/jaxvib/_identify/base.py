@@ -143,15 +143,18 @@ def identify(data, identifier: AbstractIdentifier, *, throw: bool = True) -> Ide
         # Value checks need values: run them here, before the jitted fit, where they can
         # name the record and field. Inside the fit they are a result code instead.
         check_values(data, identifier.stacks_records)
-        identifier.check_data(data)
+        if type(identifier).check_data is not AbstractIdentifier.check_data:
+            # (Only when overridden: calling a Module's method builds a bound-method
+            # Module, tens of microseconds per call.)
+            identifier.check_data(data)
     sol = _fit_jit(data, identifier)
     if throw:
-        if concrete(sol.result):
-            # The code compared on the host: no eager device operation per call. Waiting
-            # for it with `block_until_ready` first: reading an array that is still being
-            # computed (`np.asarray`) waits by spinning, which cost up to 0.5 ms of CPU.
-            code = np.asarray(jax.block_until_ready(sol.result._value))
-            if not bool(np.all(code == RESULTS.successful._value)):
+        result = sol.result
+        if concrete(result):
+            # The code compared on the host (no eager device operation per call), once
+            # the computation is done.
+            code = np.asarray(jax.block_until_ready(result._value))
+            if not bool(np.all(code == _SUCCESSFUL)):
                 raise IdentificationError(identifier.explain(data, sol))
         else:
             sol = error_if_failed(sol, sol.result)
@@ -162,6 +165,9 @@ def _fit(data, identifier):
     sol = identifier.fit(data)
     ok = values_ok(data, identifier.stacks_records) & identifier.settings_ok()
     return eqx.tree_at(lambda s: s.result, sol, RESULTS.where(ok, sol.result, RESULTS.invalid_data))
+
+
+_SUCCESSFUL = np.asarray(RESULTS.successful._value)
 
 
 class _NotArrays(Exception):
