@@ -174,7 +174,7 @@ class _NotArrays(Exception):
     """A fit returned leaves that are not arrays (then `eqx.filter_jit` carries them)."""
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=256)
 def _compiled(treedef, static):
     """`jax.jit` of `_fit` for one structure of `(data, identifier)`: `static` holds the
     non-array leaves (`_DYNAMIC` where a leaf is an array), as `eqx.filter_jit` would treat them."""
