@@ -8,6 +8,9 @@ recursion). The covariance of any unbiased estimator is at least $F^{-1}$ (CramÃ
 maximum likelihood attains it asymptotically. Derived quantities (matrix entries,
 eigenvalues, modal frequencies and damping ratios) get first-order (delta-method) standard
 errors $\sqrt{\mathrm{diag}(G F^{-1} G^T)}$ with $G$ their Jacobian from `jax.jacfwd`.
+The least-squares identifiers' `Identification.uncertainty` uses the same first-order
+propagation in closed form (`least_squares_fields`: eigenvalue derivatives from the
+eigenvectors of the state matrix, no `jax.jacfwd` through the eigenvalue problem).
 """
 
 import equinox as eqx
@@ -180,7 +183,9 @@ def least_squares_fields(matrices, state_matrix, theta, covariance) -> dict:
     mats = matrices(theta)
     mat_std = _selection_std(matrices, theta, covariance, std)
     A, pullback = jax.vjp(state_matrix, theta)
-    lam, V = _linalg.eig(A)
+    # (A may still depend on traced settings, e.g. a differentiated `known_mass`: the
+    # eigenvectors get no derivative, which JAX's eig would decline.)
+    lam, V = _linalg.eig(jax.lax.stop_gradient(A))
     # The order of `StructuralModel.eigenvalues()` (`_model._sort_eigenvalues`): ascending
     # |imag|, conjugates adjacent (negative imaginary part first), then by real part.
     order = jnp.lexsort((lam.real, lam.imag, jnp.round(jnp.abs(lam.imag), 10)))
