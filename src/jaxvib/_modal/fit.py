@@ -142,11 +142,11 @@ def fit_damped_modes(
     direction two merged modes leave undetermined, gets no step). When the Gauss-Newton
     step does not lower the cost, Levenberg-Marquardt damping is added (from the same
     eigendecomposition, up to 12 times, growing 10x) and relaxed again after success. It
-    stops at the noise floor: when the step's predicted cost decrease
-    $\|J\delta\|^2$ is below a quarter of the residual variance $s^2 = \|r\|^2/\nu$, i.e.
-    the step is under half a standard error (in the metric $J^TJ/s^2$) and further steps
-    only move within the noise; on noise-free data, when the step is below 1e-10 of the
-    unknowns. A step that cannot decrease the cost ends the iteration as not converged.
+    stops at the noise floor: when no unknown's step exceeds half its standard error
+    ($|\delta_j| \le \sigma_j / 2$, $\sigma_j^2 = s^2 [(J^TJ)^{-1}]_{jj}$, $s^2 =
+    \|r\|^2/\nu$ the residual variance), so further steps only move within the noise; a
+    spare mode fitting noise (large $\sigma_j$) no longer keeps the iteration going while
+    it wanders; on noise-free data, when the step is below 1e-10 of the unknowns. A step that cannot decrease the cost ends the iteration as not converged.
 
     **Re-seeding** (`reseed` passes at most, default 2, damped model): a noisy start (ERA
     spends an order on noise, merges a close heavily damped pair, or leaves a pole at the
@@ -154,7 +154,8 @@ def fit_damped_modes(
     true modes share another. Each pass restarts the least resolved mode as the partner of
     each fitted mode in turn (that mode split 3 % apart), refits the candidate with the
     lowest cost (the 2k candidates ranked from one Gram matrix of all their basis
-    columns), and keeps it when its cost is lower by more than the (2 + 2p) s^2 that
+    columns) when that cost, before refinement, is already below the fit's (or the fit
+    did not converge; otherwise the pass ends without steps), and keeps it when its cost is lower by more than the (2 + 2p) s^2 that
     fitting noise with a mode's unknowns would give, and never once the relative residual
     is below 1e-10 (the better local minimum of the likelihood, not round-off). The passes
     are one `lax.while_loop` (one copy of the refit in the program): they run only while
@@ -273,11 +274,12 @@ def _contributions(tau, X, w, alpha, omega, C, S):
     return norm / jnp.where(xn > 0, xn, 1.0)
 
 
-# The default iteration stops when the Gauss-Newton step's predicted decrease of the cost
-# is below this fraction of the residual variance (the step is then this fraction of a
-# squared standard error: further steps only move within the noise), or when the step is
-# below _STEP_RTOL of the parameters (noise-free data, quadratic convergence).
-_NOISE_TOL = 0.25
+# The default iteration stops when no unknown's Gauss-Newton step exceeds this fraction
+# of its standard error (further steps only move within the noise; per unknown, so an
+# undetermined spare mode does not keep it going: 5 % noise, bench_modal.py, median 15 ->
+# 12.5 iterations; the whole-step form, ||J step||^2 <= 0.25 s^2, is stricter), or when
+# the step is below _STEP_RTOL of the parameters (noise-free data, quadratic convergence).
+_NOISE_TOL = 0.5
 _STEP_RTOL = 1e-10
 # Levenberg-Marquardt fallback: when the Gauss-Newton step does not lower the cost, the
 # damping grows by _LM_GROW (from _LM_START of the largest curvature), at most _LM_TRIES
@@ -400,7 +402,12 @@ def _gauss_newton(tau, X, sw, y0, scale, damped, xnorm, max_steps):
         safe = jnp.where(keep, eig, 1.0)
         pred = jnp.sum(jnp.where(keep, h**2 / safe, 0.0))  # ||J step||^2 of the GN step
         gn_step = -(V @ jnp.where(keep, h / safe, 0.0)) / d
-        small = (pred <= _NOISE_TOL * cost / dof) | (
+        # The step's size in standard errors, unknown by unknown (sigma_j^2 = s^2 times
+        # the diagonal of the truncated inverse normal matrix).
+        var = jnp.sum(jnp.where(keep[None, :], V**2 / safe[None, :], 0.0), axis=1) / d**2
+        sig = jnp.sqrt(cost / dof * var)
+        z = jnp.where(sig > 0, jnp.abs(gn_step) / jnp.where(sig > 0, sig, 1.0), 0.0)
+        small = (jnp.max(z) <= _NOISE_TOL) | (
             jnp.max(jnp.abs(gn_step)) <= _STEP_RTOL * jnp.max(jnp.abs(y))
         )
 
@@ -505,25 +512,32 @@ def _reseed_pass(tau, X, w, sol, scale, xnorm, max_steps):
     # Refitted only when the candidate, before any refinement (its amplitudes refitted
     # only), already explains the data better than the fit, or the fit did not converge:
     # on the 1 % and 5 % records of bench_modal.py every refit that was kept started so,
-    # and the pass after a kept one (the spare mode back on noise) almost never does. A
-    # refit that is not promising gets no steps (not computed and discarded).
+    # and the pass after a kept one (the spare mode back on noise) almost never does. An
+    # unpromising pass costs the candidate ranking only (a `lax.cond`; under `vmap` both
+    # branches run, as the refit's while loop would for the batch anyway).
     ok = (sol.result == RESULTS.successful) | (sol.result == RESULTS.spurious_modes)
     promising = ~ok | (jnp.min(costs) < resid**2 * xnorm**2)
-    steps_left = jnp.where(promising, max_steps, 0)
-    y, n, converged, pt = _gauss_newton(tau, X, sw, best, scale, True, xnorm, steps_left)
-    # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would take
-    # from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off or noise is
-    # no new mode. A fit already at round-off (relative residual 1e-10) has nothing left
-    # to find.
     m, p = X.shape
     dof = jnp.maximum(m * p - 2 * k - 2 * k * p, 1)
     noise = jnp.maximum((2 + 2 * p) * resid**2 / dof, _RESEED_FLOOR)
-    take = promising & jnp.isfinite(pt.cost) & (resid**2 - pt.cost > noise)
-    steps = st["iterations"] + n
-    new = _assess(tau, X, w, y, pt, scale, True, xnorm, steps, converged)
-    out = jax.tree.map(lambda n, o: jnp.where(take, n, o), new, sol)
-    out.stats["iterations"] = steps
-    return out, take
+
+    def refit(best):
+        y, n, converged, pt = _gauss_newton(tau, X, sw, best, scale, True, xnorm, max_steps)
+        # Kept only when the decrease is more than a fresh mode's 2 + 2p unknowns would
+        # take from noise alone (about (2 + 2p) s^2): a spare mode moved onto round-off
+        # or noise is no new mode. A fit already at round-off (relative residual 1e-10)
+        # has nothing left to find.
+        take = jnp.isfinite(pt.cost) & (resid**2 - pt.cost > noise)
+        steps = st["iterations"] + n
+        new = _assess(tau, X, w, y, pt, scale, True, xnorm, steps, converged)
+        out = jax.tree.map(lambda n, o: jnp.where(take, n, o), new, sol)
+        out.stats["iterations"] = steps
+        return out, take
+
+    def skip(best):
+        return sol, jnp.asarray(False)
+
+    return jax.lax.cond(promising, refit, skip, best)
 
 
 def _candidate_costs(tau, X, sw, a, wv, ja, jw, u):
