@@ -306,6 +306,10 @@ def main(quick: bool = False) -> str:
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     goal = []
+    # mdof's ERA does the same computation at every noise level (one SVD of a Hankel
+    # matrix of fixed size), so its least per-level median is the baseline at its best
+    # in this run (its per-level medians differ only by the machine's load).
+    md_best = min(float(np.median([e[3] for e in per_level(base["mdof"], lv)])) for lv in noises)
     for lvl in noises:
         r = rows[lvl]
         sc = per_level(base["scipy"], lvl)
@@ -335,14 +339,22 @@ def main(quick: bool = False) -> str:
         nfev = int(np.median([e[4] for e in sc]))
         gf, gz = (float(np.median([e[j] for e in r["fit"]])) for j in (0, 1))
         mf, mz = (float(np.median([e[j] for e in md_err])) for j in (0, 1))
+        # Capped at 100 % (a lost mode): beyond it the uncapped error is that of
+        # whatever pole the lost mode is matched to.
+        gfc, gzc = (float(np.median([min(e[j], 1.0) for e in r["fit"]])) for j in (0, 1))
+        mfc, mzc = (float(np.median([min(e[j], 1.0) for e in md_err])) for j in (0, 1))
+        both = r["t_era"] + r["t_one"]
         goal.append(
             f"- {lvl:.0%}: `fit_damped_modes` frequency {gf:.1e} vs mdof ERA {mf:.1e} "
             f"({'met' if gf <= mf else 'NOT met'}), damping {gz:.1e} vs {mz:.1e} "
-            f"({'met' if gz <= mz else 'NOT met'}); time: the fit alone "
+            f"({'met' if gz <= mz else 'NOT met'}); capped at 100 %: frequency {gfc:.2g} vs "
+            f"{mfc:.2g}, damping {gzc:.2g} vs {mzc:.2g}; time: the fit alone "
             f"{r['t_one'] / t_md:.2f}x mdof ERA's, jaxvib ERA start + fit "
-            f"{(r['t_era'] + r['t_one']) / t_md:.2f}x (goal <= 0.2x: "
+            f"{both / t_md:.2f}x (goal <= 0.2x: "
             f"{'met' if r['t_one'] / t_md <= 0.2 else 'NOT met'} for the fit alone, "
-            f"{'met' if (r['t_era'] + r['t_one']) / t_md <= 0.2 else 'NOT met'} with the start)."
+            f"{'met' if both / t_md <= 0.2 else 'NOT met'} with the start); against mdof's "
+            f"least per-level median ({md_best:.3g} s): {both / md_best:.2f}x "
+            f"({'met' if both / md_best <= 0.2 else 'NOT met'})."
         )
         timing.append(
             f"| {lvl:.0%} | {r['t_one']:.3g} | {r['t_batch']:.3g} | {t_sc:.3g} | {t_sc / r['t_one']:.1f} | "
