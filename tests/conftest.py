@@ -64,3 +64,32 @@ import jax  # noqa: E402
 # Strict numerics for every test: float64, and no silent rank promotion.
 jax.config.update("jax_enable_x64", True)
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+# --- memory maps of compiled programs (the suite's worker crashes) ---
+# Every compiled XLA CPU program holds its machine code in its own memory mappings: about
+# 58 per program (jaxlib 0.10.2, measured on a small jitted function, default and level-0
+# optimisation alike), released only when the program is freed, and JAX keeps every
+# program a jitted function compiled. An xdist worker compiles thousands (one reached 38,000
+# mappings ten minutes into a run), and at Linux's default limit `vm.max_map_count` = 65,530
+# the next mapping fails inside XLA: the worker died with a segmentation fault or abort in
+# the compilation-cache write (`put_executable_and_time`), in a different test each run, and
+# never when that test ran alone. Past a threshold the compiled programs are dropped between
+# tests (`jax.clear_caches()`); the run's persistent cache serves the ones needed again.
+_MAPS_LIMIT = 30_000
+
+
+def _mappings() -> int:
+    try:
+        with open("/proc/self/maps", "rb") as fh:
+            return sum(1 for _ in fh)
+    except OSError:  # not Linux: no such limit to stay under
+        return 0
+
+
+def pytest_runtest_teardown(item, nextitem):
+    if _mappings() > _MAPS_LIMIT:
+        import gc
+
+        jax.clear_caches()
+        gc.collect()

@@ -68,10 +68,17 @@ Measured for these defaults (jaxlib 0.10.2, the shared 2-core machine; each comm
   Monte Carlo, Chebyshev/modal/parametrised, CLI/identify/state-space cold and then warm
   from the same folder) and benchmark processes reusing a filled folder (bench_study,
   bench_startup) did not crash. Writing the cache cost 2.7 s against 111 s of
-  compilation (2.4 %) in a study process. The segfault once seen inside
-  `put_executable_and_time` in an earlier release's test run did not recur; full test
-  runs also crash about once inside XLA's compiler (`backend_compile_and_load`) without
-  the cache, and pytest reruns a crashed worker (pyproject).
+  compilation (2.4 %) in a study process.
+- Worker crashes of the test suite (a segmentation fault or abort inside
+  `put_executable_and_time`, and once inside `backend_compile_and_load` without the
+  cache), session 15: not the cache. Each compiled XLA CPU program holds about 58 memory
+  mappings until it is freed, JAX keeps every compiled program, and a long-lived xdist
+  worker reached 49,000 mappings; at Linux's `vm.max_map_count` (65,530) the next mapping
+  fails inside XLA. The crashing tests (tests/test_harmonic.py::test_symmetric_and_known_mass,
+  tests/test_updating.py::test_subspace_block_close_to_n_recovers_theta, the same two in
+  three full runs) pass alone and in their whole files. tests/conftest.py drops the
+  compiled programs between tests past 30,000 mappings; the README tells users
+  (`jax.clear_caches()`, or a higher limit).
 """
 
 import os
