@@ -78,8 +78,12 @@ def test_second_process_reuses_the_persistent_cache(tmp_path):
     # Every program is cached (a program near the 0.05 s threshold may be written by one
     # run and not the other); the user's threshold wins over jaxvib's.
     env = dict(JAXVIB_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    assert not cache.exists()  # the first process starts from nothing
     first = _run(IDENTIFY, **env)
-    assert first["misses"] > 0 and first["hits"] == 0, first
+    # It compiles and writes. (Its own few hits are programs it compiled twice: the eager
+    # operations that `_uncertainty._selection_std` runs at trace time recompile tiny
+    # programs, e.g. `jit_transpose`, that the process wrote a moment before.)
+    assert first["misses"] > 0 and first["hits"] < first["misses"], first
     assert any(cache.iterdir())
     second = _run(IDENTIFY, **env)
     # Every program the first process wrote is read back; nothing new is written.
