@@ -1,5 +1,4 @@
 import abc
-import functools
 import inspect
 from typing import TYPE_CHECKING, ClassVar
 
@@ -170,51 +169,8 @@ def _fit(data, identifier):
 _SUCCESSFUL = np.asarray(RESULTS.successful._value)
 
 
-class _NotArrays(Exception):
-    """A fit returned leaves that are not arrays (then `eqx.filter_jit` carries them)."""
-
-
-@functools.lru_cache(maxsize=256)
-def _compiled(treedef, static):
-    """`jax.jit` of `_fit` for one structure of `(data, identifier)`: `static` holds the
-    non-array leaves (`_DYNAMIC` where a leaf is an array), as `eqx.filter_jit` would treat them."""
-
-    def run(dynamic):
-        it = iter(dynamic)
-        leaves = [next(it) if s is _DYNAMIC else s for s in static]
-        out = _fit(*jax.tree_util.tree_unflatten(treedef, leaves))
-        if not all(eqx.is_array(x) for x in jax.tree_util.tree_leaves(out)):
-            raise _NotArrays
-        return out
-
-    return jax.jit(run)
-
-
-_DYNAMIC = object()
-_filter_fit = eqx.filter_jit(_fit)
-
-
-def _fit_jit(data, identifier):
-    """`eqx.filter_jit(_fit)(data, identifier)` with less work per call: one flatten of the
-    arguments and a cached `jax.jit` (`eqx.filter_jit` partitions and recombines the
-    arguments and the result on every call, a tenth of a millisecond on this path)."""
-    leaves, treedef = jax.tree_util.tree_flatten((data, identifier))
-    static = tuple(_DYNAMIC if eqx.is_array(x) else x for x in leaves)
-    try:
-        if (treedef, static) in _FILTERED:
-            return _filter_fit(data, identifier)
-        fn = _compiled(treedef, static)
-    except TypeError:  # an unhashable non-array leaf: as before
-        return _filter_fit(data, identifier)
-    try:
-        return fn([x for x in leaves if eqx.is_array(x)])
-    except _NotArrays:
-        _FILTERED.add((treedef, static))
-        return _filter_fit(data, identifier)
-
-
-# Structures whose fit returns non-array leaves (traced once, then `eqx.filter_jit`).
-_FILTERED: set = set()
+# One jit wrapper for every call (built per call it was part of each call's overhead).
+_fit_jit = eqx.filter_jit(_fit)
 
 
 def describe_failure(solution: Identification, labels, who: str, hints: list[str] | None = None):

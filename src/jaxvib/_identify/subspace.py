@@ -609,12 +609,7 @@ def _modal_filter(mu, u):
     imp = jnp.zeros((m, 1)).at[0, 0].set(1.0)
     b = jnp.concatenate([imp, jnp.concatenate([jnp.zeros((1, r)), u[:-1]])], axis=1)
     b = b.astype(mu.dtype)[:, :, None] * jnp.ones_like(mu)[None, None, :]
-    a = jnp.broadcast_to(mu, b.shape)
-
-    def combine(x, z):
-        return x[0] * z[0], z[0] * x[1] + z[1]
-
-    return jax.lax.associative_scan(combine, (a, b), axis=0)[1]
+    return _first_order(mu, b)
 
 
 def _modal_regression(A, C, u, y, feedthrough: bool):
